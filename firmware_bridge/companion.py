@@ -49,7 +49,14 @@ commanding and never asks for the mode again.
 
 Timing: the loop sleeps to each deadline (``MonotonicClock.sleep_until``), and
 a cycle whose compute (wake to send) exceeds the period is a *missed
-deadline*; send intervals are measured between consecutive sends.  The garbage
+deadline*; a controller step that takes longer than the period is a *missed
+solve* (the step is timed on its own; the ladder already discards a step past
+``overrun_frac`` of the period).  Send intervals are measured between
+consecutive sends.  Each cycle also records its thread's CPU time
+(``compute_cpu_us``): on hardware, a missed deadline with little CPU time is a
+preemption; under a hypervisor the time a vCPU was paused is charged as CPU
+time too (seen on the 2-core VM this was measured on), so there it cannot
+separate a stall from slow code.  The garbage
 collector is frozen and disabled during the flight (a young-generation
 collection runs once a second).  A :class:`~firmware_bridge.safety.Watchdog`
 thread blocks the link's sends when the loop stalls past ``watchdog_s``, so
@@ -77,6 +84,7 @@ import numpy as np
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge import safety as sf
 from firmware_bridge.mavlink_io import mavlink
+from se23gen.sim.sensors import rodrigues
 
 __all__ = ["Companion", "FlyConfig", "FlyError", "LOG_COLUMNS", "run_fly"]
 
@@ -130,6 +138,7 @@ LOG_COLUMNS = (
     + [f"rR{i}{j}" for i in range(3) for j in range(3)]
     + ["rf", "rwx", "rwy", "rwz"]
     + ["f", "ux", "uy", "uz"]
+    + ["compute_cpu_us"]
 )
 _NCOL = len(LOG_COLUMNS)
 #: Pre-flight: the controller's step (p90 of 50 timed steps) must fit in this share of a period.
@@ -394,8 +403,6 @@ class StateEstimator:
             return
         if now - self.t > 1.0:  # far too old to integrate: keep attitude moving only
             self.t = now - 1.0
-        from se23gen.sim.sensors import rodrigues
-
         w = self._rates(now)
         full = (now - self.t_sample) <= 0.5
         m, g, D = self.m, self.g, self.D
@@ -549,8 +556,14 @@ class Companion:
         self.solve_us = np.zeros(self.log.shape[0])
         self.n_solve = 0
         self.missed_deadlines = 0
+        self.missed_solves = 0
+        self.solve_max = 0.0
         self.skipped_slots = 0
         self.compute_max = 0.0
+        self.compute_cpu_max = 0.0
+        self._cpu_now = getattr(self.clock, "cpu_now", None) or (lambda: 0.0)
+        self._perf = getattr(self.clock, "perf", None) or self.clock.now
+        self._cpu0 = 0.0
         self.track_err2 = 0.0
         self.track_n = 0
         self._handlers = {
@@ -619,7 +632,7 @@ class Companion:
 
     def _gyro(self, w_frd, rx) -> None:
         w = mio.body_from_frd(np.asarray(w_frd, float))
-        if np.all(np.isfinite(w)) and float(np.max(np.abs(w))) < 35.0:
+        if np.isfinite(w).all() and float(np.max(np.abs(w))) < 35.0:
             self.est.gyro_sample(w, rx.t_rx)
 
     def _offer(self, s: sf.PoseSample) -> None:
@@ -638,7 +651,7 @@ class Companion:
                 self._gyro((msg.rollspeed, msg.pitchspeed, msg.yawspeed), rx)
             return
         q = np.array(msg.q, float)
-        qn = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
+        qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
         R_w = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
         pos = np.array([msg.x, msg.y, msg.z], float)
         if msg.frame_id == mavlink.MAV_FRAME_LOCAL_NED:
@@ -651,7 +664,7 @@ class Companion:
             return
         vel = np.array([msg.vx, msg.vy, msg.vz], float)
         cf = msg.child_frame_id
-        if not np.all(np.isfinite(vel)):
+        if not np.isfinite(vel).all():
             v = None
         elif cf == mavlink.MAV_FRAME_BODY_FRD:
             v = R_w @ mio.body_from_frd(vel)
@@ -663,7 +676,7 @@ class Companion:
             self.validator._reject("unsupported_frame")
             return
         rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], float)
-        w = mio.body_from_frd(rates) if np.all(np.isfinite(rates)) else None
+        w = mio.body_from_frd(rates) if np.isfinite(rates).all() else None
         s = sf.PoseSample(
             t_rx=rx.t_rx,
             t_src=msg.time_usec * 1e-6,
@@ -706,7 +719,7 @@ class Companion:
         self._gyro((msg.rollspeed, msg.pitchspeed, msg.yawspeed), rx)
         if self.cfg.pose_source == "local":
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], float)
-            qn = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
+            qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
             R = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
             self.aq = (
                 msg.time_boot_ms * 1e-3,
@@ -720,7 +733,7 @@ class Companion:
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         q = np.array(msg.q, float)
-        qn = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
+        qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
         R = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
         p = mio.world_from_ned([msg.x, msg.y, msg.z])
         s = sf.PoseSample(
@@ -963,6 +976,7 @@ class Companion:
     def cycle(self) -> int:
         """One period of the loop; returns the state (never raises)."""
         now = self.clock.now()
+        self._cpu0 = self._cpu_now()
         try:
             return self._cycle(now)
         except Exception as exc:  # noqa: BLE001 - last resort: stop commanding, safely
@@ -1093,18 +1107,20 @@ class Companion:
         if u is not None and self.state in STREAMING:
             R = self.est.R
             u = self.limiter.limit(u, R) if self.state != PRESTREAM and u[0] > 0 else u
-            if not np.all(np.isfinite(u)):
+            if not np.isfinite(u).all():
                 u = self.limiter.level(R)
             self.est.f_cmd = float(u[0]) if self.ap_armed else 0.0
             self.est.w_cmd = u[1:4].copy()
             thr = self._send_setpoint(now, u)
         t_done = self.clock.now()
         compute = t_done - now
+        compute_cpu = self._cpu_now() - self._cpu0
         if st in STREAMING:  # (not the set-up cycle that starts the stream)
             if compute > self.period:
                 self.missed_deadlines += 1
             self.compute_max = max(self.compute_max, compute)
-        self._log_row(now, st, status, solve, compute, age, thr, ref_stage, u, rung)
+            self.compute_cpu_max = max(self.compute_cpu_max, compute_cpu)
+        self._log_row(now, st, status, solve, compute, age, thr, ref_stage, u, rung, compute_cpu)
         self.cycles += 1
         return self.state
 
@@ -1170,17 +1186,20 @@ class Companion:
             self._enter_failsafe_land(now, "pose older than 2 s")
             return self._failsafe_land(now), -1, math.nan, ref_stage, sf.RUNG_LAND
 
-        t0 = time.perf_counter()
+        t0 = self._perf()
         try:
             u, info = ph.ctrl.step(t_ph, x, window)
             status = int(info.status)
         except Exception:  # noqa: BLE001 - a controller exception is a failed solve
             u, status = None, 99
-        solve = time.perf_counter() - t0
+        solve = self._perf() - t0
+        self.solve_max = max(self.solve_max, solve)
+        if solve > self.period:
+            self.missed_solves += 1
         if self.n_solve < self.solve_us.shape[0]:
             self.solve_us[self.n_solve] = solve * 1e6
             self.n_solve += 1
-        finite = u is not None and np.shape(u) == (4,) and bool(np.all(np.isfinite(u)))
+        finite = u is not None and np.shape(u) == (4,) and bool(np.isfinite(u).all())
         overrun = cfg.overrun_check and solve > cfg.overrun_frac * self.period
         ok = status == 0 and finite and not overrun
         reason = (
@@ -1263,7 +1282,9 @@ class Companion:
 
     # ---- log and summary --------------------------------------------------------------
 
-    def _log_row(self, now, st, status, solve, compute, age, thr, ref_stage, u, rung) -> None:
+    def _log_row(
+        self, now, st, status, solve, compute, age, thr, ref_stage, u, rung, compute_cpu
+    ) -> None:
         i = self.n_log
         if i >= self.log.shape[0]:
             return
@@ -1290,6 +1311,7 @@ class Companion:
             row[30:49] = ref_stage
         if u is not None:
             row[49:53] = u
+        row[53] = compute_cpu * 1e6
         self.n_log = i + 1
 
     def summary(self) -> dict:
@@ -1307,10 +1329,13 @@ class Companion:
             "interval_p999_ms": pct(iv, 99.9),
             "interval_max_ms": float(iv.max()) if iv.size else math.nan,
             "missed_deadlines": int(self.missed_deadlines),
+            "missed_solves": int(self.missed_solves),
             "skipped_slots": int(self.skipped_slots),
             "compute_max_ms": self.compute_max * 1e3,
+            "compute_cpu_max_ms": self.compute_cpu_max * 1e3,
             "solve_us_p50": pct(sv, 50),
             "solve_us_p99": pct(sv, 99),
+            "solve_us_max": self.solve_max * 1e6 if sv.size else math.nan,
             "failsafe_events": int(self.failsafes.count),
             "failsafe_kinds": dict(self.failsafes.kinds),
             "pos_err_rms_m": (
@@ -1417,8 +1442,10 @@ def print_summary(s: dict, file=sys.stdout) -> None:
         f"se23gen fly: {s['state']} ({s['exit_reason'] or 'ok'}): {s['cycles']} cycles at "
         f"{s['rate_hz']:g} Hz; send interval p50 {s['interval_p50_ms']:.3f} ms, p99 "
         f"{s['interval_p99_ms']:.3f} ms, p99.9 {s['interval_p999_ms']:.3f} ms, max "
-        f"{s['interval_max_ms']:.3f} ms; missed deadlines {s['missed_deadlines']}; solve "
-        f"p50 {s['solve_us_p50']:.1f} us, p99 {s['solve_us_p99']:.1f} us ({s['controller']}, "
+        f"{s['interval_max_ms']:.3f} ms; missed deadlines {s['missed_deadlines']}, missed "
+        f"solves {s['missed_solves']}; solve "
+        f"p50 {s['solve_us_p50']:.1f} us, p99 {s['solve_us_p99']:.1f} us, max "
+        f"{s['solve_us_max']:.1f} us ({s['controller']}, "
         f"{s['backend']}); failsafe events {s['failsafe_events']}; position error RMS "
         f"{s['pos_err_rms_m']:.4f} m",
         file=file,

@@ -134,6 +134,11 @@ class MonotonicClock:
     def __init__(self, spin_s: float = 2.5e-4) -> None:
         self.spin_s = float(spin_s)
         self.now = time.monotonic
+        #: Interval timer for compute (the solve): the finest clock there is.
+        self.perf = time.perf_counter
+        #: CPU time of the calling thread (s): tells a cycle that computed past its
+        #: period from one whose thread was off the CPU (preempted; not a VM pause).
+        self.cpu_now = time.thread_time
 
     def sleep_until(self, deadline: float) -> None:
         now = time.monotonic
@@ -152,6 +157,14 @@ class ManualClock:
 
     def now(self) -> float:
         return self.t
+
+    def perf(self) -> float:
+        """Compute is timed on the lockstep clock too: zero unless the clock moves."""
+        return self.t
+
+    def cpu_now(self) -> float:
+        """Lockstep time charges no CPU time: compute is zero by construction."""
+        return 0.0
 
     def advance(self, dt: float) -> float:
         self.t += float(dt)

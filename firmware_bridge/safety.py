@@ -226,7 +226,7 @@ class Geofence:
 
     def contains(self, p, margin: float = 0.0) -> bool:
         p = np.asarray(p, float)
-        return bool(np.all(p >= self.lo - margin) and np.all(p <= self.hi + margin))
+        return bool((p >= self.lo - margin).all() and (p <= self.hi + margin).all())
 
     def clamp(self, p, inset: float = 0.0) -> np.ndarray:
         return np.minimum(np.maximum(np.asarray(p, float), self.lo + inset), self.hi - inset)
@@ -261,7 +261,7 @@ class SetpointLimiter:
     def level(self, R: np.ndarray, thrust: float | None = None) -> np.ndarray:
         """Level-hover command: rates towards level (yaw rate 0), thrust m g / cos(tilt)."""
         R = np.asarray(R, float).reshape(3, 3)
-        if not np.all(np.isfinite(R)):
+        if not np.isfinite(R).all():
             return np.array([self.hover, 0.0, 0.0, 0.0])
         z_w = R[2, :]  # world up in body coordinates (R^T e3)
         # rotation axis (body) taking body z towards world up: e = b3 x (R^T e3)
@@ -280,11 +280,11 @@ class SetpointLimiter:
         """The setpoint to send for the controller's ``u`` at attitude ``R``."""
         u = np.asarray(u, float)
         R = np.asarray(R, float).reshape(3, 3)
-        if u.shape != (4,) or not np.all(np.isfinite(u)):
+        if u.shape != (4,) or not np.isfinite(u).all():
             self.non_finite += 1
             return self.level(R)
         u = self._clamp(u)
-        if np.all(np.isfinite(R)):
+        if np.isfinite(R).all():
             # tilt after the look-ahead under the commanded rates (first order)
             h = self.lookahead
             # d/dt (R e3)_z = (R skew(w) e3)_z = R[2,:] . (w x e3) = R20 w1 - R21 w0

@@ -953,7 +953,7 @@ class Sitl:
                     w[i] = 0.0
         if not (mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE):
             R_des = mio.world_rot_from_quat_ned_frd(q)
-            if np.all(np.isfinite(R_des)):
+            if np.isfinite(R_des).all():
                 e_R = _vee(0.5 * (R_des.T @ R - R.T @ R_des))
                 w = w - 8.0 * e_R
         if mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
@@ -1082,7 +1082,7 @@ class Sitl:
             pose_fresh = True
 
         u_cmd = self._command(now)
-        if not np.all(np.isfinite(u_cmd)):
+        if not np.isfinite(u_cmd).all():
             u_cmd = np.array([self.nominal.mass * self.nominal.g, 0.0, 0.0, 0.0])
         # actuation delay
         if self.n_delay:

@@ -331,6 +331,52 @@ def test_fallback_ladder_lands_when_the_controller_keeps_failing():
     assert "AUTO.LAND" in _modes(sitl) and sitl.landed and not sitl.armed
 
 
+def _stall_once(fn, comp, at, stall, cpu_clock, cpu):
+    """``fn`` that, the first time it runs ``at`` s into the mission or later, takes
+    ``stall`` s of (lockstep) clock time, ``cpu`` s of it charged as CPU time."""
+    done = []
+
+    def wrapped(*a, **k):
+        out = fn(*a, **k)
+        if not done and comp.t_mission0 is not None and comp.clock.now() - comp.t_mission0 >= at:
+            done.append(1)
+            comp.clock.advance(stall)
+            cpu_clock[0] += cpu
+        return out
+
+    return wrapped
+
+
+@pytest.mark.parametrize(
+    "where, stall, cpu, deadlines, solves",
+    [
+        ("receive", 1.6, 1.3, 1, 0),
+        ("receive", 0.8, 0.7, 0, 0),
+        ("solve", 1.2, 1.2, 1, 1),
+        ("solve", 0.6, 0.6, 0, 0),
+    ],
+    ids=["stall-outside-solve", "late-but-in-time", "slow-solve", "solve-in-time"],
+)
+def test_missed_deadlines_and_missed_solves_are_counted_apart(where, stall, cpu, deadlines, solves):
+    comp, sitl, ls, _ = lockstep_flight(run=False)
+    cpu_clock = [0.0]
+    comp._cpu_now = lambda: cpu_clock[0]  # the thread's CPU clock, injected
+    T = comp.period
+    if where == "receive":
+        comp._receive = _stall_once(comp._receive, comp, 4.0, stall * T, cpu_clock, cpu * T)
+    else:
+        comp.ctrl.step = _stall_once(comp.ctrl.step, comp, 4.0, stall * T, cpu_clock, cpu * T)
+    ls.run(120.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done"
+    assert (s["missed_deadlines"], s["missed_solves"]) == (deadlines, solves)
+    assert s["compute_max_ms"] == pytest.approx(stall * T * 1e3, rel=1e-6)
+    assert s["compute_cpu_max_ms"] == pytest.approx(cpu * T * 1e3, rel=1e-9)
+    col = comp.log[: comp.n_log, fc.LOG_COLUMNS.index("compute_cpu_us")]
+    assert np.nanmax(col) == pytest.approx(cpu * T * 1e6, rel=1e-9)
+    assert s["solve_us_max"] == pytest.approx(stall * T * 1e6 if where == "solve" else 0.0)
+
+
 def test_watchdog_stops_the_stream_of_a_stalled_loop():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
