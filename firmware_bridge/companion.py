@@ -1359,6 +1359,7 @@ class Companion:
             "t_track_start_mono": self.t_track[0],
             "t_track_end_mono": self.t_track[1],
             "sends": int(self.n_int + (1 if self.t_last_send is not None else 0)),
+            "clock": getattr(self.clock, "kind", type(self.clock).__name__),
         }
 
     def write_log(self, path) -> None:
@@ -1437,7 +1438,8 @@ def _yaw(R9) -> float:
     return math.atan2(R[1, 0], R[0, 0])
 
 
-def print_summary(s: dict, file=sys.stdout) -> None:
+def print_summary(s: dict, file=None) -> None:
+    file = sys.stdout if file is None else file  # (bound late: stdout may be replaced)
     print(
         f"se23gen fly: {s['state']} ({s['exit_reason'] or 'ok'}): {s['cycles']} cycles at "
         f"{s['rate_hz']:g} Hz; send interval p50 {s['interval_p50_ms']:.3f} ms, p99 "
@@ -1451,6 +1453,17 @@ def print_summary(s: dict, file=sys.stdout) -> None:
         file=file,
         flush=True,
     )
+
+
+def report_flight(comp: Companion, summary: dict, cfg: FlyConfig) -> None:
+    """Print the exit summary, write it as JSON and write the log (as configured)."""
+    print_summary(summary)
+    if cfg.json_path:
+        Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.json_path).write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    if cfg.log_path:
+        comp.write_log(cfg.log_path)
+        print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)
 
 
 def run_fly(cfg: FlyConfig) -> int:
@@ -1474,11 +1487,5 @@ def run_fly(cfg: FlyConfig) -> int:
             comp.link.close()
         except Exception:  # noqa: BLE001
             pass
-    print_summary(summary)
-    if cfg.json_path:
-        Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.json_path).write_text(json.dumps(summary, indent=2, default=float) + "\n")
-    if cfg.log_path:
-        comp.write_log(cfg.log_path)
-        print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)
+    report_flight(comp, summary, cfg)
     return int(summary["exit_code"])

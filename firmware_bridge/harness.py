@@ -4,7 +4,10 @@
 :class:`~firmware_bridge.companion.Companion` through an in-memory link pair on
 one :class:`~firmware_bridge.mavlink_io.ManualClock` and runs them with
 :class:`~firmware_bridge.sitl.Lockstep`: the same inputs give the same flight,
-bit for bit, and a minute of flight takes seconds.
+bit for bit, and a minute of flight takes seconds.  :func:`run_lockstep_fly`
+is ``se23gen fly --lockstep``: the command line's flight, in lockstep, with
+the same summary, JSON and log as a real-time flight (the summary's ``clock``
+says ``lockstep``; its timing figures are then those of the manual clock).
 
 Faults act on the vehicle -> companion direction (:class:`FaultTap`, installed
 as the SITL end's transmit filter) during ``[t0, t1)`` seconds after the
@@ -29,12 +32,13 @@ from __future__ import annotations
 import math
 import random
 import struct
+import sys
 from dataclasses import dataclass, field
 
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge.mavlink_io import mavlink
 
-__all__ = ["FaultTap", "PoseFault", "SecondSender", "lockstep_flight"]
+__all__ = ["FaultTap", "PoseFault", "SecondSender", "lockstep_flight", "run_lockstep_fly"]
 
 POSE_TYPES = frozenset({"ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATT_POS_MOCAP"})
 
@@ -271,3 +275,39 @@ def corrupt_timestamp(frame: bytes, timestamp: int) -> bytes:
     b = bytearray(frame)
     b[-12:-6] = struct.pack("<Q", timestamp)[:6]
     return bytes(b)
+
+
+def run_lockstep_fly(cfg, sitl: dict | None = None, seconds: float | None = None) -> int:
+    """``se23gen fly --lockstep``: fly ``cfg`` against an in-process SITL on one manual clock.
+
+    ``cfg`` is the command line's :class:`~firmware_bridge.companion.FlyConfig`
+    (``connect`` is unused; ``signing_key`` is a key file, and both ends sign
+    with it); ``sitl``: :class:`~firmware_bridge.sitl.SitlConfig` overrides.
+    Real-time-only machinery (watchdog thread, overrun check, scheduling) is off:
+    the manual clock's time is not the machine's.  Prints the summary, writes the
+    JSON and log as configured; returns the flight's exit code (2 on refusal).
+    """
+    from dataclasses import fields
+
+    from firmware_bridge.companion import FlyError, report_flight
+
+    key = None
+    if cfg.signing_key:
+        try:
+            key = mio.load_signing_key(cfg.signing_key)
+        except (mio.SigningError, OSError) as exc:
+            print(f"se23gen fly: error: {exc}", file=sys.stderr)
+            return 2
+    fly = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
+    fly.update(signing_key=None, watchdog_thread=False, overrun_check=False, realtime=False)
+    if seconds is None:
+        seconds = cfg.duration + cfg.hover_s + 300.0  # take-off, landing and every timeout
+    try:
+        comp, vehicle, _, _ = lockstep_flight(fly=fly, sitl=sitl, seconds=seconds, signing_key=key)
+    except (FlyError, ValueError) as exc:  # the companion's refusals, the SITL's bad options
+        print(f"se23gen fly: error: {exc}", file=sys.stderr)
+        return 2
+    vehicle.close()  # flushes its ground-truth log
+    summary = comp.summary()
+    report_flight(comp, summary, cfg)
+    return int(summary["exit_code"])

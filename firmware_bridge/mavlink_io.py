@@ -131,6 +131,8 @@ class MonotonicClock:
     the spin keeps the send instant on the deadline).
     """
 
+    kind = "monotonic"
+
     def __init__(self, spin_s: float = 2.5e-4) -> None:
         self.spin_s = float(spin_s)
         self.now = time.monotonic
@@ -151,6 +153,8 @@ class MonotonicClock:
 
 class ManualClock:
     """A clock that moves only when told: lockstep runs and deterministic tests."""
+
+    kind = "lockstep"
 
     def __init__(self, t0: float = 0.0) -> None:
         self.t = float(t0)

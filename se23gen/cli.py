@@ -314,22 +314,52 @@ def _cmd_fly(args) -> int:
         fence=fence,
         target_ids=(args.target_system, args.target_component),
         realtime=not args.no_realtime,
+        scenario=args.scenario,
     )
-    return run_fly(cfg)
+    lockstep_only = {
+        "--sitl-log": args.sitl_log,
+        "--sitl-param": args.sitl_param,
+        "--seed": args.seed or None,
+        "--autopilot": None if args.autopilot == "px4" else args.autopilot,
+    }
+    if not args.lockstep:
+        given = [k for k, v in lockstep_only.items() if v is not None]
+        if given:
+            raise Se23genError(f"{', '.join(given)}: only with --lockstep")
+        return run_fly(cfg)
+    from firmware_bridge.harness import run_lockstep_fly
+
+    sitl = {
+        "scenario": args.scenario,
+        "autopilot": args.autopilot,
+        "trajectory": args.trajectory,
+        "seed": args.seed,
+        "log": args.sitl_log,
+        "params": _param_overrides(args.sitl_param, "--sitl-param"),
+    }
+    if args.autopilot == "ardupilot" and "GUID_OPTIONS" not in sitl["params"]:
+        sitl["params"]["GUID_OPTIONS"] = 8.0  # thrust as thrust: what the companion requires
+    return run_lockstep_fly(cfg, sitl)
 
 
-def _cmd_sitl(args) -> int:
-    from firmware_bridge.sitl import DEFAULT_URLS, SitlConfig, main_sitl
-
+def _param_overrides(items, flag: str) -> dict:
+    """``NAME=NUMBER`` items as a dict of autopilot parameter overrides."""
     overrides = {}
-    for item in args.param or []:
+    for item in items or []:
         name, sep, value = item.partition("=")
         try:
             overrides[name.strip()] = float(value)
         except ValueError:
             sep = ""
         if not sep:
-            raise Se23genError(f"--param {item!r}: expected NAME=NUMBER")
+            raise Se23genError(f"{flag} {item!r}: expected NAME=NUMBER")
+    return overrides
+
+
+def _cmd_sitl(args) -> int:
+    from firmware_bridge.sitl import DEFAULT_URLS, SitlConfig, main_sitl
+
+    overrides = _param_overrides(args.param, "--param")
     cfg = SitlConfig(
         urls=tuple(args.mavlink) if args.mavlink else DEFAULT_URLS,
         scenario=args.scenario,
@@ -578,6 +608,12 @@ def _add_bridge_commands(sub) -> None:
         help="pose input: ODOMETRY, LOCAL_POSITION_NED+ATTITUDE_QUATERNION, ATT_POS_MOCAP",
     )
     sp.add_argument("--pose-rate", type=float, default=100.0, help="nominal pose rate, Hz")
+    sp.add_argument(
+        "--scenario",
+        choices=SCENARIOS,
+        default="realistic",
+        help="the controller's model parameters (with --lockstep also the SITL's plant)",
+    )
     sp.add_argument("--params", metavar="FILE", help="JSON object of QuadrotorParams fields")
     sp.add_argument(
         "--thrust-poly",
@@ -596,6 +632,22 @@ def _add_bridge_commands(sub) -> None:
         "--no-realtime",
         action="store_true",
         help="do not ask for SCHED_FIFO / a negative nice for the loop",
+    )
+    lk = sp.add_argument_group(
+        "lockstep",
+        "--lockstep flies an in-process SITL on one manual clock instead of --connect: "
+        "deterministic, faster than real time, the same summary and log (timing "
+        "figures are the manual clock's)",
+    )
+    lk.add_argument("--lockstep", action="store_true", help="fly the in-process SITL")
+    lk.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
+    lk.add_argument("--seed", type=int, default=0, help="the SITL's sensor noise seed")
+    lk.add_argument("--sitl-log", metavar="FILE", help="the SITL's ground truth CSV")
+    lk.add_argument(
+        "--sitl-param",
+        metavar="NAME=VALUE",
+        action="append",
+        help="override an autopilot parameter of the SITL (repeatable)",
     )
     sp.set_defaults(func=_cmd_fly)
 

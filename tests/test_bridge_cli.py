@@ -63,6 +63,43 @@ def test_fly_refuses_bad_options(capsys, tmp_path):
     assert cli.main(["sitl", "--param", "NOPE"]) == 2
 
 
+def _lockstep_fly(tmp_path, name, *extra):
+    js, log, truth = (tmp_path / f"{name}.{ext}" for ext in ("json", "npz", "csv"))
+    argv = ["fly", "--lockstep", "--controller", "lqr", "--backend", "python"]
+    argv += ["--duration", "3", "--json", str(js), "--log", str(log), "--sitl-log", str(truth)]
+    rc = cli.main(argv + list(extra))
+    return rc, json.loads(js.read_text()), log, truth
+
+
+def test_fly_lockstep_flies_the_in_process_sitl_deterministically(tmp_path, capsys):
+    rc, s, log, truth = _lockstep_fly(tmp_path, "a")
+    assert rc == 0 and s["state"] == "done" and s["clock"] == "lockstep"
+    assert s["exit_reason"] == "flight complete" and s["failsafe_events"] == 0
+    assert s["pos_err_rms_m"] < 0.05 and s["missed_deadlines"] == 0
+    assert "flight complete" in capsys.readouterr().out
+    T = np.loadtxt(truth, delimiter=",", skiprows=1, ndmin=2)
+    assert T.shape[0] > 1000 and T[:, 2].max() == 1 and T[-1, 2] == 0  # armed, then disarmed
+    assert np.load(log)["log"].shape[0] == s["cycles"]
+    rc2, s2, log2, _ = _lockstep_fly(tmp_path, "b")
+    assert rc2 == 0 and s2 == s  # the same flight, figure for figure
+    assert np.array_equal(np.load(log)["log"], np.load(log2)["log"], equal_nan=True)
+
+
+def test_fly_lockstep_ardupilot_profile_and_refusals(tmp_path, capsys):
+    rc, s, _, _ = _lockstep_fly(tmp_path, "apm", "--autopilot", "ardupilot")
+    assert rc == 0 and s["autopilot"] == "ardupilot" and s["state"] == "done"
+    # without thrust-as-thrust the companion refuses before arming
+    rc, s, _, _ = _lockstep_fly(
+        tmp_path, "apm0", "--autopilot", "ardupilot", "--sitl-param", "GUID_OPTIONS=0"
+    )
+    assert rc != 0 and s["state"] == "aborted" and "GUID_OPTIONS" in s["exit_reason"]
+    capsys.readouterr()
+    assert cli.main(["fly", "--sitl-log", str(tmp_path / "x.csv")]) == 2
+    assert "only with --lockstep" in capsys.readouterr().err
+    assert cli.main(["fly", "--lockstep", "--sitl-param", "NOPE=1", "--log", ""]) == 2
+    assert "NOPE" in capsys.readouterr().err
+
+
 def test_sitl_command_runs_and_logs(tmp_path):
     log = tmp_path / "truth.csv"
     rc = cli.main(
