@@ -63,7 +63,8 @@ thread blocks the link's sends when the loop stalls past ``watchdog_s``, so
 a resumed loop cannot send a stale stream either.
 
 At exit: a summary (cycles, send-interval p50/p99/p99.9/max, missed deadlines,
-solve time p50/p99, failsafe events, position error) printed and written as
+solve time p50/p99/max of the controller under test (the track phase; the
+take-off / landing PIV separately), failsafe events, position error) printed and written as
 JSON, and a log (``.npz``, :data:`LOG_COLUMNS`) that ``se23gen plot-log``
 turns into the paper's figures.
 """
@@ -555,9 +556,10 @@ class Companion:
         self.n_int = 0
         self.solve_us = np.zeros(self.log.shape[0])
         self.n_solve = 0
+        self.solve_aux_us = np.zeros(self.log.shape[0])
+        self.n_solve_aux = 0
         self.missed_deadlines = 0
         self.missed_solves = 0
-        self.solve_max = 0.0
         self.skipped_slots = 0
         self.compute_max = 0.0
         self.compute_cpu_max = 0.0
@@ -1193,12 +1195,15 @@ class Companion:
         except Exception:  # noqa: BLE001 - a controller exception is a failed solve
             u, status = None, 99
         solve = self._perf() - t0
-        self.solve_max = max(self.solve_max, solve)
         if solve > self.period:
             self.missed_solves += 1
-        if self.n_solve < self.solve_us.shape[0]:
-            self.solve_us[self.n_solve] = solve * 1e6
-            self.n_solve += 1
+        if ph.name == "track":  # the controller under test
+            if self.n_solve < self.solve_us.shape[0]:
+                self.solve_us[self.n_solve] = solve * 1e6
+                self.n_solve += 1
+        elif self.n_solve_aux < self.solve_aux_us.shape[0]:  # take-off / hover / landing PIV
+            self.solve_aux_us[self.n_solve_aux] = solve * 1e6
+            self.n_solve_aux += 1
         finite = u is not None and np.shape(u) == (4,) and bool(np.isfinite(u).all())
         overrun = cfg.overrun_check and solve > cfg.overrun_frac * self.period
         ok = status == 0 and finite and not overrun
@@ -1316,7 +1321,8 @@ class Companion:
 
     def summary(self) -> dict:
         iv = self.intervals[: self.n_int] * 1e3
-        sv = self.solve_us[: self.n_solve]
+        sv = self.solve_us[: self.n_solve]  # the controller under test (track phase)
+        sa = self.solve_aux_us[: self.n_solve_aux]  # the take-off / hover / landing PIV
 
         def pct(a, q):
             return float(np.percentile(a, q)) if a.size else math.nan
@@ -1335,7 +1341,10 @@ class Companion:
             "compute_cpu_max_ms": self.compute_cpu_max * 1e3,
             "solve_us_p50": pct(sv, 50),
             "solve_us_p99": pct(sv, 99),
-            "solve_us_max": self.solve_max * 1e6 if sv.size else math.nan,
+            "solve_us_max": float(sv.max()) if sv.size else math.nan,
+            "solve_aux_us_p50": pct(sa, 50),
+            "solve_aux_us_p99": pct(sa, 99),
+            "solve_aux_us_max": float(sa.max()) if sa.size else math.nan,
             "failsafe_events": int(self.failsafes.count),
             "failsafe_kinds": dict(self.failsafes.kinds),
             "pos_err_rms_m": (
@@ -1382,6 +1391,7 @@ class Companion:
             meta=json.dumps(meta, default=str),
             intervals_ms=self.intervals[: self.n_int] * 1e3,
             solve_us=self.solve_us[: self.n_solve],
+            solve_aux_us=self.solve_aux_us[: self.n_solve_aux],
         )
 
     # ---- real-time loop ---------------------------------------------------------------

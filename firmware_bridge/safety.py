@@ -430,21 +430,44 @@ def check_autopilot_params(autopilot: str, params: dict, max_loss_timeout_s: flo
     return out
 
 
-def realtime_priority(priority: int = 20) -> str:
+def realtime_priority(priority: int = 20, lock_memory: bool = True) -> str:
     """Ask the OS to schedule this thread first; returns what was obtained.
 
     ``SCHED_FIFO`` at ``priority`` (Linux; needs CAP_SYS_NICE or root), else a
     nice value of -10, else nothing.  Threads started afterwards (the watchdog)
     inherit it.  A loop at this priority still sleeps most of each period, so it
-    cannot starve the machine.
+    cannot starve the machine.  With ``lock_memory`` the process's pages are
+    also locked in RAM (``mlockall(MCL_CURRENT | MCL_FUTURE)``, as real-time
+    Linux loops do), so no cycle waits for a page to come back from swap; where
+    that is not permitted (RLIMIT_MEMLOCK) the loop runs unlocked and says so.
     """
+    parts = []
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
-        return f"SCHED_FIFO priority {int(priority)}"
+        parts.append(f"SCHED_FIFO priority {int(priority)}")
     except (AttributeError, OSError, ValueError):
-        pass
+        try:
+            os.nice(-10)
+            parts.append("nice -10")
+        except OSError:
+            parts.append("normal priority (no permission for SCHED_FIFO or a negative nice)")
+    if lock_memory:
+        parts.append(_lock_memory())
+    return ", ".join(parts)
+
+
+def _lock_memory() -> str:
+    import ctypes
+    import ctypes.util
+
+    MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
     try:
-        os.nice(-10)
-        return "nice -10"
-    except OSError:
-        return "normal priority (no permission for SCHED_FIFO or a negative nice)"
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        fn = libc.mlockall
+    except (OSError, AttributeError):
+        return "memory not locked (no mlockall)"
+    fn.argtypes = [ctypes.c_int]
+    fn.restype = ctypes.c_int
+    if fn(MCL_CURRENT | MCL_FUTURE) == 0:
+        return "memory locked"
+    return f"memory not locked ({os.strerror(ctypes.get_errno())})"
