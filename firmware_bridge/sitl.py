@@ -680,19 +680,17 @@ class Sitl:
     # ---- telemetry --------------------------------------------------------------------
 
     def _send_all(self, msg) -> None:
-        """One message to every link (every link sees the same vehicle)."""
-        if msg is None or not self.links:
-            return
-        if any(link.signing is not None for link in self.links):
-            for link in self.links:  # each link signs with its own timestamps
-                link.send(msg)
-            return
-        try:
-            buf = self.links[0].pack(msg)
-        except Exception:  # noqa: BLE001 - a field out of range must not stop the vehicle
+        """One message to every link (every link sees the same vehicle).
+
+        Packed once per link: each link carries its own MAVLink sequence
+        numbers (and signing timestamps), which its replies (acks, parameters)
+        advance too; one frame packed for all would leave gaps in every other
+        link's sequence, and a ground station counts gaps as lost packets.
+        """
+        if msg is None:
             return
         for link in self.links:
-            link.send_bytes(buf)
+            link.send(msg)  # a field out of range counts as tx_errors, never raises
 
     def _autopilot_version(self):
         A = mavlink

@@ -302,3 +302,31 @@ def test_every_udp_link_sees_the_same_vehicle():
         sitl.close()
         gcs1.close()
         gcs2.close()
+
+
+def test_every_link_numbers_its_messages_without_gaps():
+    """MAVLink sequence numbers count per link, replies included: no gap on any link.
+
+    A ground station counts a gap as lost packets: MAVProxy on the second link
+    reported 7-10 % loss when the telemetry carried the first link's numbers
+    and the replies (parameters, acks) the second link's own.
+    """
+    clock = mio.ManualClock(50.0)
+    veh_a, gcs_a = mio.memory_link_pair((1, 1), (255, 190), clock=clock)
+    veh_b, gcs_b = mio.memory_link_pair((1, 1), (254, 190), clock=clock)
+    sitl = Sitl(SitlConfig(urls=()), links=[veh_a, veh_b], clock=clock)
+    gcs_a.send(
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    )
+    gcs_b.send(M.MAVLink_param_request_list_message(1, 1))
+    gcs_b.send(M.MAVLink_mission_request_list_message(1, 1, 0))
+    for _ in range(int(round(0.5 / sitl.dt))):
+        sitl.step()
+        clock.advance(sitl.dt)
+    got_a = [r.msg for r in gcs_a.poll(100000)]
+    got_b = [r.msg for r in gcs_b.poll(100000)]
+    assert [m.command for m in got_a if m.get_type() == "COMMAND_ACK"] == [400]
+    assert len([m for m in got_b if m.get_type() == "PARAM_VALUE"]) == len(sitl.param_names)
+    for got in (got_a, got_b):
+        steps = {(b.get_seq() - a.get_seq()) % 256 for a, b in zip(got, got[1:])}
+        assert steps == {1}, steps
