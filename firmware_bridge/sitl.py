@@ -766,10 +766,15 @@ class Sitl:
                 | A.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
                 | A.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             )
+            health = sensors
+            if not self.px4:
+                # ArduPilot reports the fence healthy whenever it is not breached, present
+                # or not; its ground station (MAVProxy) reads a missing bit as a breach.
+                health |= A.MAV_SYS_STATUS_GEOFENCE
             return A.MAVLink_sys_status_message(
                 sensors,
                 sensors,
-                sensors,
+                health,
                 250,
                 16200,
                 800 if self.armed else 50,

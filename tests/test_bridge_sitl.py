@@ -232,6 +232,20 @@ def test_ardupilot_profile_guided_climb_rate_and_timeout():
     assert r2.sitl.landed
 
 
+def test_ardupilot_profile_reports_no_fence_breach():
+    """ArduPilot sets the GEOFENCE health bit while no fence is breached, with no fence too.
+
+    MAVProxy announces "fence breach" when the bit is missing from the health mask.
+    """
+    fence = M.MAV_SYS_STATUS_GEOFENCE
+    r = Rig(autopilot="ardupilot")
+    r.run(1.1)
+    st = r.of("SYS_STATUS")[-1]
+    assert st.onboard_control_sensors_health & fence
+    assert not st.onboard_control_sensors_present & fence  # there is no fence
+    assert st.onboard_control_sensors_health & ~fence == st.onboard_control_sensors_present
+
+
 def test_ground_truth_log_and_events(tmp_path):
     log = tmp_path / "truth.csv"
     r = Rig(log=str(log))
