@@ -30,7 +30,8 @@ Autopilot semantics (PX4 profile):
 * COMMAND_LONG / COMMAND_INT: arm / disarm (400; disarm in the air only with
   the force magic 21196), DO_SET_MODE (176), NAV_LAND (21), NAV_TAKEOFF (22),
   NAV_RETURN_TO_LAUNCH (20), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512),
-  REQUEST_AUTOPILOT_CAPABILITIES (520), each answered by COMMAND_ACK; others
+  GET_HOME_POSITION (410), REQUEST_AUTOPILOT_CAPABILITIES (520), each answered
+  by COMMAND_ACK; others
   UNSUPPORTED.  SET_MODE is also understood.
 * Parameter protocol with PX4's bytewise INT32 encoding: the full list on
   PARAM_REQUEST_LIST, PARAM_REQUEST_READ by name or index, PARAM_SET (echoed
@@ -550,6 +551,12 @@ class Sitl:
                 self._ack(link, msg, cmd, A.MAV_RESULT_ACCEPTED)
                 link.send(m)
                 return
+        elif cmd == A.MAV_CMD_GET_HOME_POSITION:
+            # superseded by REQUEST_MESSAGE, still sent by ground stations (MAVProxy)
+            # and answered by PX4 and ArduPilot alike
+            self._ack(link, msg, cmd, A.MAV_RESULT_ACCEPTED)
+            link.send(self._build("HOME_POSITION"))
+            return
         elif cmd == A.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(link, msg, cmd, A.MAV_RESULT_ACCEPTED)
             link.send(self._autopilot_version())

@@ -134,6 +134,19 @@ def test_empty_mission_and_commands():
     assert not r.sitl.armed
 
 
+def test_get_home_position_is_answered_with_home_position():
+    """MAV_CMD_GET_HOME_POSITION (MAVProxy's ``gethome``, its fallback for a missing home)."""
+    r = Rig()
+    r.run(1.0)  # past the first periodic HOME_POSITION; the next is due at 2 s
+    r.seen.clear()
+    r.cmd(M.MAV_CMD_GET_HOME_POSITION)
+    r.run(0.01)
+    assert r.acks(M.MAV_CMD_GET_HOME_POSITION) == [M.MAV_RESULT_ACCEPTED]
+    home = r.of("HOME_POSITION")
+    assert len(home) == 1
+    assert (home[0].x, home[0].y, home[0].z) == pytest.approx((0.0, 1.0, 0.0))  # NED
+
+
 def test_offboard_needs_a_stream_and_falls_back_after_the_loss_timeout():
     r = Rig()
     setmode = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mio.PX4_MAIN_OFFBOARD)
