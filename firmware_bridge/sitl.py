@@ -30,7 +30,8 @@ Autopilot semantics (PX4 profile):
 * COMMAND_LONG / COMMAND_INT: arm / disarm (400; disarm in the air only with
   the force magic 21196), DO_SET_MODE (176), NAV_LAND (21), NAV_TAKEOFF (22),
   NAV_RETURN_TO_LAUNCH (20), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512),
-  REQUEST_AUTOPILOT_CAPABILITIES (520), each answered by COMMAND_ACK; others
+  GET_HOME_POSITION (410), REQUEST_AUTOPILOT_CAPABILITIES (520), each answered
+  by COMMAND_ACK; others
   UNSUPPORTED.  SET_MODE is also understood.
 * Parameter protocol with PX4's bytewise INT32 encoding: the full list on
   PARAM_REQUEST_LIST, PARAM_REQUEST_READ by name or index, PARAM_SET (echoed
@@ -550,6 +551,12 @@ class Sitl:
                 self._ack(link, msg, cmd, A.MAV_RESULT_ACCEPTED)
                 link.send(m)
                 return
+        elif cmd == A.MAV_CMD_GET_HOME_POSITION:
+            # superseded by REQUEST_MESSAGE, still sent by ground stations (MAVProxy)
+            # and answered by PX4 and ArduPilot alike
+            self._ack(link, msg, cmd, A.MAV_RESULT_ACCEPTED)
+            link.send(self._build("HOME_POSITION"))
+            return
         elif cmd == A.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(link, msg, cmd, A.MAV_RESULT_ACCEPTED)
             link.send(self._autopilot_version())
@@ -680,19 +687,17 @@ class Sitl:
     # ---- telemetry --------------------------------------------------------------------
 
     def _send_all(self, msg) -> None:
-        """One message to every link (every link sees the same vehicle)."""
-        if msg is None or not self.links:
-            return
-        if any(link.signing is not None for link in self.links):
-            for link in self.links:  # each link signs with its own timestamps
-                link.send(msg)
-            return
-        try:
-            buf = self.links[0].pack(msg)
-        except Exception:  # noqa: BLE001 - a field out of range must not stop the vehicle
+        """One message to every link (every link sees the same vehicle).
+
+        Packed once per link: each link carries its own MAVLink sequence
+        numbers (and signing timestamps), which its replies (acks, parameters)
+        advance too; one frame packed for all would leave gaps in every other
+        link's sequence, and a ground station counts gaps as lost packets.
+        """
+        if msg is None:
             return
         for link in self.links:
-            link.send_bytes(buf)
+            link.send(msg)  # a field out of range counts as tx_errors, never raises
 
     def _autopilot_version(self):
         A = mavlink
@@ -768,10 +773,15 @@ class Sitl:
                 | A.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
                 | A.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             )
+            health = sensors
+            if not self.px4:
+                # ArduPilot reports the fence healthy whenever it is not breached, present
+                # or not; its ground station (MAVProxy) reads a missing bit as a breach.
+                health |= A.MAV_SYS_STATUS_GEOFENCE
             return A.MAVLink_sys_status_message(
                 sensors,
                 sensors,
-                sensors,
+                health,
                 250,
                 16200,
                 800 if self.armed else 50,

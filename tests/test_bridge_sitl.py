@@ -134,6 +134,19 @@ def test_empty_mission_and_commands():
     assert not r.sitl.armed
 
 
+def test_get_home_position_is_answered_with_home_position():
+    """MAV_CMD_GET_HOME_POSITION (MAVProxy's ``gethome``, its fallback for a missing home)."""
+    r = Rig()
+    r.run(1.0)  # past the first periodic HOME_POSITION; the next is due at 2 s
+    r.seen.clear()
+    r.cmd(M.MAV_CMD_GET_HOME_POSITION)
+    r.run(0.01)
+    assert r.acks(M.MAV_CMD_GET_HOME_POSITION) == [M.MAV_RESULT_ACCEPTED]
+    home = r.of("HOME_POSITION")
+    assert len(home) == 1
+    assert (home[0].x, home[0].y, home[0].z) == pytest.approx((0.0, 1.0, 0.0))  # NED
+
+
 def test_offboard_needs_a_stream_and_falls_back_after_the_loss_timeout():
     r = Rig()
     setmode = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mio.PX4_MAIN_OFFBOARD)
@@ -232,6 +245,20 @@ def test_ardupilot_profile_guided_climb_rate_and_timeout():
     assert r2.sitl.landed
 
 
+def test_ardupilot_profile_reports_no_fence_breach():
+    """ArduPilot sets the GEOFENCE health bit while no fence is breached, with no fence too.
+
+    MAVProxy announces "fence breach" when the bit is missing from the health mask.
+    """
+    fence = M.MAV_SYS_STATUS_GEOFENCE
+    r = Rig(autopilot="ardupilot")
+    r.run(1.1)
+    st = r.of("SYS_STATUS")[-1]
+    assert st.onboard_control_sensors_health & fence
+    assert not st.onboard_control_sensors_present & fence  # there is no fence
+    assert st.onboard_control_sensors_health & ~fence == st.onboard_control_sensors_present
+
+
 def test_ground_truth_log_and_events(tmp_path):
     log = tmp_path / "truth.csv"
     r = Rig(log=str(log))
@@ -302,3 +329,31 @@ def test_every_udp_link_sees_the_same_vehicle():
         sitl.close()
         gcs1.close()
         gcs2.close()
+
+
+def test_every_link_numbers_its_messages_without_gaps():
+    """MAVLink sequence numbers count per link, replies included: no gap on any link.
+
+    A ground station counts a gap as lost packets: MAVProxy on the second link
+    reported 7-10 % loss when the telemetry carried the first link's numbers
+    and the replies (parameters, acks) the second link's own.
+    """
+    clock = mio.ManualClock(50.0)
+    veh_a, gcs_a = mio.memory_link_pair((1, 1), (255, 190), clock=clock)
+    veh_b, gcs_b = mio.memory_link_pair((1, 1), (254, 190), clock=clock)
+    sitl = Sitl(SitlConfig(urls=()), links=[veh_a, veh_b], clock=clock)
+    gcs_a.send(
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    )
+    gcs_b.send(M.MAVLink_param_request_list_message(1, 1))
+    gcs_b.send(M.MAVLink_mission_request_list_message(1, 1, 0))
+    for _ in range(int(round(0.5 / sitl.dt))):
+        sitl.step()
+        clock.advance(sitl.dt)
+    got_a = [r.msg for r in gcs_a.poll(100000)]
+    got_b = [r.msg for r in gcs_b.poll(100000)]
+    assert [m.command for m in got_a if m.get_type() == "COMMAND_ACK"] == [400]
+    assert len([m for m in got_b if m.get_type() == "PARAM_VALUE"]) == len(sitl.param_names)
+    for got in (got_a, got_b):
+        steps = {(b.get_seq() - a.get_seq()) % 256 for a, b in zip(got, got[1:])}
+        assert steps == {1}, steps
