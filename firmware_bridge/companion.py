@@ -139,7 +139,9 @@ LOG_COLUMNS = (
     + [f"rR{i}{j}" for i in range(3) for j in range(3)]
     + ["rf", "rwx", "rwy", "rwz"]
     + ["f", "ux", "uy", "uz"]
-    + ["compute_cpu_us"]
+    + ["compute_cpu_us", "iterations"]
+    + ["receive_us", "control_us", "send_us"]  # where each cycle's compute went
+    + ["rx_messages"]  # messages decoded this cycle
 )
 _NCOL = len(LOG_COLUMNS)
 #: Pre-flight: the controller's step (p90 of 50 timed steps) must fit in this share of a period.
@@ -566,6 +568,9 @@ class Companion:
         self._cpu_now = getattr(self.clock, "cpu_now", None) or (lambda: 0.0)
         self._perf = getattr(self.clock, "perf", None) or self.clock.now
         self._cpu0 = 0.0
+        self._iterations = math.nan
+        self._sections = (math.nan, math.nan, math.nan)
+        self._rx_count = 0
         self.track_err2 = 0.0
         self.track_n = 0
         self._handlers = {
@@ -781,7 +786,9 @@ class Companion:
         # known (then the link accepts that address only)
         tr = self.link.transport
         unlocked = getattr(tr, "datagram", False) and tr.locked_peer is None
-        for rx in self.link.poll():
+        got = self.link.poll()
+        self._rx_count = len(got)
+        for rx in got:
             name = rx.msg.get_type()
             if unlocked and name != "HEARTBEAT":
                 unlocked = tr.locked_peer is None
@@ -1004,8 +1011,12 @@ class Companion:
             self.exit_code = 4
             self._set_state(STOPPED, now, self.exit_reason + "; stream stopped")
         self.watchdog.kick()
+        self._iterations = math.nan
+        perf = self._perf
+        p0 = perf()
         self._receive()
         self.est.predict(now)
+        p1 = perf()
         age = now - self.est.t_sample if self.est.valid else math.inf
         self.staleness = sf.staleness_level(age, self.pose_period)
         self._heartbeat(now)
@@ -1106,6 +1117,7 @@ class Companion:
                 self._set_state(DONE, now, "gave up waiting for the vehicle to disarm")
 
         thr = math.nan
+        p2 = perf()
         if u is not None and self.state in STREAMING:
             R = self.est.R
             u = self.limiter.limit(u, R) if self.state != PRESTREAM and u[0] > 0 else u
@@ -1114,6 +1126,8 @@ class Companion:
             self.est.f_cmd = float(u[0]) if self.ap_armed else 0.0
             self.est.w_cmd = u[1:4].copy()
             thr = self._send_setpoint(now, u)
+        p3 = perf()
+        self._sections = (p1 - p0, p2 - p1, p3 - p2)
         t_done = self.clock.now()
         compute = t_done - now
         compute_cpu = self._cpu_now() - self._cpu0
@@ -1192,6 +1206,9 @@ class Companion:
         try:
             u, info = ph.ctrl.step(t_ph, x, window)
             status = int(info.status)
+            # logged: a slow step with the usual iteration count was slowed down, not
+            # given more work
+            self._iterations = float(info.iterations)
         except Exception:  # noqa: BLE001 - a controller exception is a failed solve
             u, status = None, 99
         solve = self._perf() - t0
@@ -1317,6 +1334,10 @@ class Companion:
         if u is not None:
             row[49:53] = u
         row[53] = compute_cpu * 1e6
+        row[54] = self._iterations
+        row[55:58] = self._sections
+        row[55:58] *= 1e6
+        row[58] = self._rx_count
         self.n_log = i + 1
 
     def summary(self) -> dict:
@@ -1377,6 +1398,7 @@ class Companion:
             "columns": LOG_COLUMNS,
             "summary": self.summary(),
             "phases": PHASES,
+            "streaming_states": sorted(STREAMING),
             "states": STATE_NAMES,
             "config": {
                 k: (list(v) if isinstance(v, tuple) else v)

@@ -428,9 +428,73 @@ def _cmd_plot_log(args) -> int:
         paths.append(out / f"intervals_{name}.png")
         fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
         plt.close(fig)
+    late = _late_cycles(log, col, meta)
+    if late is not None:
+        paths.append(out / "late_cycles.txt")
+        paths[-1].write_text(late)
+        print(late, end="")
     for path in paths:
         print(f"wrote {path}")
     return 0
+
+
+def _late_cycles(log, col, meta) -> str | None:
+    """The cycles whose compute ran past the period, and where their time went.
+
+    For each late cycle: its receive / control / send sections (us), the
+    messages it decoded and its solve time and iterations, against the medians
+    of all streaming cycles; then in which section the excess over the median
+    cycle fell.  A contiguous pause of the process lands in one section; a
+    code path that is sometimes slow shows up in the same section with the
+    same cause (many messages, many iterations) each time.
+    """
+    import numpy as np
+
+    need = ("compute_us", "receive_us", "control_us", "send_us", "solve_us", "iterations")
+    need += ("rx_messages",)
+    if any(c not in col for c in need) or "streaming_states" not in meta:
+        return None  # a log from before these columns
+    period_us = 1e6 / float(meta["summary"]["rate_hz"])
+    L = log[np.isin(log[:, col["state"]], meta["streaming_states"])]
+    if not L.size:
+        return None
+    secs = ("receive_us", "control_us", "send_us")
+    med = {c: float(np.nanmedian(L[:, col[c]])) for c in secs + ("solve_us", "rx_messages")}
+    late = L[L[:, col["compute_us"]] > period_us]
+    lines = [
+        f"late cycles (compute past the {period_us:.0f} us period): {late.shape[0]} of "
+        f"{L.shape[0]} streaming cycles",
+        "medians over all streaming cycles: "
+        + ", ".join(f"{c[:-3]} {med[c]:.0f} us" for c in secs + ("solve_us",))
+        + f", {med['rx_messages']:.0f} messages decoded",
+    ]
+    if late.shape[0]:
+        lines.append("    t [s]  compute  receive (msgs)  control (solve, iter)     send   [us]")
+        where = dict.fromkeys(("receive", "control", "solver", "send"), 0)
+        for r in late:
+            excess = {c: r[col[c]] - med[c] for c in secs}
+            top = max(excess, key=excess.get)[:-3]
+            solve = r[col["solve_us"]]
+            if (
+                top == "control"
+                and np.isfinite(solve)
+                and solve - med["solve_us"] > 0.5 * (excess["control_us"])
+            ):
+                top = "solver"
+            where[top] += 1
+            lines.append(
+                f"{r[col['t']]:9.3f} {r[col['compute_us']]:8.0f} {r[col['receive_us']]:8.0f} "
+                f"({r[col['rx_messages']]:3.0f})  {r[col['control_us']]:7.0f} ({solve:6.0f}, "
+                f"{r[col['iterations']]:2.0f})  {r[col['send_us']]:7.0f}   -> {top}"
+            )
+        lines.append(
+            "the excess fell in: "
+            + ", ".join(
+                f"{k} {v}" + (" (inside the controller's step)" if k == "solver" else "")
+                for k, v in where.items()
+            )
+        )
+    return "\n".join(lines) + "\n"
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_bridge import companion as fc
 from se23gen import cli
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +34,41 @@ def test_plot_log_turns_a_flight_log_into_figures(tmp_path):
     assert any(n.startswith("xyz_") for n in names)
     assert any(n.startswith("errors_") for n in names)
     assert any(n.startswith("intervals_") for n in names)
+
+
+def test_plot_log_says_where_the_late_cycles_spent_their_time():
+    from firmware_bridge.harness import lockstep_flight
+
+    comp, _, _, _ = lockstep_flight(fly={"duration": 1.0})
+    log = comp.log[: comp.n_log].copy()
+    col = {c: i for i, c in enumerate(fc.LOG_COLUMNS)}
+    meta = {"summary": comp.summary(), "streaming_states": sorted(fc.STREAMING)}
+    rows = np.where(np.isin(log[:, col["state"]], sorted(fc.STREAMING)))[0]
+    base = {"receive_us": 100.0, "control_us": 60.0, "send_us": 20.0, "solve_us": 30.0}
+    for c, v in base.items():
+        log[rows, col[c]] = v
+    log[rows, col["rx_messages"]] = 1
+    log[rows, col["compute_us"]] = 180.0
+    late = {  # row: (receive, control, solve, send)
+        rows[100]: (2500.0, 60.0, 30.0, 20.0),  # a pause while receiving
+        rows[200]: (100.0, 2400.0, 2370.0, 20.0),  # inside the controller's step
+        rows[300]: (100.0, 2400.0, 30.0, 20.0),  # in the control section, not the step
+        rows[400]: (100.0, 60.0, 30.0, 2200.0),  # while sending
+    }
+    for r, (rx, ctl, sv, tx) in late.items():
+        log[r, [col["receive_us"], col["control_us"], col["solve_us"], col["send_us"]]] = (
+            rx,
+            ctl,
+            sv,
+            tx,
+        )
+        log[r, col["compute_us"]] = rx + ctl + tx
+    text = cli._late_cycles(log, col, meta)
+    assert f"4 of {rows.size} streaming cycles" in text
+    assert "receive 100 us, control 60 us, send 20 us, solve 30 us, 1 messages" in text
+    assert "the excess fell in: receive 1, control 1, solver 1 (inside" in text
+    assert "send 1" in text
+    assert cli._late_cycles(log[:, :50], {c: i for c, i in col.items() if i < 50}, meta) is None
 
 
 def test_fly_refuses_bad_options(capsys, tmp_path):
@@ -79,7 +115,12 @@ def test_fly_lockstep_flies_the_in_process_sitl_deterministically(tmp_path, caps
     assert "flight complete" in capsys.readouterr().out
     T = np.loadtxt(truth, delimiter=",", skiprows=1, ndmin=2)
     assert T.shape[0] > 1000 and T[:, 2].max() == 1 and T[-1, 2] == 0  # armed, then disarmed
-    assert np.load(log)["log"].shape[0] == s["cycles"]
+    data = np.load(log)
+    assert data["log"].shape[0] == s["cycles"]
+    cols = json.loads(str(data["meta"]))["columns"]
+    solved = np.isfinite(data["log"][:, cols.index("solve_us")])
+    assert solved.sum() > 1000
+    assert np.isfinite(data["log"][solved, cols.index("iterations")]).all()
     rc2, s2, log2, _ = _lockstep_fly(tmp_path, "b")
     assert rc2 == 0 and s2 == s  # the same flight, figure for figure
     assert np.array_equal(np.load(log)["log"], np.load(log2)["log"], equal_nan=True)
