@@ -1,0 +1,174 @@
+"""``se23gen sitl`` + ``se23gen fly`` over the stream transports: TCP and serial.
+
+The UDP flights are in ``test_bridge_udp.py``; these fly the same mission, in
+real time, over ``tcpin:``/``tcp:`` and over a serial line.  The serial line is
+two pseudo-terminals joined by a relay in this process (what a USB-serial
+cable between the companion and the autopilot's TELEM port is to the two
+programs): the relay hands bytes over in small, irregular chunks, so frames
+arrive split across reads as they do on a real UART.  Ports are ephemeral.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tty
+from pathlib import Path
+
+import pytest
+
+pytestmark = [pytest.mark.slow, pytest.mark.integration]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _spawn(args, log):
+    return subprocess.Popen(
+        [sys.executable, "-m", "se23gen", *args],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+
+def _stop(proc, timeout=10.0):
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _free_tcp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _fly(tmp_path, sitl_url, fly_url, name):
+    """Fly 2 s of circle (Python LQR) between a SITL and a companion process."""
+    sitl_log = open(tmp_path / f"{name}-sitl.out", "w")
+    fly_log = open(tmp_path / f"{name}-fly.out", "w")
+    js = tmp_path / f"{name}.json"
+    sitl = _spawn(["sitl", "--mavlink", sitl_url, "--no-realtime"], sitl_log)
+    fly = None
+    try:
+        time.sleep(1.0)  # the SITL's listening socket / port is open
+        assert sitl.poll() is None, (tmp_path / f"{name}-sitl.out").read_text()
+        fly = _spawn(
+            [
+                "fly",
+                "--connect",
+                fly_url,
+                "--controller",
+                "lqr",
+                "--backend",
+                "python",
+                "--duration",
+                "2",
+                "--no-realtime",
+                "--log",
+                "",
+                "--json",
+                str(js),
+            ],
+            fly_log,
+        )
+        rc = fly.wait(90)
+    finally:
+        if fly is not None:
+            _stop(fly)
+        _stop(sitl)
+        sitl_log.close()
+        fly_log.close()
+    out = (tmp_path / f"{name}-fly.out").read_text()
+    assert js.exists(), out
+    return rc, json.loads(js.read_text()), out
+
+
+def _check(rc, s, out):
+    assert rc == 0 and s["state"] == "done", out
+    assert s["exit_reason"] == "flight complete"
+    assert s["pos_err_rms_m"] < 0.1
+    assert s["link"]["rx_bad_frames"] == 0 and s["link"]["tx_errors"] == 0
+    assert s["pose_accepted"] > 300  # 100 Hz pose over the whole flight
+
+
+def test_flight_over_tcp(tmp_path):
+    port = _free_tcp_port()
+    rc, s, out = _fly(tmp_path, f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}", "tcp")
+    _check(rc, s, out)
+
+
+class _SerialLine:
+    """Two pseudo-terminals joined by a relay thread: a null-modem serial cable."""
+
+    def __init__(self, seed: int = 0) -> None:
+        self.rng = random.Random(seed)
+        self.ends = []
+        for _ in range(2):
+            master, slave = os.openpty()
+            tty.setraw(slave)  # no line discipline: every byte passes as it is
+            self.ends.append((master, slave, os.ttyname(slave)))
+        self.stop = threading.Event()
+        self.relayed = [0, 0]
+        self.thread = threading.Thread(target=self._relay, daemon=True)
+        self.thread.start()
+
+    @property
+    def paths(self):
+        return self.ends[0][2], self.ends[1][2]
+
+    def _relay(self) -> None:
+        m0, m1 = self.ends[0][0], self.ends[1][0]
+        other = {m0: m1, m1: m0}
+        index = {m0: 0, m1: 1}
+        while not self.stop.is_set():
+            ready, _, _ = select.select([m0, m1], [], [], 0.05)
+            for fd in ready:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:  # the far end is not open (yet / any more)
+                    continue
+                i = 0
+                while i < len(data):  # irregular chunks: frames split across reads
+                    n = self.rng.randint(1, 64)
+                    try:
+                        os.write(other[fd], data[i : i + n])
+                    except OSError:
+                        break
+                    i += n
+                self.relayed[index[fd]] += len(data)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        for master, slave, _ in self.ends:
+            for fd in (master, slave):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+
+def test_flight_over_a_serial_line(tmp_path):
+    line = _SerialLine(seed=1)
+    try:
+        a, b = line.paths
+        rc, s, out = _fly(tmp_path, f"{a},921600", f"{b},921600", "serial")
+    finally:
+        line.close()
+    _check(rc, s, out)
+    assert min(line.relayed) > 10_000  # both directions carried the flight
