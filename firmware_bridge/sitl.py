@@ -35,7 +35,9 @@ Autopilot semantics (PX4 profile):
   UNSUPPORTED.  SET_MODE is also understood.
 * Parameter protocol with PX4's bytewise INT32 encoding: the full list on
   PARAM_REQUEST_LIST, PARAM_REQUEST_READ by name or index, PARAM_SET (echoed
-  on every link).  Missions: an empty list (MISSION_COUNT 0).
+  on every link).  Missions: an empty list (MISSION_COUNT 0).  MAVFTP: every
+  request NAKed (UnknownCommand), so a ground station falls back to the
+  parameter protocol at once.
 * Landed state (EXTENDED_SYS_STATE): ON_GROUND while resting on z = 0; auto
   disarm COM_DISARM_LAND s after landing, or COM_DISARM_PRFLT s after arming
   without take-off.
@@ -376,6 +378,7 @@ class Sitl:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "FILE_TRANSFER_PROTOCOL": self._on_file_transfer,
             "HEARTBEAT": self._on_heartbeat,
             "TIMESYNC": self._on_timesync,
         }
@@ -681,6 +684,32 @@ class Sitl:
         link.send(
             mavlink.MAVLink_mission_count_message(
                 msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type
+            )
+        )
+
+    def _on_file_transfer(self, msg, link, now) -> None:
+        """MAVFTP: no file system here, so every request gets a NAK (UnknownCommand).
+
+        Ground stations try MAVFTP first for the parameter file
+        (``@PARAM/param.pck``); an explicit NAK makes them fall back to the
+        parameter protocol at once instead of after their FTP timeout.
+        """
+        if not self._for_us(msg):
+            return
+        req = bytes(msg.payload)
+        if len(req) < 12:
+            return
+        payload = bytearray(251)
+        seq = (int.from_bytes(req[0:2], "little") + 1) & 0xFFFF  # a reply is request + 1
+        payload[0:2] = seq.to_bytes(2, "little")
+        payload[2] = req[2]  # session
+        payload[3] = _FTP_NAK
+        payload[4] = 1  # data size: one error byte
+        payload[5] = req[3]  # the opcode refused
+        payload[12] = _FTP_ERR_UNKNOWN_COMMAND
+        link.send(
+            mavlink.MAVLink_file_transfer_protocol_message(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), list(payload)
             )
         )
 
@@ -1235,6 +1264,11 @@ class Sitl:
 # --------------------------------------------------------------------------------------
 # helpers
 # --------------------------------------------------------------------------------------
+
+# MAVFTP (mavlink.io/en/services/ftp.html): payload = seq u16, session u8, opcode u8,
+# size u8, req_opcode u8, burst_complete u8, padding u8, offset u32, data[239]
+_FTP_NAK = 129
+_FTP_ERR_UNKNOWN_COMMAND = 7
 
 
 def _rz(yaw: float) -> np.ndarray:

@@ -147,6 +147,27 @@ def test_get_home_position_is_answered_with_home_position():
     assert (home[0].x, home[0].y, home[0].z) == pytest.approx((0.0, 1.0, 0.0))  # NED
 
 
+def test_mavftp_requests_are_refused_with_a_nak():
+    """No file system: OpenFileRO of the parameter file is NAKed (UnknownCommand, 7)
+    with the reply's sequence number one past the request's, for our ids only."""
+    import struct
+
+    r = Rig()
+    r.run(0.1)
+    r.seen.clear()
+    path = b"@PARAM/param.pck?withdefaults=1"
+    req = struct.pack("<HBBBBBBI", 41, 0, 4, len(path), 0, 0, 0, 0) + path  # 4: OpenFileRO
+    payload = list(req) + [0] * (251 - len(req))
+    r.send(M.MAVLink_file_transfer_protocol_message(0, 1, 1, payload))
+    r.send(M.MAVLink_file_transfer_protocol_message(0, 7, 1, payload))  # another system
+    r.run(0.01)
+    (nak,) = r.of("FILE_TRANSFER_PROTOCOL")
+    seq, session, opcode, size, req_opcode = struct.unpack("<HBBBB", bytes(nak.payload[:6]))
+    assert (seq, session, opcode, size, req_opcode) == (42, 0, 129, 1, 4)
+    assert nak.payload[12] == 7
+    assert (nak.target_system, nak.target_component) == (255, 190)
+
+
 def test_offboard_needs_a_stream_and_falls_back_after_the_loss_timeout():
     r = Rig()
     setmode = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mio.PX4_MAIN_OFFBOARD)
