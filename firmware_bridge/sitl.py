@@ -28,7 +28,8 @@ Autopilot semantics (PX4 profile):
   *nominal* vehicle (the scenario's controller params), so the scenario's
   unknown extra mass stays unknown to the companion, as in the simulation.
 * COMMAND_LONG / COMMAND_INT: arm / disarm (400; disarm in the air only with
-  the force magic 21196), DO_SET_MODE (176), NAV_LAND (21), NAV_TAKEOFF (22),
+  the force magic 21196), DO_SET_MODE (176), NAV_LAND (21), NAV_TAKEOFF (22;
+  PX4: AUTO.TAKEOFF; ArduPilot: in GUIDED to param7 m until the next setpoint),
   NAV_RETURN_TO_LAUNCH (20), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512),
   GET_HOME_POSITION (410), REQUEST_AUTOPILOT_CAPABILITIES (520), each answered
   by COMMAND_ACK; others
@@ -312,6 +313,7 @@ class Sitl:
         self.sp_times: list[float] = []
         self.sp_count = 0
         self.guided_timed_out = False
+        self.guided_takeoff_t: float | None = None  # ArduPilot: NAV_TAKEOFF in GUIDED, when
         self._vz_int = 0.0
         self.events: list[dict] = []
         self.internal = make_controller("pid", None, self.nominal, dt=self.dt)
@@ -421,6 +423,7 @@ class Sitl:
         old = self.mode_name
         self.custom_mode = int(custom_mode)
         self.guided_timed_out = False
+        self.guided_takeoff_t = None
         self._enter_internal_mode()
         self._event("mode", old=old, new=self.mode_name, reason=reason)
 
@@ -528,6 +531,18 @@ class Sitl:
                 self._set_mode(
                     mio.px4_custom_mode(mio.PX4_MAIN_AUTO, mio.PX4_AUTO_TAKEOFF), "command"
                 )
+                res = A.MAV_RESULT_ACCEPTED
+            elif self.armed and self.custom_mode == mio.APM_GUIDED and self.landed:
+                # ArduCopter: take off in GUIDED to param7 m (and stay in GUIDED); the
+                # autopilot's controller flies it until the next guided setpoint
+                alt = float(msg.param7)
+                if not math.isfinite(alt) or alt <= 0.0 or alt > 100.0:
+                    raise ValueError(f"takeoff altitude {alt}: allowed (0, 100] m")
+                self._enter_internal_mode()
+                self.target = np.array([self.p_sp[0], self.p_sp[1], alt])
+                self.internal_kind = "takeoff"
+                self.guided_takeoff_t = now
+                self._event("guided_takeoff", alt=alt)
                 res = A.MAV_RESULT_ACCEPTED
             else:
                 res = A.MAV_RESULT_DENIED
@@ -1064,6 +1079,10 @@ class Sitl:
                     return self._command(now) if self.armed else np.zeros(4)
                 u = self._offboard_command()
                 return u if u is not None else np.zeros(4)
+            if self.guided_takeoff_t is not None:
+                if self.sp is None or self.sp[0] < self.guided_takeoff_t:
+                    return self._internal_command()  # the take-off, until a new setpoint
+                self.guided_takeoff_t = None
             if age > self.params["GUID_TIMEOUT"]:
                 if not self.guided_timed_out:
                     self.guided_timed_out = True

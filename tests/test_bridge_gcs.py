@@ -307,7 +307,11 @@ def _disarm_and_check_the_session(rig: GcsRig) -> None:
     rig.command("disarm", r"COMPONENT_ARM_DISARM: ACCEPTED")
     rig.expect(r"\bDISARMED\b")
     rig.wait(lambda: rig.observer.armed is False, 3.0, "HEARTBEAT disarmed")
-    assert [e["reason"] for e in rig.events("disarmed")] == ["command"]
+    rig.wait(  # the events log is flushed about twice a second
+        lambda: [e["reason"] for e in rig.events("disarmed")][-1:] == ["command"],
+        3.0,
+        "the disarm event, reason command",
+    )
 
     # Before each link numbered its own frames MAVProxy counted 7-10 % loss here.
     got = rig.command("link", r"(\d+) lost, ([\d.]+)% loss")
@@ -379,9 +383,23 @@ def test_mavproxy_connects_arms_switches_modes_and_disarms_ardupilot(rig):
     )
     assert "fence breach" not in rig.gcs.output  # ArduPilot reports a healthy (absent) fence
     _arm(rig)
-    for name, number in (("LOITER", mio.APM_LOITER), ("LAND", mio.APM_LAND)):
+    for name, number in (("LOITER", mio.APM_LOITER), ("GUIDED", mio.APM_GUIDED)):
         rig.command(f"mode {name}", r"DO_SET_MODE: ACCEPTED")
         rig.wait(lambda: rig.observer.custom_mode == number, 3.0, f"HEARTBEAT {name}")
         rig.expect(rf"\b{name}> ")
         assert rig.observer.armed
+    # MAVProxy's `takeoff` in GUIDED (ArduCopter's take-off), then LAND brings it back
+    rig.command("takeoff 0.5", r"NAV_TAKEOFF: ACCEPTED")
+    rig.wait(lambda: rig.events("takeoff"), 5.0, "the SITL leaves the ground")
+    assert [e["alt"] for e in rig.events("guided_takeoff")] == [0.5]
+    rig.command("mode LAND", r"DO_SET_MODE: ACCEPTED")
+    rig.wait(lambda: rig.observer.custom_mode == mio.APM_LAND, 3.0, "HEARTBEAT LAND")
+    rig.wait(lambda: rig.events("touchdown"), 8.0, "touchdown")
+    # ArduCopter disarms at the end of LAND by itself
+    rig.wait(lambda: rig.observer.armed is False, 3.0, "HEARTBEAT disarmed after LAND")
+    disarms = rig.wait(lambda: rig.events("disarmed"), 3.0, "the disarm event (log flush)")
+    assert [e["reason"] for e in disarms] == ["landed"]
+    rig.command("mode LOITER", r"DO_SET_MODE: ACCEPTED")
+    rig.wait(lambda: rig.observer.custom_mode == mio.APM_LOITER, 3.0, "HEARTBEAT LOITER")
+    _arm(rig)
     _disarm_and_check_the_session(rig)

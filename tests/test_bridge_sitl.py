@@ -266,6 +266,28 @@ def test_ardupilot_profile_guided_climb_rate_and_timeout():
     assert r2.sitl.landed
 
 
+def test_ardupilot_takeoff_in_guided_then_guided_setpoints_take_over():
+    r = Rig(autopilot="ardupilot", params={"GUID_OPTIONS": 8})
+    r.run(0.5)
+    r.cmd(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5)  # not armed, not GUIDED: refused
+    r.run(0.05)
+    assert r.acks(M.MAV_CMD_NAV_TAKEOFF) == [M.MAV_RESULT_DENIED]
+    r.cmd(M.MAV_CMD_DO_SET_MODE, 1, mio.APM_GUIDED)
+    r.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    r.run(0.05)
+    r.cmd(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, float("nan"))  # no altitude: refused
+    r.cmd(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 1.5)
+    r.run(6.0)
+    assert r.acks(M.MAV_CMD_NAV_TAKEOFF)[1:] == [M.MAV_RESULT_DENIED, M.MAV_RESULT_ACCEPTED]
+    assert r.sitl.custom_mode == mio.APM_GUIDED and r.sitl.armed and not r.sitl.landed
+    assert r.sitl.x[2] == pytest.approx(1.5, abs=0.05) and abs(r.sitl.x[5]) < 0.05
+    kinds = [e["event"] for e in r.sitl.events]
+    assert "guided_timeout" not in kinds[kinds.index("guided_takeoff") :]
+    # a guided setpoint takes over from the take-off: below-weight thrust descends
+    r.run(0.5, lambda: r.send(_setpoint(0.2)))
+    assert r.sitl.x[5] < -0.3
+
+
 def test_ardupilot_profile_reports_no_fence_breach():
     """ArduPilot sets the GEOFENCE health bit while no fence is breached, with no fence too.
 
