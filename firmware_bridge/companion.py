@@ -142,8 +142,10 @@ LOG_COLUMNS = (
     + ["compute_cpu_us", "iterations"]
     + ["receive_us", "control_us", "send_us"]  # where each cycle's compute went
     + ["rx_messages"]  # messages decoded this cycle
+    + ["preemptions", "page_faults"]  # this cycle's involuntary context switches, faults
 )
 _NCOL = len(LOG_COLUMNS)
+_COL = {c: i for i, c in enumerate(LOG_COLUMNS)}
 #: Pre-flight: the controller's step (p90 of 50 timed steps) must fit in this share of a period.
 PREFLIGHT_STEP_FRAC = 0.5
 _E3 = np.array([0.0, 0.0, 1.0])
@@ -568,6 +570,9 @@ class Companion:
         self._cpu_now = getattr(self.clock, "cpu_now", None) or (lambda: 0.0)
         self._perf = getattr(self.clock, "perf", None) or self.clock.now
         self._cpu0 = 0.0
+        self._usage = getattr(self.clock, "usage", None) or (lambda: (0, 0, 0))
+        self._usage0 = (0, 0, 0)
+        self._usage_delta = (0, 0)
         self._iterations = math.nan
         self._sections = (math.nan, math.nan, math.nan)
         self._rx_count = 0
@@ -986,6 +991,7 @@ class Companion:
         """One period of the loop; returns the state (never raises)."""
         now = self.clock.now()
         self._cpu0 = self._cpu_now()
+        self._usage0 = self._usage()
         try:
             return self._cycle(now)
         except Exception as exc:  # noqa: BLE001 - last resort: stop commanding, safely
@@ -1131,6 +1137,9 @@ class Companion:
         t_done = self.clock.now()
         compute = t_done - now
         compute_cpu = self._cpu_now() - self._cpu0
+        nivcsw, minflt, majflt = self._usage()
+        u0 = self._usage0
+        self._usage_delta = (nivcsw - u0[0], minflt - u0[1] + majflt - u0[2])
         if st in STREAMING:  # (not the set-up cycle that starts the stream)
             if compute > self.period:
                 self.missed_deadlines += 1
@@ -1333,11 +1342,14 @@ class Companion:
             row[30:49] = ref_stage
         if u is not None:
             row[49:53] = u
-        row[53] = compute_cpu * 1e6
-        row[54] = self._iterations
-        row[55:58] = self._sections
-        row[55:58] *= 1e6
-        row[58] = self._rx_count
+        row[_COL["compute_cpu_us"]] = compute_cpu * 1e6
+        row[_COL["iterations"]] = self._iterations
+        rx, ctl, tx = self._sections
+        row[_COL["receive_us"]] = rx * 1e6
+        row[_COL["control_us"]] = ctl * 1e6
+        row[_COL["send_us"]] = tx * 1e6
+        row[_COL["rx_messages"]] = self._rx_count
+        row[_COL["preemptions"]], row[_COL["page_faults"]] = self._usage_delta
         self.n_log = i + 1
 
     def summary(self) -> dict:

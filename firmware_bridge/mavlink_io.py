@@ -56,6 +56,7 @@ import hashlib
 import json
 import math
 import os
+import resource
 import select
 import stat
 import struct
@@ -122,6 +123,9 @@ GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 # Clocks (injectable; monotonic seconds)
 # --------------------------------------------------------------------------------------
 
+# per-thread resource usage is Linux's; elsewhere the process's (the loop is its main load)
+_RUSAGE_THREAD = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+
 
 class MonotonicClock:
     """``time.monotonic()`` with a sleep that lands on deadlines.
@@ -141,6 +145,12 @@ class MonotonicClock:
         #: CPU time of the calling thread (s): tells a cycle that computed past its
         #: period from one whose thread was off the CPU (preempted; not a VM pause).
         self.cpu_now = time.thread_time
+
+    @staticmethod
+    def usage() -> tuple[int, int, int]:
+        """The calling thread's (involuntary context switches, minor, major page faults)."""
+        r = resource.getrusage(_RUSAGE_THREAD)
+        return r.ru_nivcsw, r.ru_minflt, r.ru_majflt
 
     def sleep_until(self, deadline: float) -> None:
         now = time.monotonic
@@ -169,6 +179,10 @@ class ManualClock:
     def cpu_now(self) -> float:
         """Lockstep time charges no CPU time: compute is zero by construction."""
         return 0.0
+
+    @staticmethod
+    def usage() -> tuple[int, int, int]:
+        return 0, 0, 0
 
     def advance(self, dt: float) -> float:
         self.t += float(dt)

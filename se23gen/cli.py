@@ -442,8 +442,9 @@ def _late_cycles(log, col, meta) -> str | None:
     """The cycles whose compute ran past the period, and where their time went.
 
     For each late cycle: its receive / control / send sections (us), the
-    messages it decoded and its solve time and iterations, against the medians
-    of all streaming cycles; then in which section the excess over the median
+    messages it decoded, its solve time and iterations, and whether the kernel
+    preempted the loop's thread or it page-faulted, against the medians of all
+    streaming cycles; then in which section the excess over the median
     cycle fell.  A contiguous pause of the process lands in one section; a
     code path that is sometimes slow shows up in the same section with the
     same cause (many messages, many iterations) each time.
@@ -451,7 +452,7 @@ def _late_cycles(log, col, meta) -> str | None:
     import numpy as np
 
     need = ("compute_us", "receive_us", "control_us", "send_us", "solve_us", "iterations")
-    need += ("rx_messages",)
+    need += ("rx_messages", "preemptions", "page_faults")
     if any(c not in col for c in need) or "streaming_states" not in meta:
         return None  # a log from before these columns
     period_us = 1e6 / float(meta["summary"]["rate_hz"])
@@ -469,7 +470,10 @@ def _late_cycles(log, col, meta) -> str | None:
         + f", {med['rx_messages']:.0f} messages decoded",
     ]
     if late.shape[0]:
-        lines.append("    t [s]  compute  receive (msgs)  control (solve, iter)     send   [us]")
+        lines.append(
+            "    t [s]  compute  receive (msgs)  control (solve, iter)     send   [us]"
+            "  preempted  faults"
+        )
         where = dict.fromkeys(("receive", "control", "solver", "send"), 0)
         for r in late:
             excess = {c: r[col[c]] - med[c] for c in secs}
@@ -485,8 +489,15 @@ def _late_cycles(log, col, meta) -> str | None:
             lines.append(
                 f"{r[col['t']]:9.3f} {r[col['compute_us']]:8.0f} {r[col['receive_us']]:8.0f} "
                 f"({r[col['rx_messages']]:3.0f})  {r[col['control_us']]:7.0f} ({solve:6.0f}, "
-                f"{r[col['iterations']]:2.0f})  {r[col['send_us']]:7.0f}   -> {top}"
+                f"{r[col['iterations']]:2.0f})  {r[col['send_us']]:7.0f}"
+                f"  {r[col['preemptions']]:9.0f}  {r[col['page_faults']]:6.0f}   -> {top}"
             )
+        pre = int((late[:, col["preemptions"]] > 0).sum())
+        flt = int((late[:, col["page_faults"]] > 0).sum())
+        lines.append(
+            f"late cycles preempted by another thread (involuntary context switch): {pre}; "
+            f"with a page fault: {flt}"
+        )
         lines.append(
             "the excess fell in: "
             + ", ".join(
