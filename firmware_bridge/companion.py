@@ -573,6 +573,7 @@ class Companion:
         self._usage = getattr(self.clock, "usage", None) or (lambda: (0, 0, 0))
         self._usage0 = (0, 0, 0)
         self._usage_delta = (0, 0)
+        self.machine_steal_s = math.nan  # hypervisor steal over run() (both vCPUs)
         self._iterations = math.nan
         self._sections = (math.nan, math.nan, math.nan)
         self._rx_count = 0
@@ -1372,6 +1373,7 @@ class Companion:
             "skipped_slots": int(self.skipped_slots),
             "compute_max_ms": self.compute_max * 1e3,
             "compute_cpu_max_ms": self.compute_cpu_max * 1e3,
+            "machine_steal_ms": self.machine_steal_s * 1e3,
             "solve_us_p50": pct(sv, 50),
             "solve_us_p99": pct(sv, 99),
             "solve_us_max": float(sv.max()) if sv.size else math.nan,
@@ -1457,6 +1459,7 @@ class Companion:
         gc.collect()
         gc.freeze()
         gc.disable()
+        steal0 = sf.machine_steal_s()
         try:
             t_next = clock.now()
             while self.state not in TERMINAL:
@@ -1474,6 +1477,7 @@ class Companion:
         finally:
             gc.enable()
             self.watchdog.stop()
+            self.machine_steal_s = sf.machine_steal_s() - steal0
         return self.summary()
 
 
@@ -1493,7 +1497,12 @@ def print_summary(s: dict, file=None) -> None:
         f"p50 {s['solve_us_p50']:.1f} us, p99 {s['solve_us_p99']:.1f} us, max "
         f"{s['solve_us_max']:.1f} us ({s['controller']}, "
         f"{s['backend']}); failsafe events {s['failsafe_events']}; position error RMS "
-        f"{s['pos_err_rms_m']:.4f} m",
+        f"{s['pos_err_rms_m']:.4f} m"
+        + (
+            f"; hypervisor steal during the flight {s['machine_steal_ms']:.0f} ms"
+            if math.isfinite(s.get("machine_steal_ms", math.nan))
+            else ""
+        ),
         file=file,
         flush=True,
     )

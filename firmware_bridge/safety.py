@@ -60,6 +60,7 @@ __all__ = [
     "SetpointLimiter",
     "Watchdog",
     "check_autopilot_params",
+    "machine_steal_s",
     "realtime_priority",
     "staleness_level",
 ]
@@ -454,6 +455,23 @@ def realtime_priority(priority: int = 20, lock_memory: bool = True) -> str:
     if lock_memory:
         parts.append(_lock_memory())
     return ", ".join(parts)
+
+
+def machine_steal_s() -> float:
+    """Time the hypervisor ran something else on this guest's vCPUs (s, all CPUs), or NaN.
+
+    The ``steal`` column of ``/proc/stat`` (Linux guests; USER_HZ ticks).  A
+    flight's difference says how much of the machine was taken away underneath
+    it: time no scheduling priority can win back.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        if fields[0] != "cpu" or len(fields) < 9:
+            return math.nan
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return math.nan
 
 
 def _lock_memory() -> str:

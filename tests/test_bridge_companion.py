@@ -377,6 +377,17 @@ def test_missed_deadlines_and_missed_solves_are_counted_apart(where, stall, cpu,
     assert s["solve_us_max"] == pytest.approx(stall * T * 1e6 if where == "solve" else 0.0)
 
 
+def test_machine_steal_reads_proc_stat():
+    import sys
+
+    a = sf.machine_steal_s()
+    if not sys.platform.startswith("linux"):
+        assert math.isnan(a)
+        return
+    assert math.isfinite(a) and a >= 0.0
+    assert sf.machine_steal_s() >= a  # a counter: never goes back
+
+
 def test_watchdog_stops_the_stream_of_a_stalled_loop():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
