@@ -142,7 +142,9 @@ LOG_COLUMNS = (
     + ["compute_cpu_us", "iterations"]
     + ["receive_us", "control_us", "send_us"]  # where each cycle's compute went
     + ["rx_messages"]  # messages decoded this cycle
-    + ["preemptions", "page_faults"]  # this cycle's involuntary context switches, faults
+    # this cycle's involuntary / voluntary context switches (preempted / blocked: a lock,
+    # the GIL, a blocking call) and page faults
+    + ["preemptions", "blocked", "page_faults"]
 )
 _NCOL = len(LOG_COLUMNS)
 _COL = {c: i for i, c in enumerate(LOG_COLUMNS)}
@@ -194,6 +196,7 @@ class FlyConfig:
     watchdog_thread: bool = True
     max_start_offset_m: float = 0.5
     realtime: bool = True  # ask for SCHED_FIFO (or a negative nice) for the loop
+    spin: bool = False  # busy-wait between cycles (at nice -10, not SCHED_FIFO): see run()
     quiet: bool = False
 
 
@@ -464,7 +467,9 @@ class Companion:
             raise FlyError(
                 f"--trajectory {cfg.trajectory!r}: allowed {', '.join(simulate.TRAJECTORY_NAMES)}"
             )
-        self.clock = clock or mio.MonotonicClock()
+        # --spin: never sleep (spin_s = inf): the vCPU of a VM that halts between cycles
+        # resumes with cold caches, and each cycle then costs about twice as much
+        self.clock = clock or mio.MonotonicClock(spin_s=math.inf if cfg.spin else 2.5e-4)
         self.period = 1.0 / cfg.rate_hz
         self.pose_period = 1.0 / cfg.pose_rate_hz
         if params is None and cfg.params_path:
@@ -570,9 +575,9 @@ class Companion:
         self._cpu_now = getattr(self.clock, "cpu_now", None) or (lambda: 0.0)
         self._perf = getattr(self.clock, "perf", None) or self.clock.now
         self._cpu0 = 0.0
-        self._usage = getattr(self.clock, "usage", None) or (lambda: (0, 0, 0))
-        self._usage0 = (0, 0, 0)
-        self._usage_delta = (0, 0)
+        self._usage = getattr(self.clock, "usage", None) or (lambda: (0, 0, 0, 0))
+        self._usage0 = (0, 0, 0, 0)
+        self._usage_delta = (0, 0, 0)
         self.machine_steal_s = math.nan  # hypervisor steal over run() (both vCPUs)
         self._iterations = math.nan
         self._sections = (math.nan, math.nan, math.nan)
@@ -1138,9 +1143,9 @@ class Companion:
         t_done = self.clock.now()
         compute = t_done - now
         compute_cpu = self._cpu_now() - self._cpu0
-        nivcsw, minflt, majflt = self._usage()
+        nivcsw, nvcsw, minflt, majflt = self._usage()
         u0 = self._usage0
-        self._usage_delta = (nivcsw - u0[0], minflt - u0[1] + majflt - u0[2])
+        self._usage_delta = (nivcsw - u0[0], nvcsw - u0[1], minflt - u0[2] + majflt - u0[3])
         if st in STREAMING:  # (not the set-up cycle that starts the stream)
             if compute > self.period:
                 self.missed_deadlines += 1
@@ -1350,7 +1355,7 @@ class Companion:
         row[_COL["control_us"]] = ctl * 1e6
         row[_COL["send_us"]] = tx * 1e6
         row[_COL["rx_messages"]] = self._rx_count
-        row[_COL["preemptions"]], row[_COL["page_faults"]] = self._usage_delta
+        row[_COL["preemptions"]], row[_COL["blocked"]], row[_COL["page_faults"]] = self._usage_delta
         self.n_log = i + 1
 
     def summary(self) -> dict:
@@ -1453,7 +1458,7 @@ class Companion:
         clock = self.clock
         period = self.period
         if self.cfg.realtime:
-            self._say(f"scheduling: {sf.realtime_priority()}")
+            self._say(f"scheduling: {sf.realtime_priority(fifo=not self.cfg.spin)}")
         if self.cfg.watchdog_thread:
             self.watchdog.start()
         gc.collect()

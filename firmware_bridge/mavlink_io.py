@@ -147,10 +147,11 @@ class MonotonicClock:
         self.cpu_now = time.thread_time
 
     @staticmethod
-    def usage() -> tuple[int, int, int]:
-        """The calling thread's (involuntary context switches, minor, major page faults)."""
+    def usage() -> tuple[int, int, int, int]:
+        """The calling thread's (involuntary, voluntary context switches, minor, major
+        page faults)."""
         r = resource.getrusage(_RUSAGE_THREAD)
-        return r.ru_nivcsw, r.ru_minflt, r.ru_majflt
+        return r.ru_nivcsw, r.ru_nvcsw, r.ru_minflt, r.ru_majflt
 
     def sleep_until(self, deadline: float) -> None:
         now = time.monotonic
@@ -181,8 +182,8 @@ class ManualClock:
         return 0.0
 
     @staticmethod
-    def usage() -> tuple[int, int, int]:
-        return 0, 0, 0
+    def usage() -> tuple[int, int, int, int]:
+        return 0, 0, 0, 0
 
     def advance(self, dt: float) -> float:
         self.t += float(dt)

@@ -431,7 +431,7 @@ def check_autopilot_params(autopilot: str, params: dict, max_loss_timeout_s: flo
     return out
 
 
-def realtime_priority(priority: int = 20, lock_memory: bool = True) -> str:
+def realtime_priority(priority: int = 20, lock_memory: bool = True, fifo: bool = True) -> str:
     """Ask the OS to schedule this thread first; returns what was obtained.
 
     ``SCHED_FIFO`` at ``priority`` (Linux; needs CAP_SYS_NICE or root), else a
@@ -441,9 +441,14 @@ def realtime_priority(priority: int = 20, lock_memory: bool = True) -> str:
     also locked in RAM (``mlockall(MCL_CURRENT | MCL_FUTURE)``, as real-time
     Linux loops do), so no cycle waits for a page to come back from swap; where
     that is not permitted (RLIMIT_MEMLOCK) the loop runs unlocked and says so.
+    ``fifo=False`` skips SCHED_FIFO for the nice value: a loop that busy-waits
+    would otherwise run into the kernel's real-time throttle
+    (``sched_rt_runtime_us``, by default 950 ms of every second).
     """
     parts = []
     try:
+        if not fifo:
+            raise PermissionError("SCHED_FIFO not asked for")
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
         parts.append(f"SCHED_FIFO priority {int(priority)}")
     except (AttributeError, OSError, ValueError):

@@ -314,6 +314,7 @@ def _cmd_fly(args) -> int:
         fence=fence,
         target_ids=(args.target_system, args.target_component),
         realtime=not args.no_realtime,
+        spin=args.spin,
         scenario=args.scenario,
     )
     lockstep_only = {
@@ -452,7 +453,7 @@ def _late_cycles(log, col, meta) -> str | None:
     import numpy as np
 
     need = ("compute_us", "receive_us", "control_us", "send_us", "solve_us", "iterations")
-    need += ("rx_messages", "preemptions", "page_faults")
+    need += ("rx_messages", "preemptions", "blocked", "page_faults")
     if any(c not in col for c in need) or "streaming_states" not in meta:
         return None  # a log from before these columns
     period_us = 1e6 / float(meta["summary"]["rate_hz"])
@@ -472,7 +473,7 @@ def _late_cycles(log, col, meta) -> str | None:
     if late.shape[0]:
         lines.append(
             "    t [s]  compute  receive (msgs)  control (solve, iter)     send   [us]"
-            "  preempted  faults"
+            "  preempted blocked faults"
         )
         where = dict.fromkeys(("receive", "control", "solver", "send"), 0)
         for r in late:
@@ -490,13 +491,15 @@ def _late_cycles(log, col, meta) -> str | None:
                 f"{r[col['t']]:9.3f} {r[col['compute_us']]:8.0f} {r[col['receive_us']]:8.0f} "
                 f"({r[col['rx_messages']]:3.0f})  {r[col['control_us']]:7.0f} ({solve:6.0f}, "
                 f"{r[col['iterations']]:2.0f})  {r[col['send_us']]:7.0f}"
-                f"  {r[col['preemptions']]:9.0f}  {r[col['page_faults']]:6.0f}   -> {top}"
+                f"  {r[col['preemptions']]:9.0f} {r[col['blocked']]:7.0f} "
+                f"{r[col['page_faults']]:6.0f}   -> {top}"
             )
         pre = int((late[:, col["preemptions"]] > 0).sum())
+        blk = int((late[:, col["blocked"]] > 0).sum())
         flt = int((late[:, col["page_faults"]] > 0).sum())
         lines.append(
-            f"late cycles preempted by another thread (involuntary context switch): {pre}; "
-            f"with a page fault: {flt}"
+            f"late cycles preempted (involuntary context switch): {pre}; blocked (voluntary "
+            f"switch: a lock, the GIL, a blocking call): {blk}; with a page fault: {flt}"
         )
         lines.append(
             "the excess fell in: "
@@ -707,6 +710,12 @@ def _add_bridge_commands(sub) -> None:
         "--no-realtime",
         action="store_true",
         help="do not ask for SCHED_FIFO / a negative nice for the loop",
+    )
+    sp.add_argument(
+        "--spin",
+        action="store_true",
+        help="busy-wait between cycles instead of sleeping (keeps one core at 100 %%; "
+        "runs at nice -10, not SCHED_FIFO, whose throttle would stall a spinning loop)",
     )
     lk = sp.add_argument_group(
         "lockstep",

@@ -65,10 +65,13 @@ def test_plot_log_says_where_the_late_cycles_spent_their_time():
         log[r, col["compute_us"]] = rx + ctl + tx
     log[rows, col["preemptions"]] = 0
     log[rows, col["page_faults"]] = 0
+    log[rows, col["blocked"]] = 0
     log[rows[100], col["preemptions"]] = 1
+    log[rows[200], col["blocked"]] = 2
     text = cli._late_cycles(log, col, meta)
     assert f"4 of {rows.size} streaming cycles" in text
-    assert "(involuntary context switch): 1; with a page fault: 0" in text
+    assert "(involuntary context switch): 1; blocked (voluntary" in text
+    assert "a blocking call): 1; with a page fault: 0" in text
     assert "receive 100 us, control 60 us, send 20 us, solve 30 us, 1 messages" in text
     assert "the excess fell in: receive 1, control 1, solver 1 (inside" in text
     assert "send 1" in text

@@ -377,6 +377,31 @@ def test_missed_deadlines_and_missed_solves_are_counted_apart(where, stall, cpu,
     assert s["solve_us_max"] == pytest.approx(stall * T * 1e6 if where == "solve" else 0.0)
 
 
+def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
+    import subprocess
+    import sys
+    import time
+
+    comp = fc.Companion(
+        fc.FlyConfig(spin=True, connect="udpin:127.0.0.1:0", backend="python", log_path=None)
+    )
+    try:
+        assert comp.clock.spin_s == math.inf
+        monkeypatch.setattr(time, "sleep", lambda s: pytest.fail("slept in --spin mode"))
+        t_deadline = time.monotonic() + 0.003
+        comp.clock.sleep_until(t_deadline)
+        assert time.monotonic() >= t_deadline
+    finally:
+        comp.link.close()
+    # (in a child process: the priority it asks for must not change the test run's own)
+    code = (
+        "from firmware_bridge.safety import realtime_priority;"
+        "print(realtime_priority(fifo=False, lock_memory=False))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "SCHED_FIFO" not in out.stdout and out.stdout.strip()
+
+
 def test_machine_steal_reads_proc_stat():
     import sys
 
