@@ -123,6 +123,8 @@ GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 # Clocks (injectable; monotonic seconds)
 # --------------------------------------------------------------------------------------
 
+_yield = getattr(os, "sched_yield", lambda: None)
+
 # per-thread resource usage is Linux's; elsewhere the process's (the loop is its main load)
 _RUSAGE_THREAD = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
 
@@ -132,7 +134,9 @@ class MonotonicClock:
 
     :meth:`sleep_until` sleeps with ``time.sleep`` until ``spin_s`` before the
     deadline and spins the rest (Linux wakes a sleeping thread tens of us late;
-    the spin keeps the send instant on the deadline).
+    the spin keeps the send instant on the deadline).  ``spin_s = inf`` never
+    sleeps (``se23gen fly --spin``): on a VM an idle vCPU is descheduled by the
+    host and resumes with cold caches, which doubles the next cycle's cost.
     """
 
     kind = "monotonic"
@@ -159,7 +163,11 @@ class MonotonicClock:
         if rest > 0:
             time.sleep(rest)
         while now() < deadline:
-            pass
+            # sched_yield releases the GIL, so a thread waiting for it (the watchdog)
+            # runs now rather than after the interpreter's 5 ms switch interval, in
+            # the middle of the next cycle; it returns in about a microsecond without
+            # letting the CPU idle (time.sleep(0) would sleep the timer slack, ~80 us)
+            _yield()
 
 
 class ManualClock:

@@ -388,9 +388,11 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     try:
         assert comp.clock.spin_s == math.inf
         monkeypatch.setattr(time, "sleep", lambda s: pytest.fail("slept in --spin mode"))
+        yields = []
+        monkeypatch.setattr(mio, "_yield", lambda: yields.append(1))  # (hands over the GIL)
         t_deadline = time.monotonic() + 0.003
         comp.clock.sleep_until(t_deadline)
-        assert time.monotonic() >= t_deadline
+        assert time.monotonic() >= t_deadline and len(yields) > 10
     finally:
         comp.link.close()
     # (in a child process: the priority it asks for must not change the test run's own)
