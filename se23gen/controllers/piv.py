@@ -203,11 +203,20 @@ class PIVController:
 
         z_des = F / np.linalg.norm(F)
         psi = math.atan2(R_r[1, 0], R_r[0, 0])
-        y_c = np.array([-math.sin(psi), math.cos(psi), 0.0])
-        x_des = np.cross(y_c, z_des)
-        x_des /= np.linalg.norm(x_des)
-        y_des = np.cross(z_des, x_des)
-        R_des = np.column_stack([x_des, y_des, z_des])
+        # x_des = y_c x z_des with y_c = (-sin psi, cos psi, 0), y_des = z_des x x_des,
+        # written out: np.cross on 3-vectors costs more than the rest of the step
+        zx, zy, zz = (float(c) for c in z_des)
+        sy, cy = math.sin(psi), math.cos(psi)
+        xx, xy, xz = cy * zz, sy * zz, -sy * zy - cy * zx
+        nx = math.sqrt(xx * xx + xy * xy + xz * xz)
+        xx, xy, xz = xx / nx, xy / nx, xz / nx
+        R_des = np.array(
+            [
+                [xx, zy * xz - zz * xy, zx],
+                [xy, zz * xx - zx * xz, zy],
+                [xz, zx * xy - zy * xx, zz],
+            ]
+        )
 
         e_R = so3_vee(0.5 * (R_des.T @ R - R.T @ R_des))
         w = R.T @ R_des @ w_r - k.k_att * e_R
