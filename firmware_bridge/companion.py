@@ -48,9 +48,10 @@ else takes the vehicle out of OFFBOARD / GUIDED, the companion stops
 commanding and never asks for the mode again.
 
 Timing: the loop sleeps to each deadline (``MonotonicClock.sleep_until``; with
-``spin`` / ``--spin`` it busy-waits instead, at nice -10), and a cycle whose compute (wake to send) exceeds the period is a *missed
-deadline*; a controller step that takes longer than the period is a *missed
-solve* (the step is timed on its own; the ladder already discards a step past
+``spin`` / ``--spin`` it busy-waits instead, at nice -10), and a cycle whose
+compute (wake to send) exceeds the period is a *missed deadline*; a
+controller step that takes longer than the period is a *missed solve* (the
+step is timed on its own; the ladder already discards a step past
 ``overrun_frac`` of the period).  Send intervals are measured between
 consecutive sends.  Each cycle also records its thread's CPU time
 (``compute_cpu_us``): on hardware, a missed deadline with little CPU time is a

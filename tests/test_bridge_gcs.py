@@ -26,8 +26,6 @@ import json
 import math
 import os
 import re
-import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -36,6 +34,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from bridge_procs import free_port, stop
 from pymavlink import mavutil
 
 from firmware_bridge import mavlink_io as mio
@@ -54,24 +53,6 @@ M = mavlink
 #: The circle trajectory starts at world (1, 0): the vehicle stands 1 m east of the origin.
 HOME_EAST_M = 1.0
 EARTH_RADIUS_M = 6378137.0
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 class MavproxyProcess:
@@ -131,7 +112,7 @@ class MavproxyProcess:
                 self.proc.wait(10)
             except (OSError, subprocess.TimeoutExpired):
                 pass
-        _stop(self.proc)
+        stop(self.proc)
         self._reader.join(5)
 
     def tlog(self) -> Path:
@@ -188,7 +169,7 @@ class GcsRig:
     def start(self) -> None:
         autopilot = self.autopilot
         self.observer = Observer()
-        port = _free_udp_port()
+        port = free_port()
         self.gcs = MavproxyProcess(port, self.workdir)  # first: it binds the SITL's target
         # no auto-disarm before take-off during the test: a disarm seen must be the command's
         no_auto_disarm = "COM_DISARM_PRFLT=60" if autopilot == "px4" else "DISARM_DELAY=60"
@@ -253,7 +234,7 @@ class GcsRig:
                 self.gcs.stop()
         finally:
             if self.sitl is not None:
-                _stop(self.sitl)
+                stop(self.sitl)
             if self.sitl_out is not None:
                 self.sitl_out.close()
             if self.observer is not None:

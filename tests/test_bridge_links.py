@@ -15,46 +15,14 @@ import os
 import random
 import select
 import socket
-import subprocess
-import sys
 import threading
 import time
 import tty
-from pathlib import Path
 
 import pytest
+from bridge_procs import free_port, spawn_se23gen, stop
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration]
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _spawn(args, log):
-    return subprocess.Popen(
-        [sys.executable, "-m", "se23gen", *args],
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-
-
-def _stop(proc, timeout=10.0):
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-
-
-def _free_tcp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _fly(tmp_path, sitl_url, fly_url, name):
@@ -62,12 +30,12 @@ def _fly(tmp_path, sitl_url, fly_url, name):
     sitl_log = open(tmp_path / f"{name}-sitl.out", "w")
     fly_log = open(tmp_path / f"{name}-fly.out", "w")
     js = tmp_path / f"{name}.json"
-    sitl = _spawn(["sitl", "--mavlink", sitl_url, "--no-realtime"], sitl_log)
+    sitl = spawn_se23gen(["sitl", "--mavlink", sitl_url, "--no-realtime"], sitl_log)
     fly = None
     try:
         time.sleep(1.0)  # the SITL's listening socket / port is open
         assert sitl.poll() is None, (tmp_path / f"{name}-sitl.out").read_text()
-        fly = _spawn(
+        fly = spawn_se23gen(
             [
                 "fly",
                 "--connect",
@@ -89,8 +57,8 @@ def _fly(tmp_path, sitl_url, fly_url, name):
         rc = fly.wait(90)
     finally:
         if fly is not None:
-            _stop(fly)
-        _stop(sitl)
+            stop(fly)
+        stop(sitl)
         sitl_log.close()
         fly_log.close()
     out = (tmp_path / f"{name}-fly.out").read_text()
@@ -107,7 +75,7 @@ def _check(rc, s, out):
 
 
 def test_flight_over_tcp(tmp_path):
-    port = _free_tcp_port()
+    port = free_port(socket.SOCK_STREAM)
     rc, s, out = _fly(tmp_path, f"tcpin:127.0.0.1:{port}", f"tcp:127.0.0.1:{port}", "tcp")
     _check(rc, s, out)
 

@@ -15,29 +15,18 @@ import csv
 import json
 import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from bridge_procs import free_port, spawn_se23gen, stop
 
 from firmware_bridge import mavlink_io as mio
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration]
 
-ROOT = Path(__file__).resolve().parents[1]
 PERIOD = 0.002
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _controller():
@@ -53,26 +42,6 @@ def _controller():
         return "mpc", "c"
     except Exception:  # noqa: BLE001
         return "lqr", "python"
-
-
-def _spawn(args, log):
-    return subprocess.Popen(
-        [sys.executable, "-m", "se23gen", *args],
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-
-
-def _stop(proc, timeout=10.0):
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
 
 
 def _events(path):
@@ -103,7 +72,7 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     duration = 30.0
     gcs = mio.open_link("udpin:127.0.0.1:0", 255, 190)
     p_gcs = gcs.transport.sock.getsockname()[1]
-    p_comp = _free_udp_port()
+    p_comp = free_port()
     truth = tmp_path / "truth.csv"
     out = tmp_path / "fly.json"
     # the gust of the realistic scenario at mid-track, as in the simulation:
@@ -111,7 +80,7 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     gust_at = 3.125 + 2.0 + duration / 2
     flog = open(tmp_path / "fly.out", "w")  # noqa: SIM115
     slog = open(tmp_path / "sitl.out", "w")  # noqa: SIM115
-    fly = _spawn(
+    fly = spawn_se23gen(
         [
             "fly",
             "--connect",
@@ -131,7 +100,7 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
         ],
         flog,
     )
-    sitl = _spawn(
+    sitl = spawn_se23gen(
         [
             "sitl",
             "--mavlink",
@@ -159,8 +128,8 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
                     modes.append(mio.px4_mode_of(m.custom_mode)[0])
         assert fly.poll() == 0, (tmp_path / "fly.out").read_text()[-2000:]
     finally:
-        _stop(fly)
-        _stop(sitl)
+        stop(fly)
+        stop(sitl)
         gcs.close()
         flog.close()
         slog.close()
@@ -218,12 +187,12 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
 
 def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_path):
     controller, backend = _controller()
-    p_comp = _free_udp_port()
-    p_gcs = _free_udp_port()
+    p_comp = free_port()
+    p_gcs = free_port()
     truth = tmp_path / "truth.csv"
     flog = open(tmp_path / "fly.out", "w")  # noqa: SIM115
     slog = open(tmp_path / "sitl.out", "w")  # noqa: SIM115
-    fly = _spawn(
+    fly = spawn_se23gen(
         [
             "fly",
             "--connect",
@@ -239,7 +208,7 @@ def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_pat
         ],
         flog,
     )
-    sitl = _spawn(
+    sitl = spawn_se23gen(
         [
             "sitl",
             "--mavlink",
@@ -268,8 +237,8 @@ def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_pat
         fly.wait(5)
         time.sleep(1.8)
     finally:
-        _stop(fly)
-        _stop(sitl)
+        stop(fly)
+        stop(sitl)
         flog.close()
         slog.close()
     ev = _events(truth)
