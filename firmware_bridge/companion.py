@@ -1514,12 +1514,25 @@ def print_summary(s: dict, file=None) -> None:
     )
 
 
+def _finite_or_null(x):
+    """The summary with NaN / inf as JSON null (strict JSON: what jq and browsers read)."""
+    if isinstance(x, dict):
+        return {k: _finite_or_null(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite_or_null(v) for v in x]
+    if isinstance(x, float | np.floating) and not math.isfinite(x):
+        return None
+    return x
+
+
 def report_flight(comp: Companion, summary: dict, cfg: FlyConfig) -> None:
     """Print the exit summary, write it as JSON and write the log (as configured)."""
     print_summary(summary)
     if cfg.json_path:
         Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.json_path).write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        Path(cfg.json_path).write_text(
+            json.dumps(_finite_or_null(summary), indent=2, default=float, allow_nan=False) + "\n"
+        )
     if cfg.log_path:
         comp.write_log(cfg.log_path)
         print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)

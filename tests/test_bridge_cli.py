@@ -117,6 +117,7 @@ def _lockstep_fly(tmp_path, name, *extra):
 def test_fly_lockstep_flies_the_in_process_sitl_deterministically(tmp_path, capsys):
     rc, s, log, truth = _lockstep_fly(tmp_path, "a")
     assert rc == 0 and s["state"] == "done" and s["clock"] == "lockstep"
+    assert s["machine_steal_ms"] is None  # no real time to measure: null, not NaN
     assert s["exit_reason"] == "flight complete" and s["failsafe_events"] == 0
     assert s["pos_err_rms_m"] < 0.05 and s["missed_deadlines"] == 0
     assert "flight complete" in capsys.readouterr().out
