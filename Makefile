@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install test demo codegen montecarlo bench lint clean
+.PHONY: install test demo codegen montecarlo bench flight lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,20 @@ codegen: install
 bench: install
 	@mkdir -p report
 	$(PY) -m se23gen bench --json report/bench.json
+
+# The firmware_bridge timing measurement: `se23gen sitl` in the background,
+# `se23gen fly` for 60 s against it, then `plot-log` (figures + late-cycle table)
+# into report/flight/.  FLY="--spin" (or any other fly options) is passed on.
+FLY ?=
+flight: install
+	@mkdir -p report/flight
+	@$(PY) -m se23gen sitl --log report/flight/truth.csv > report/flight/sitl.out 2>&1 & \
+	  sitl=$$!; sleep 2; \
+	  $(PY) -m se23gen fly --controller mpc --duration 60 --json report/flight/fly.json \
+	    --log report/flight/fly.npz $(FLY); rc=$$?; \
+	  kill $$sitl; wait $$sitl; \
+	  test $$rc -eq 0 && $(PY) -m se23gen plot-log report/flight/fly.npz --out report/flight; \
+	  exit $$rc
 
 lint: install
 	$(PY) -m ruff check se23gen firmware_bridge tests
