@@ -670,8 +670,7 @@ class Companion:
                 self._gyro((msg.rollspeed, msg.pitchspeed, msg.yawspeed), rx)
             return
         q = np.array(msg.q, float)
-        qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
-        R_w = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
+        R_w, qn = _attitude_ned_frd(q)
         pos = np.array([msg.x, msg.y, msg.z], float)
         if msg.frame_id == mavlink.MAV_FRAME_LOCAL_NED:
             p = mio.world_from_ned(pos)
@@ -738,8 +737,7 @@ class Companion:
         self._gyro((msg.rollspeed, msg.pitchspeed, msg.yawspeed), rx)
         if self.cfg.pose_source == "local":
             q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], float)
-            qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
-            R = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
+            R, qn = _attitude_ned_frd(q)
             self.aq = (
                 msg.time_boot_ms * 1e-3,
                 R,
@@ -752,8 +750,7 @@ class Companion:
             return
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         q = np.array(msg.q, float)
-        qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
-        R = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
+        R, qn = _attitude_ned_frd(q)
         p = mio.world_from_ned([msg.x, msg.y, msg.z])
         s = sf.PoseSample(
             t_rx=rx.t_rx,
@@ -1485,6 +1482,14 @@ class Companion:
             self.watchdog.stop()
             self.machine_steal_s = sf.machine_steal_s() - steal0
         return self.summary()
+
+
+def _attitude_ned_frd(q) -> tuple[np.ndarray, float]:
+    """World attitude of a NED/FRD quaternion, and its norm for the validator
+    (which rejects a quaternion that is not unit); NaN for a non-finite one."""
+    qn = float(np.linalg.norm(q)) if np.isfinite(q).all() else math.nan
+    R = mio.world_rot_from_quat_ned_frd(q) if qn > 0 else np.full((3, 3), math.nan)
+    return R, qn
 
 
 def _yaw(R9) -> float:
