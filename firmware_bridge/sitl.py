@@ -427,8 +427,9 @@ class Sitl:
         self._enter_internal_mode()
         self._event("mode", old=old, new=self.mode_name, reason=reason)
 
-    def _enter_internal_mode(self) -> None:
-        """Set up the autopilot's own controller for the new mode."""
+    def _enter_internal_mode(self, takeoff_alt: float | None = None) -> None:
+        """Set up the autopilot's own controller for the new mode (or, with
+        ``takeoff_alt``, a take-off to that height in the current one)."""
         p = self.x[0:3].copy()
         self.p_sp = p.copy()
         self.target = p.copy()
@@ -448,8 +449,11 @@ class Sitl:
                 kind = "land"
             elif self.custom_mode == mio.APM_RTL:
                 kind = "rtl"
+        if takeoff_alt is not None:
+            kind = "takeoff"
         if kind == "takeoff":
-            self.target = np.array([p[0], p[1], self.params.get("MIS_TAKEOFF_ALT", 1.0)])
+            alt = self.params.get("MIS_TAKEOFF_ALT", 1.0) if takeoff_alt is None else takeoff_alt
+            self.target = np.array([p[0], p[1], alt])
         self.internal_kind = kind
 
     # ---- message handlers -------------------------------------------------------------
@@ -538,9 +542,7 @@ class Sitl:
                 alt = float(msg.param7)
                 if not math.isfinite(alt) or alt <= 0.0 or alt > 100.0:
                     raise ValueError(f"takeoff altitude {alt}: allowed (0, 100] m")
-                self._enter_internal_mode()
-                self.target = np.array([self.p_sp[0], self.p_sp[1], alt])
-                self.internal_kind = "takeoff"
+                self._enter_internal_mode(takeoff_alt=alt)
                 self.guided_takeoff_t = now
                 self._event("guided_takeoff", alt=alt)
                 res = A.MAV_RESULT_ACCEPTED
