@@ -1,0 +1,1247 @@
+"""Numpy twin of the generated stage-wise OCP QP solver (``templates/se23_ocp.c.j2``).
+
+The problem (N stages, x_k in R^nx, u_k in R^nu, x_0 given)::
+
+    min  sum_{k<N} [ 1/2 x_k'Q_k x_k + q_k'x_k + 1/2 u_k'R_k u_k + r_k'u_k ]
+           + 1/2 x_N'P x_N + p'x_N + sum_soft ( z_j s_j + 1/2 Z_j s_j^2 )
+    s.t. x_{k+1} = A_k x_k + B_k u_k + b_k,
+         lbu_k <= u_k <= ubu_k                               (hard box),
+         lc_j - s_j <= C_j x_k + D_j u_k <= uc_j + s_j        (general, k = 0..N),
+         s_j = 0 (hard rows),  s_j >= 0 (soft rows)
+
+(k = 0 rows constrain u_0 only, since x_0 is given; the terminal rows have no
+D.  lc_j = -inf / uc_j = +inf drop a side.)  Q_k, P positive semidefinite,
+R_k positive definite, all read through their lower triangle; a soft row
+needs z_j >= 0 and Z_j > 0.  z_j is an exact L1 penalty: once it exceeds the
+row's multiplier in the hard problem, the soft row is met exactly whenever
+the hard one can be.
+
+The algorithm: a dual active-set method on the Riccati recursion
+------------------------------------------------------------------
+Goldfarb-Idnani's dual method over y = (u, s) (the states are the Riccati
+recursion's business), written so that every iterate is computed afresh from
+the working set W (residual form, no accumulated updates):
+
+* the **equality-constrained problem EQP(W)** is the LQ problem with
+  - the box rows in W eliminated: those inputs sit exactly on their bound and
+    the Riccati recursion runs on the free inputs of each stage;
+  - the *penalised* soft rows (c-side in W, slack free) folded into the stage
+    cost as ``z h + 1/2 Z h^2``, h = sigma (c - beta) (Q, S, R, q, r change at
+    that stage);
+  - the remaining rows of W (hard rows and soft rows at their bound with the
+    slack fixed at 0: the set E) imposed through a **Schur complement**
+    S_EE = G K^-1 G' built from backward sweeps of the Riccati factors: row e
+    at stage k_e gives l~_k^(e) = Ls_k^-1 l_k^(e) for k <= k_e and
+    S_ef = sum_k l~_k^(e) . l~_k^(f) (the curvature of the value function in
+    the multipliers).
+  The Riccati factors are kept per stage and recomputed only from the highest
+  stage whose box / penalty set changed downwards (a change at stage k leaves
+  stages > k alone).
+* the method starts from the unconstrained minimiser (W = {} cold: **one
+  Riccati pass; if it meets every row it is optimal, KKT-exact**) or from the
+  shifted working set of the previous solve (warm), made dual feasible by
+  dropping rows with a multiplier of the wrong sign (rounds of drops);
+* a pass: if every row outside W is met (within tau), the point is optimal.
+  Otherwise the most violated row p (largest violation / ||(C_j, D_j)||, box
+  rows by 1; first in stage order on ties) becomes *pending*: its multiplier
+  lam_p grows from 0 while W stays satisfied.  The primal direction and the
+  multiplier rates of W come from the same machinery (a sweep of p, the Schur
+  complement, one homogeneous pass); the step is the smaller of the full step
+  (p met with equality: it joins W) and the first multiplier of W reaching 0
+  (that row leaves W: a partial step, p stays pending).  When p depends
+  linearly on W (its Schur pivot <= DEP_FACTOR eps S_pp) only the partial step
+  exists; with no row to drop the hard rows are **infeasible** (status
+  INFEASIBLE, certified by the dual ray).  Each step is one *iteration*.
+
+Soft rows in the working set: each has a c-side (``cstate`` -1 / +1 at lc /
+uc) and a slack bound s >= 0.  0 = inactive (slack bound in W), +-1 = at the
+bound (both in W: an equality of E, multiplier lam in [0, z]), +-2 =
+penalised (c-side in W, slack free, s = h > 0, lam = z + Z s: in the Riccati
+cost), 3 = transient (neither; s = -z/Z, left at once by adding the slack
+bound).  The slack bound of a row at its bound leaves W when lam reaches z
+(+-1 -> +-2); adding it back is the step +-2 -> +-1.  Soft rows never make
+the problem infeasible (the slack bound always has a multiplier to give up).
+
+Tolerances (eps of the scalar type, scale-relative): a box row is violated
+when sigma (u - bound) > TOL_FACTOR eps (|bound| + |u|), a general row when
+sigma (c - beta) - s > TOL_FACTOR eps (|beta| + |C||x| + |D||u| + |s|); a
+multiplier is of the wrong sign (warm start) below -TOL_FACTOR eps max|lam|;
+a Riccati pivot L_jj^2 <= PIVOT_FACTOR eps M_jj fails (R + B'PB not positive
+definite on the free inputs: SOLVER_FAILED).
+
+Termination: the dual objective never decreases and strictly increases with
+each full step; between full steps at most |W| rows leave.  ``max_iter``
+caps the steps: MAX_ITER returns the current (dual) iterate's inputs clipped
+to the box, with x simulated from them (a dual method's iterate meets W but
+not necessarily the other rows).
+
+Warm start: :class:`WorkingSet` keeps the box states, the row states and the
+solution; :func:`shift` moves them one stage ahead (stage k takes stage k+1,
+the last stage repeats; terminal rows keep theirs; transient rows become
+inactive).
+
+Statuses are the C codes (``se23_types.h``): OK = 0, MAX_ITER = 1,
+INVALID_INPUT = 2 (a non-finite entry -- lc / uc may be -inf / +inf --, lbu >
+ubu, lc > uc, lc = +inf, uc = -inf, a soft row with z < 0 or Z <= 0,
+max_iter < 0), SOLVER_FAILED = 3 (a bad Riccati pivot; more than
+``max_active`` rows in E), INFEASIBLE = 4 (hard rows that cannot be met).  u is
+always finite and within [lbu, ubu] (INVALID_INPUT: clip(0) where the box is
+valid, else a finite bound, else 0; x = 0).
+
+The C (``se23_ocp.c``) runs the same decisions (same working sets and
+iteration counts); its Riccati kernels are generated for the known sparsity
+of A_k, B_k (:mod:`se23gen.ocp_codegen`), so results agree to round-off, not
+bitwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from se23gen.errors import ConfigError
+
+__all__ = [
+    "DEP_FACTOR",
+    "EPS",
+    "INFEASIBLE",
+    "INVALID_INPUT",
+    "MAX_ITER",
+    "OK",
+    "PIVOT_FACTOR",
+    "SOLVER_FAILED",
+    "TOL_FACTOR",
+    "OCPQP",
+    "OCPResult",
+    "WorkingSet",
+    "default_max_iter",
+    "init_state",
+    "objective",
+    "shift",
+    "solve",
+]
+
+OK = 0
+MAX_ITER = 1
+INVALID_INPUT = 2
+SOLVER_FAILED = 3
+INFEASIBLE = 4
+
+EPS = float(np.finfo(np.float64).eps)
+#: primal / dual tolerances, in units of eps times the scale of the terms (C: ..._OCP_TOL_FACTOR)
+TOL_FACTOR = 1024.0
+#: a Schur pivot d_p <= DEP_FACTOR eps S_pp: the pending row depends on W (C: ..._OCP_DEP_FACTOR)
+DEP_FACTOR = 1024.0
+#: a Riccati pivot L_jj^2 <= PIVOT_FACTOR eps M_jj fails (C: ..._OCP_PIVOT_FACTOR)
+PIVOT_FACTOR = 64.0
+
+
+def default_max_iter(N: int, nu: int, nc: int, ncN: int) -> int:
+    """The generous cap 4 (N nu + N nc + ncN) + 10 (C: ..._OCP_DEFAULT_MAX_ITER)."""
+    return 4 * (N * nu + N * nc + ncN) + 10
+
+
+# --------------------------------------------------------------------------------------
+# The problem
+# --------------------------------------------------------------------------------------
+
+
+def _arr(name: str, value, shape: tuple, *, allow_inf: bool = False, check: bool = True):
+    try:
+        a = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(name, f"a real array of shape {shape}", value) from exc
+    if a.shape != shape:
+        try:
+            a = np.broadcast_to(a, shape).copy()
+        except ValueError as exc:
+            raise ConfigError(name, f"an array of shape {shape}", a.shape) from exc
+    if check:
+        bad = np.isnan(a) if allow_inf else ~np.isfinite(a)
+        if np.any(bad):
+            what = "no NaN (+-inf allowed)" if allow_inf else "finite values"
+            raise ConfigError(name, what, f"entry {np.argwhere(bad)[0].tolist()} = {a[bad][0]}")
+    a.setflags(write=False)
+    return a
+
+
+def _lower_sym(M: np.ndarray) -> np.ndarray:
+    """The symmetric matrix of M's lower triangle (the C reads only that)."""
+    L = np.tril(M)
+    return L + np.swapaxes(np.tril(M, -1), -1, -2)
+
+
+@dataclass(frozen=True)
+class OCPQP:
+    """A validated OCP QP (see the module docstring).  Every error names its field.
+
+    Required: ``A`` (N, nx, nx), ``B`` (N, nx, nu), ``x0`` (nx), ``lbu``,
+    ``ubu`` (N, nu) finite with lbu <= ubu, ``R`` (nu, nu) or (N, nu, nu).
+    Optional (default zero / none): ``b`` (N, nx); ``Q`` (nx, nx) or (N, nx,
+    nx); ``q`` (N, nx); ``r`` (N, nu); ``P`` (nx, nx), ``p`` (nx) terminal;
+    stage rows ``C`` (N, nc, nx), ``D`` (N, nc, nu), ``lc``, ``uc`` (N, nc)
+    with ``soft`` (N, nc) bool, ``z`` (>= 0), ``Z`` (> 0 on soft rows) (N, nc);
+    terminal rows ``CN`` (ncN, nx), ``lcN``, ``ucN``, ``softN``, ``zN``,
+    ``ZN`` (ncN).  lc, uc may hold -inf / +inf (that side is absent); lc <= uc.
+    Symmetric weights are read through their lower triangle.
+
+    ``OCPQP.unvalidated(**fields)`` only normalises shapes (for feeding the
+    solver bad values on purpose: it then answers INVALID_INPUT as the C does).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    x0: np.ndarray
+    lbu: np.ndarray
+    ubu: np.ndarray
+    R: np.ndarray
+    b: np.ndarray | None = None
+    Q: np.ndarray | None = None
+    q: np.ndarray | None = None
+    r: np.ndarray | None = None
+    P: np.ndarray | None = None
+    p: np.ndarray | None = None
+    C: np.ndarray | None = None
+    D: np.ndarray | None = None
+    lc: np.ndarray | None = None
+    uc: np.ndarray | None = None
+    soft: np.ndarray | None = None
+    z: np.ndarray | None = None
+    Z: np.ndarray | None = None
+    CN: np.ndarray | None = None
+    lcN: np.ndarray | None = None
+    ucN: np.ndarray | None = None
+    softN: np.ndarray | None = None
+    zN: np.ndarray | None = None
+    ZN: np.ndarray | None = None
+    validate: bool = field(default=True, repr=False, compare=False)
+
+    @classmethod
+    def unvalidated(cls, **fields) -> OCPQP:
+        return cls(**fields, validate=False)
+
+    def __post_init__(self) -> None:
+        chk = self.validate
+        s = object.__setattr__
+        c = "OCPQP"
+        try:
+            A0 = np.asarray(self.A, dtype=float)
+            B0 = np.asarray(self.B, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"{c}.A/B", "real arrays (N, nx, nx), (N, nx, nu)", "?") from exc
+        if A0.ndim != 3 or A0.shape[1] != A0.shape[2] or A0.shape[0] < 1 or A0.shape[1] < 1:
+            raise ConfigError(f"{c}.A", "an array (N, nx, nx), N >= 1, nx >= 1", A0.shape)
+        N, nx = A0.shape[0], A0.shape[1]
+        if B0.ndim != 3 or B0.shape[:2] != (N, nx) or B0.shape[2] < 1:
+            raise ConfigError(f"{c}.B", f"an array ({N}, {nx}, nu), nu >= 1", B0.shape)
+        nu = B0.shape[2]
+        s(self, "A", _arr(f"{c}.A", A0, (N, nx, nx), check=chk))
+        s(self, "B", _arr(f"{c}.B", B0, (N, nx, nu), check=chk))
+        s(self, "x0", _arr(f"{c}.x0", self.x0, (nx,), check=chk))
+        for name, shape in (("b", (N, nx)), ("q", (N, nx)), ("r", (N, nu)), ("p", (nx,))):
+            v = getattr(self, name)
+            s(self, name, _arr(f"{c}.{name}", 0.0 if v is None else v, shape, check=chk))
+        for name, n in (("Q", nx), ("R", nu)):
+            v = getattr(self, name)
+            v = np.zeros((nx, nx)) if v is None else np.asarray(v, dtype=float)
+            shape = (N, n, n)
+            if v.shape == (n, n):
+                v = np.broadcast_to(v, shape)
+            s(self, name, _arr(f"{c}.{name}", _lower_sym(np.array(v)), shape, check=chk))
+        P = np.zeros((nx, nx)) if self.P is None else self.P
+        s(self, "P", _arr(f"{c}.P", _lower_sym(np.asarray(P, dtype=float)), (nx, nx), check=chk))
+        lbu = _arr(f"{c}.lbu", self.lbu, (N, nu), check=chk)
+        ubu = _arr(f"{c}.ubu", self.ubu, (N, nu), check=chk)
+        if chk and np.any(lbu > ubu):
+            raise ConfigError(f"{c}.lbu/ubu", "lbu <= ubu", np.argwhere(lbu > ubu)[0].tolist())
+        s(self, "lbu", lbu)
+        s(self, "ubu", ubu)
+
+        nc = 0 if self.C is None else int(np.asarray(self.C).reshape(N, -1, nx).shape[1])
+        ncN = 0 if self.CN is None else int(np.asarray(self.CN).reshape(-1, nx).shape[0])
+        self._rows("", N, nc, nx, nu, stage=True)
+        self._rows("N", N, ncN, nx, nu, stage=False)
+
+    def _rows(self, suf: str, N: int, nc: int, nx: int, nu: int, *, stage: bool) -> None:
+        chk = self.validate
+        s = object.__setattr__
+        c = "OCPQP"
+        lead = (N, nc) if stage else (nc,)
+        get = lambda n: getattr(self, n + suf)  # noqa: E731
+        C = np.zeros(lead + (nx,)) if get("C") is None else np.asarray(get("C"), dtype=float)
+        s(self, "C" + suf, _arr(f"{c}.C{suf}", C.reshape(lead + (nx,)), lead + (nx,), check=chk))
+        if stage:
+            D = np.zeros(lead + (nu,)) if self.D is None else self.D
+            s(self, "D", _arr(f"{c}.D", D, lead + (nu,), check=chk))
+        lc = np.full(lead, -np.inf) if get("lc") is None else get("lc")
+        uc = np.full(lead, np.inf) if get("uc") is None else get("uc")
+        lc = _arr(f"{c}.lc{suf}", lc, lead, allow_inf=True, check=chk)
+        uc = _arr(f"{c}.uc{suf}", uc, lead, allow_inf=True, check=chk)
+        if chk:
+            for bad, what in (
+                (lc > uc, "lc <= uc"),
+                (lc == np.inf, "lc < +inf"),
+                (uc == -np.inf, "uc > -inf"),
+            ):
+                if np.any(bad):
+                    raise ConfigError(f"{c}.lc{suf}/uc{suf}", what, np.argwhere(bad)[0].tolist())
+        s(self, "lc" + suf, lc)
+        s(self, "uc" + suf, uc)
+        soft = np.zeros(lead, bool) if get("soft") is None else get("soft")
+        try:
+            soft = np.broadcast_to(np.asarray(soft, dtype=bool), lead).copy()
+        except ValueError as exc:
+            raise ConfigError(f"{c}.soft{suf}", f"booleans of shape {lead}", soft) from exc
+        soft.setflags(write=False)
+        s(self, "soft" + suf, soft)
+        z = _arr(f"{c}.z{suf}", 0.0 if get("z") is None else get("z"), lead, check=chk)
+        Z = _arr(f"{c}.Z{suf}", 0.0 if get("Z") is None else get("Z"), lead, check=chk)
+        if chk and np.any(soft & (z < 0)):
+            raise ConfigError(f"{c}.z{suf}", ">= 0 on soft rows", np.argwhere(soft & (z < 0))[0])
+        if chk and np.any(soft & ~(Z > 0)):
+            raise ConfigError(f"{c}.Z{suf}", "> 0 on soft rows", np.argwhere(soft & ~(Z > 0))[0])
+        s(self, "z" + suf, z)
+        s(self, "Z" + suf, Z)
+
+    # -- dimensions ---------------------------------------------------------------------
+    @property
+    def N(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def nx(self) -> int:
+        return self.A.shape[1]
+
+    @property
+    def nu(self) -> int:
+        return self.B.shape[2]
+
+    @property
+    def nc(self) -> int:
+        return self.C.shape[1]
+
+    @property
+    def ncN(self) -> int:
+        return self.CN.shape[0]
+
+    @property
+    def ng(self) -> int:
+        """All general rows: N nc stage rows (stage-major) then ncN terminal rows."""
+        return self.N * self.nc + self.ncN
+
+    def rows(self):
+        """The general rows flat: (stage (ng,), C (ng, nx), D (ng, nu), lc, uc, soft, z, Z)."""
+        N, nc, ncN = self.N, self.nc, self.ncN
+        stage = np.concatenate([np.repeat(np.arange(N), nc), np.full(ncN, N)]).astype(int)
+        C = np.concatenate([self.C.reshape(N * nc, self.nx), self.CN])
+        D = np.concatenate([self.D.reshape(N * nc, self.nu), np.zeros((ncN, self.nu))])
+        cat = lambda a, b: np.concatenate([a.reshape(-1), b.reshape(-1)])  # noqa: E731
+        return (
+            stage,
+            C,
+            D,
+            cat(self.lc, self.lcN),
+            cat(self.uc, self.ucN),
+            cat(self.soft, self.softN).astype(bool),
+            cat(self.z, self.zN),
+            cat(self.Z, self.ZN),
+        )
+
+
+def objective(qp: OCPQP, u, x=None, s=None) -> float:
+    """The objective at inputs u (N, nu) (x simulated when not given), slacks s (ng)."""
+    u = np.asarray(u, float).reshape(qp.N, qp.nu)
+    x = simulate(qp, u) if x is None else np.asarray(x, float)
+    f = 0.0
+    for k in range(qp.N):
+        f += 0.5 * x[k] @ qp.Q[k] @ x[k] + qp.q[k] @ x[k]
+        f += 0.5 * u[k] @ qp.R[k] @ u[k] + qp.r[k] @ u[k]
+    f += 0.5 * x[qp.N] @ qp.P @ x[qp.N] + qp.p @ x[qp.N]
+    if s is not None:
+        _, _, _, _, _, soft, z, Z = qp.rows()
+        sv = np.asarray(s, float)
+        f += float(np.sum(np.where(soft, z * sv + 0.5 * Z * sv * sv, 0.0)))
+    return float(f)
+
+
+def simulate(qp: OCPQP, u) -> np.ndarray:
+    """x (N+1, nx) of the dynamics from x0 under inputs u (N, nu)."""
+    u = np.asarray(u, float).reshape(qp.N, qp.nu)
+    x = np.empty((qp.N + 1, qp.nx))
+    x[0] = qp.x0
+    for k in range(qp.N):
+        x[k + 1] = qp.A[k] @ x[k] + qp.B[k] @ u[k] + qp.b[k]
+    return x
+
+
+# --------------------------------------------------------------------------------------
+# Working set, result
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class WorkingSet:
+    """What the C workspace remembers between solves.
+
+    ``ustate`` (N, nu) int8: -1 at lbu, +1 at ubu, 0 free; ``cstate`` (ng,)
+    int8 per general row (flat, :meth:`OCPQP.rows` order): 0 inactive, -1 / +1
+    at lc / uc (slack 0), -2 / +2 penalised (soft, slack > 0), 3 transient;
+    ``E`` the order of the Schur rows (the +-1 rows, in the order they joined);
+    ``u`` (N, nu), ``x`` (N+1, nx) the last solution; ``warm``.
+    """
+
+    ustate: np.ndarray
+    cstate: np.ndarray
+    E: list
+    u: np.ndarray
+    x: np.ndarray
+    warm: bool = False
+
+    def copy(self) -> WorkingSet:
+        return WorkingSet(
+            self.ustate.copy(), self.cstate.copy(), list(self.E), self.u.copy(), self.x.copy(),
+            self.warm,
+        )  # fmt: skip
+
+
+def init_state(N: int, nx: int, nu: int, nc: int, ncN: int) -> WorkingSet:
+    """A cold working set (C: ..._ocp_reset)."""
+    return WorkingSet(
+        np.zeros((N, nu), np.int8),
+        np.zeros(N * nc + ncN, np.int8),
+        [],
+        np.zeros((N, nu)),
+        np.zeros((N + 1, nx)),
+        False,
+    )
+
+
+def shift(ws: WorkingSet, nc: int) -> WorkingSet:
+    """..._ocp_shift: stage k takes stage k + 1's states and solution, the last stage
+    repeats; terminal rows keep theirs; transient rows (3) become inactive.  Cold: unchanged."""
+    out = ws.copy()
+    if not ws.warm:
+        return out
+    N = out.ustate.shape[0]
+    if N > 1:
+        out.ustate[:-1] = ws.ustate[1:]
+        out.u[:-1] = ws.u[1:]
+        out.x[:-1] = ws.x[1:]
+        if nc:
+            cs = out.cstate[: N * nc].reshape(N, nc)
+            cs[:-1] = ws.cstate[: N * nc].reshape(N, nc)[1:]
+    out.cstate[out.cstate == 3] = 0
+    # the Schur order follows its rows: stage row g moves to g - nc (the old stage-0
+    # rows go), terminal rows stay; the repeated last-stage rows follow in index order
+    if N > 1 and nc:
+        newE = [g - nc if g < N * nc else g for g in ws.E if g >= nc]
+        newE += [g for g in range((N - 1) * nc, N * nc) if abs(int(out.cstate[g])) == 1]
+        out.E = [g for g in newE if abs(int(out.cstate[g])) == 1]
+    else:
+        out.E = [g for g in ws.E if abs(int(out.cstate[g])) == 1]
+    return out
+
+
+@dataclass(frozen=True)
+class OCPResult:
+    """Result of :func:`solve`.
+
+    ``u`` (N, nu), ``x`` (N+1, nx); ``s`` (ng,) slacks of the general rows (0 on
+    hard rows); ``lam_u`` (N, nu) and ``lam_c`` (ng,) signed multipliers
+    (positive at an upper bound, negative at a lower one: the Lagrangian
+    gradient of f is  grad f + [box] lam_u + [C D]' lam_c  plus the dynamics
+    terms; they are 0 unless the status is OK); ``status``, ``iterations``;
+    ``ws`` the working set for the next solve (:func:`shift` it first).
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    s: np.ndarray
+    lam_u: np.ndarray
+    lam_c: np.ndarray
+    status: int
+    iterations: int
+    ws: WorkingSet
+
+
+# --------------------------------------------------------------------------------------
+# Small kernels (the C's, in numpy)
+# --------------------------------------------------------------------------------------
+
+
+class _Fail(Exception):
+    """A Riccati pivot failed (SOLVER_FAILED)."""
+
+
+def _chol(M: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor, column by column; _Fail on a pivot <= PIVOT_FACTOR eps M_jj."""
+    n = M.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        piv = M[j, j] - L[j, :j] @ L[j, :j]
+        if not piv > PIVOT_FACTOR * EPS * M[j, j]:
+            raise _Fail
+        L[j, j] = np.sqrt(piv)
+        for i in range(j + 1, n):
+            L[i, j] = (M[i, j] - L[i, :j] @ L[j, :j]) / L[j, j]
+    return L
+
+
+def _fwd(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """L^-1 b (forward substitution; b a vector or a matrix of columns)."""
+    z = np.array(b, dtype=float)
+    for i in range(L.shape[0]):
+        z[i] = (z[i] - L[i, :i] @ z[:i]) / L[i, i]
+    return z
+
+
+def _bwd(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """L'^-1 b."""
+    z = np.array(b, dtype=float)
+    for i in range(L.shape[0] - 1, -1, -1):
+        z[i] = (z[i] - L[i + 1 :, i] @ z[i + 1 :]) / L[i, i]
+    return z
+
+
+# --------------------------------------------------------------------------------------
+# The solver
+# --------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Stage:
+    """Riccati factors of one stage (the C keeps the same arrays) and what a pass needs."""
+
+    key: bytes
+    PB: np.ndarray  # (nx, nu) P_{k+1} B_k
+    Pb: np.ndarray  # (nx,) P_{k+1} b_k
+    M: np.ndarray  # (nu, nu) R~ + B'P B
+    G: np.ndarray  # (nu, nx) S~ + B'P A
+    F: np.ndarray  # free inputs
+    X: np.ndarray  # fixed inputs
+    Ls: np.ndarray  # (nf, nf) chol(M_FF)
+    Kt: np.ndarray  # (nf, nx) Ls^-1 G_F
+    P: np.ndarray  # (nx, nx) P_k (k >= 1)
+    bn: float  # ||B_k||_F
+    dmin: float  # min_i (Ls)_ii^2 (1 when no input is free)
+    # pass data: fixed values, penalty linear terms, the blocks a pass multiplies by
+    ub: np.ndarray  # (nfix,) the fixed inputs' values
+    qt: np.ndarray  # (nx,) q~ = q + penalty, plus S~_X' ubar
+    rt: np.ndarray  # (nu,) r~ = r + penalty, plus R~_:X ubar
+    w0: np.ndarray  # (nx,) P b + P B_X ubar
+    Linv: np.ndarray  # Ls^-1
+    BFt: np.ndarray  # (nf, nx) B_F'
+    r0: np.ndarray  # (nu,) r + penalty (no fixed-input term)
+    # the same recursions, multiplied out (the twin's speed; the C keeps the factors)
+    LB: np.ndarray  # (nf, nx) Ls^-1 B_F'
+    AclT: np.ndarray  # (nx, nx) A' - Kt' Ls^-1 B_F'
+    KL: np.ndarray  # (nx, nf) Kt' Ls^-1
+    KF: np.ndarray  # (nf, nx) Ls^-T Kt (the feedback gain)
+    LinvT: np.ndarray  # (nf, nf)
+
+
+@dataclass
+class _Sol:
+    """One EQP(W) solve with an optional pending row."""
+
+    x: np.ndarray
+    u: np.ndarray
+    grad: np.ndarray  # (N, nu) gradient of the Lagrangian (box terms excluded)
+    lamE: np.ndarray
+    dependent: int = -1  # position in E of a dependent Schur row (warm start), else -1
+    # pending
+    viol: float = 0.0
+    pivot: float = 0.0
+    dependent_p: bool = False
+    dlamE: np.ndarray | None = None
+    dx: np.ndarray | None = None
+    du: np.ndarray | None = None
+    dgrad: np.ndarray | None = None
+
+
+class _Solver:
+    def __init__(self, qp: OCPQP, ws: WorkingSet, max_iter: int, max_active: int) -> None:
+        self.qp = qp
+        self.N, self.nx, self.nu = qp.N, qp.nx, qp.nu
+        (self.gk, self.gC, self.gD, self.glc, self.guc, self.gsoft, self.gz, self.gZ) = qp.rows()
+        self.ng = self.gk.size
+        self.geq = (self.glc == self.guc) & ~self.gsoft  # hard equalities: never leave W
+        self.gnorm = np.sqrt(np.sum(self.gC**2, axis=1) + np.sum(self.gD**2, axis=1))
+        self.gnorm = np.where(self.gnorm > 0, self.gnorm, 1.0)
+        self.ueq = qp.lbu == qp.ubu
+        self.max_iter = max_iter
+        self.max_active = max_active
+        self.ws = ws
+        self.stages: list[_Stage | None] = [None] * self.N
+        self.it = 0
+        # caches (the twin's speed only; keyed by the factor version)
+        self.version = 0
+        self._bumped = False
+        self._sweeps: dict = {}
+        self._base = None
+        self._corr = None
+
+    # -- the working set -------------------------------------------------------------
+    def ubar(self, k: int) -> np.ndarray:
+        st = self.ws.ustate[k]
+        return np.where(st < 0, self.qp.lbu[k], np.where(st > 0, self.qp.ubu[k], 0.0))
+
+    def beta(self, g: int, sigma: int) -> float:
+        return float(self.glc[g] if sigma < 0 else self.guc[g])
+
+    def stage_key(self, k: int, pen=None) -> bytes:
+        """What stage k's factors depend on besides P_{k+1}: its box states and the
+        states of its penalised rows."""
+        if pen is None:
+            cs = self.ws.cstate
+            pen = np.where(np.abs(cs) == 2, cs, 0)
+        r = self.rows_at(k)
+        head = self.ws.ustate[k].tobytes() if k < self.N else b"N"
+        return head + pen[r.start : r.stop].tobytes()
+
+    def rows_at(self, k: int):
+        qp = self.qp
+        if k < self.N:
+            return range(k * qp.nc, (k + 1) * qp.nc)
+        return range(self.N * qp.nc, self.ng)
+
+    def penalty(self, k: int):
+        """(Q~ - Q, S~, R~ - R, q~ - q, r~ - r) of the penalised rows at stage k."""
+        nx, nu = self.nx, self.nu
+        dQ, S, dR = np.zeros((nx, nx)), np.zeros((nu, nx)), np.zeros((nu, nu))
+        dq, dr = np.zeros(nx), np.zeros(nu)
+        for g in self.rows_at(k):
+            cs = int(self.ws.cstate[g])
+            if abs(cs) != 2:
+                continue
+            sg = 1 if cs > 0 else -1
+            c, d, Zg = self.gC[g], self.gD[g], self.gZ[g]
+            ell = sg * self.gz[g] - Zg * self.beta(g, sg)
+            dQ += Zg * np.outer(c, c)
+            S += Zg * np.outer(d, c)
+            dR += Zg * np.outer(d, d)
+            dq += ell * c
+            dr += ell * d
+        return dQ, S, dR, dq, dr
+
+    # -- Riccati factorisation (cached per stage) --------------------------------------
+    def factor(self) -> None:
+        qp = self.qp
+        N = self.N
+        cs = self.ws.cstate
+        pen = np.where(np.abs(cs) == 2, cs, 0)
+        keyN = self.stage_key(N, pen)
+        dirty = getattr(self, "_keyN", None) != keyN
+        if dirty:
+            dQN, _, _, dqN, _ = self.penalty(N)
+            self._PN = qp.P + dQN
+            self._pN = qp.p + dqN
+        self._keyN = keyN
+        self._bumped = False
+        if dirty:
+            self.version += 1
+            self._bumped = True
+        P = self._PN
+        for k in range(N - 1, -1, -1):
+            key = self.stage_key(k, pen)
+            st = self.stages[k]
+            if not dirty and st is not None and st.key == key:
+                P = st.P
+                continue
+            if not self._bumped:
+                self.version += 1
+                self._bumped = True
+            dirty = True
+            A, B, b = qp.A[k], qp.B[k], qp.b[k]
+            dQ, S, dR, dq, dr = self.penalty(k)
+            PB = P @ B
+            Rt = qp.R[k] + dR
+            M = Rt + B.T @ PB
+            G = S + PB.T @ A
+            F = np.flatnonzero(self.ws.ustate[k] == 0)
+            X = np.flatnonzero(self.ws.ustate[k] != 0)
+            Ls = _chol(M[np.ix_(F, F)])
+            Linv = _fwd(Ls, np.eye(F.size))
+            Kt = Linv @ G[F]
+            Pb = P @ b
+            Pk = np.zeros((self.nx, self.nx))
+            if k > 0:
+                Pk = _lower_sym(qp.Q[k] + dQ + A.T @ P @ A - Kt.T @ Kt)
+            bn = float(np.sqrt(np.sum(B * B)))
+            dmin = float(np.min(np.diag(Ls)) ** 2) if F.size else 1.0
+            ub = self.ubar(k)[X]
+            qt = qp.q[k] + dq + S[X].T @ ub
+            rt = qp.r[k] + dr + Rt[:, X] @ ub
+            w0 = Pb + PB[:, X] @ ub
+            BFt = B[:, F].T
+            LB = Linv @ BFt
+            self.stages[k] = _Stage(
+                key, PB, Pb, M, G, F, X, Ls, Kt, Pk, bn, dmin, ub, qt, rt, w0, Linv, BFt,
+                qp.r[k] + dr, LB, A.T - Kt.T @ LB, Kt.T @ Linv, Linv.T @ Kt, Linv.T,
+            )  # fmt: skip
+            P = Pk
+
+    # -- passes --------------------------------------------------------------------------
+    def run_pass(self, eq: np.ndarray, er: np.ndarray, hom: bool):
+        """Backward (linear terms) + forward sweep: (x, u, grad) with extra gradients
+        eq (N+1, nx), er (N, nu); ``hom``: the homogeneous problem (no data terms).
+        ``grad`` is the Lagrangian's gradient in u without the box multipliers (0 on
+        the free inputs)."""
+        qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
+        p = eq[N] if hom else eq[N] + self._pN
+        ps = [None] * (N + 1)
+        ps[N] = p
+        lts = [None] * N
+        for k in range(N - 1, -1, -1):
+            st = self.stages[k]
+            w = p if hom else p + st.w0
+            rhF = (er[k] if hom else er[k] + st.rt)[st.F]
+            lts[k] = st.Linv @ rhF + st.LB @ w
+            p = (eq[k] if hom else eq[k] + st.qt) + st.AclT @ w - st.KL @ rhF
+            ps[k] = p
+        x = np.zeros((N + 1, nx))
+        u = np.zeros((N, nu))
+        grad = np.zeros((N, nu))
+        if not hom:
+            x[0] = qp.x0
+        for k in range(N):
+            st = self.stages[k]
+            uk = u[k]
+            if not hom:
+                uk[st.X] = st.ub
+            uk[st.F] = -(st.KF @ x[k] + st.LinvT @ lts[k])
+            x[k + 1] = qp.A[k] @ x[k] + qp.B[k] @ uk
+            if not hom:
+                x[k + 1] += qp.b[k]
+            if st.X.size:
+                if hom:
+                    grad[k] = st.M @ uk + st.G @ x[k] + er[k] + qp.B[k].T @ ps[k + 1]
+                else:
+                    rh = er[k] + st.r0
+                    grad[k] = st.M @ uk + st.G @ x[k] + rh + qp.B[k].T @ (ps[k + 1] + st.Pb)
+        return x, u, grad
+
+    def sweep(self, ke: int, c: np.ndarray, d: np.ndarray):
+        """(l~_k for k <= ke, ref) of the homogeneous problem with gradient (c, d) at
+        stage ke.  ``ref`` = sum_k (||B_k|| ||p_k+1|| (or ||d_F|| at ke))^2 / min Ls_ii^2,
+        the size S_pp would have without cancellation: the scale of the dependency test."""
+        qp, N = self.qp, self.N
+        out = {}
+        ref = 0.0
+        if ke == N:
+            p, start = c, N - 1
+        else:
+            p, start = None, ke
+        for k in range(start, -1, -1):
+            st = self.stages[k]
+            if k == ke:
+                lt = _fwd(st.Ls, d[st.F])
+                lhat = float(np.sqrt(d[st.F] @ d[st.F]))
+                nxt = c - st.Kt.T @ lt
+            else:
+                lt = _fwd(st.Ls, qp.B[k][:, st.F].T @ p)
+                lhat = st.bn * float(np.sqrt(p @ p))
+                nxt = qp.A[k].T @ p - st.Kt.T @ lt
+            if st.F.size:
+                ref += lhat * lhat / st.dmin
+            out[k] = lt
+            p = nxt
+        return out, ref
+
+    # -- rows ----------------------------------------------------------------------------
+    def row_of(self, g: int, sigma: int):
+        """(stage, C row, D row) of sigma (C_g, D_g)."""
+        return int(self.gk[g]), sigma * self.gC[g], sigma * self.gD[g]
+
+    def pend_row(self, pend):
+        """(stage, c, d) of the pending row's (x, u) part, or None (slack-only)."""
+        kind = pend[0]
+        if kind == "box":
+            _, k, i, sg = pend
+            d = np.zeros(self.nu)
+            d[i] = sg
+            return k, np.zeros(self.nx), d
+        if kind == "c":
+            _, g, sg = pend
+            return self.row_of(g, sg)
+        _, g = pend  # slack bound
+        cs = int(self.ws.cstate[g])
+        if abs(cs) == 2:
+            return self.row_of(g, -(1 if cs > 0 else -1))
+        return None
+
+    def h(self, g: int, sigma: int, x, u) -> float:
+        """sigma (c_g - beta) at (x, u)."""
+        k = int(self.gk[g])
+        c = self.gC[g] @ x[k] + (self.gD[g] @ u[k] if k < self.N else 0.0)
+        return float(sigma * (c - self.beta(g, sigma)))
+
+    def gval(self, g: int, x, u) -> float:
+        k = int(self.gk[g])
+        return float(self.gC[g] @ x[k] + (self.gD[g] @ u[k] if k < self.N else 0.0))
+
+    def gscale(self, g: int, x, u) -> float:
+        k = int(self.gk[g])
+        s = float(np.abs(self.gC[g]) @ np.abs(x[k]))
+        if k < self.N:
+            s += float(np.abs(self.gD[g]) @ np.abs(u[k]))
+        return s
+
+    # -- EQP(W) with a pending row --------------------------------------------------------
+    def _sweep_cached(self, key, row):
+        hit = self._sweeps.get(key)
+        if hit is None or hit[0] != self.version:
+            hit = (self.version, self.sweep(*row))
+            self._sweeps[key] = hit
+        return hit[1]
+
+    def _extras(self, rows, lams):
+        N = self.N
+        eq, er = np.zeros((N + 1, self.nx)), np.zeros((N, self.nu))
+        for (k, c, d), lam in zip(rows, lams):
+            eq[k] += lam * c
+            if k < N:
+                er[k] += lam * d
+        return eq, er
+
+    def eqp(self, pend=None, lam_p: float = 0.0) -> _Sol:
+        """EQP(W) with the pending row's multiplier fixed at lam_p.
+
+        The solution is affine in the multipliers, so it is assembled from passes
+        that depend only on the factors and E: y = y_base + y_E + lam_p dy, with
+        y_base the pass without multipliers, y_E the homogeneous pass of lam_E^0 =
+        S_EE^-1 r_E and dy the direction (the homogeneous pass of a_p + A_E' dlam_E)."""
+        self.factor()
+        qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
+        E = self.ws.E
+        m = len(E)
+        if m > self.max_active:
+            raise _Fail
+        sig = [1 if self.ws.cstate[g] > 0 else -1 for g in E]
+        rows = [self.row_of(g, sg) for g, sg in zip(E, sig)]
+        sws = [self._sweep_cached(("g", g, sg), r) for g, sg, r in zip(E, sig, rows)]
+        sw = [a for a, _ in sws]
+        refs = [max(b, 0.0) for _, b in sws]
+        prow = self.pend_row(pend) if pend is not None else None
+        swp, refp = self.sweep(*prow) if prow is not None else ({}, 0.0)
+
+        def dot(a: dict, b: dict) -> float:
+            return float(sum(a[k] @ b[k] for k in a if k in b))
+
+        if self._base is None or self._base[0] != self.version:
+            zq, zr = np.zeros((N + 1, nx)), np.zeros((N, nu))
+            self._base = (self.version, self.run_pass(zq, zr, hom=False))
+        xb, ubase, gb = self._base[1]
+        if m == 0:
+            L = np.zeros((0, 0))
+            lamE0 = np.zeros(0)
+            xc, uc, gc = xb, ubase, gb
+        else:
+            ckey = (self.version, tuple(E), tuple(sig))
+            if self._corr is None or self._corr[0] != ckey:
+                S = np.array([[dot(a, b) for b in sw] for a in sw]).reshape(m, m)
+                rE = np.array([self.h(g, sg, xb, ubase) for g, sg in zip(E, sig)], dtype=float)
+                # Cholesky of S_EE in E order; a dependent row is reported
+                L = np.zeros((m, m))
+                for j in range(m):
+                    piv = S[j, j] - L[j, :j] @ L[j, :j]
+                    if not piv > DEP_FACTOR * EPS * max(S[j, j], refs[j]):
+                        return _Sol(xb, ubase, np.zeros((N, nu)), np.zeros(m), dependent=j)
+                    L[j, j] = np.sqrt(piv)
+                    for i in range(j + 1, m):
+                        L[i, j] = (S[i, j] - L[i, :j] @ L[j, :j]) / L[j, j]
+                lamE0 = _bwd(L, _fwd(L, rE))
+                dx, du, dg = self.run_pass(*self._extras(rows, lamE0), hom=True)
+                self._corr = (ckey, L, lamE0, (xb + dx, ubase + du, gb + dg))
+            _, L, lamE0, (xc, uc, gc) = self._corr
+        if pend is None:
+            return _Sol(xc, uc, gc, lamE0)
+        # the pending row: Schur pivot, multiplier rates, direction, violation
+        SEp = np.array([dot(a, swp) for a in sw]) if m else np.zeros(0)
+        v = _fwd(L, SEp) if m else np.zeros(0)
+        dlamE = -_bwd(L, v) if m else np.zeros(0)
+        spp = dot(swp, swp)
+        kind = pend[0]
+        g = pend[1] if kind != "box" else -1
+        slack_piv = 0.0
+        if kind in ("c", "sb") and int(self.ws.cstate[g]) == 3:
+            slack_piv = 1.0 / self.gZ[g]
+        if prow is not None:
+            eq, er = self._extras(rows + [prow], list(dlamE) + [1.0])
+            ddx, ddu, ddg = self.run_pass(eq, er, hom=True)
+        else:
+            ddx, ddu, ddg = np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nu))
+        x, u, grad = xc + lam_p * ddx, uc + lam_p * ddu, gc + lam_p * ddg
+        sol = _Sol(x, u, grad, lamE0 + lam_p * dlamE)
+        sol.pivot = spp - float(v @ v) + slack_piv
+        sol.dependent_p = not (sol.pivot > DEP_FACTOR * EPS * (max(spp, refp) + slack_piv))
+        sol.dlamE = dlamE
+        sol.dx, sol.du, sol.dgrad = ddx, ddu, ddg
+        if kind == "box":
+            _, k, i, sg = pend
+            bound = qp.lbu[k, i] if sg < 0 else qp.ubu[k, i]
+            sol.viol = float(sg * (u[k, i] - bound))
+        elif kind == "c":
+            _, g, sg = pend
+            sol.viol = self.h(g, sg, x, u)
+            if int(self.ws.cstate[g]) == 3:
+                sol.viol -= (lam_p - self.gz[g]) / self.gZ[g]
+        else:
+            cs = int(self.ws.cstate[g])
+            if abs(cs) == 2:
+                sol.viol = -self.h(g, 1 if cs > 0 else -1, x, u)
+            else:
+                sol.viol = (self.gz[g] - lam_p) / self.gZ[g]
+        return sol
+
+    # -- members of W: multipliers, rates -------------------------------------------------
+    def members(self, sol: _Sol, pend=None, lam_p: float = 0.0):
+        """[(kind, index, lam, rate)] of the rows of W that may leave it, in scan order.
+
+        kind: "box" (index (k, i)), "c" (a Schur row or a penalised row, index g),
+        "sb" (the slack bound of soft row g)."""
+        N = self.N
+        out = []
+        posE = {g: j for j, g in enumerate(self.ws.E)}
+        have_dir = pend is not None
+        for k in range(N + 1):
+            if k < N:
+                for i in range(self.nu):
+                    st = int(self.ws.ustate[k, i])
+                    if st == 0 or self.ueq[k, i]:
+                        continue
+                    lam = -st * sol.grad[k, i]
+                    rate = -st * sol.dgrad[k, i] if have_dir else 0.0
+                    out.append(("box", (k, i), float(lam), float(rate)))
+            for g in self.rows_at(k):
+                cs = int(self.ws.cstate[g])
+                soft = bool(self.gsoft[g])
+                own_c = have_dir and pend[0] == "c" and pend[1] == g
+                own_sb = have_dir and pend[0] == "sb" and pend[1] == g
+                if abs(cs) == 1:
+                    j = posE[g]
+                    lam = float(sol.lamE[j])
+                    rate = float(sol.dlamE[j]) if have_dir else 0.0
+                    if not self.geq[g]:
+                        out.append(("c", g, lam, rate))
+                    if soft:
+                        out.append(("sb", g, float(self.gz[g]) - lam, -rate))
+                elif abs(cs) == 2:
+                    sg = 1 if cs > 0 else -1
+                    hv = self.h(g, sg, sol.x, sol.u)
+                    lam = float(self.gz[g] + self.gZ[g] * hv - (lam_p if own_sb else 0.0))
+                    rate = 0.0
+                    if have_dir:
+                        kk = int(self.gk[g])
+                        dh = sg * (self.gC[g] @ sol.dx[kk])
+                        if kk < N:
+                            dh += sg * (self.gD[g] @ sol.du[kk])
+                        rate = float(self.gZ[g] * dh - (1.0 if own_sb else 0.0))
+                    out.append(("c", g, lam, rate))
+                elif cs == 0 and soft:
+                    lam = float(self.gz[g] - (lam_p if own_c else 0.0))
+                    out.append(("sb", g, lam, -1.0 if own_c else 0.0))
+        return out
+
+    def drop(self, kind, idx) -> None:
+        ws = self.ws
+        if kind == "box":
+            ws.ustate[idx] = 0
+            return
+        g = idx
+        cs = int(ws.cstate[g])
+        if kind == "c":
+            if abs(cs) == 1:
+                ws.cstate[g] = 0
+                ws.E.remove(g)
+            else:  # penalised -> transient
+                ws.cstate[g] = 3
+        else:  # slack bound leaves
+            if abs(cs) == 1:
+                ws.cstate[g] = 2 * cs
+                ws.E.remove(g)
+            else:  # 0 with its c-side pending
+                ws.cstate[g] = 3
+
+    def add(self, pend) -> None:
+        ws = self.ws
+        if pend[0] == "box":
+            _, k, i, sg = pend
+            ws.ustate[k, i] = sg
+            return
+        if pend[0] == "c":
+            _, g, sg = pend
+            if int(ws.cstate[g]) == 3:
+                ws.cstate[g] = 2 * sg
+            else:
+                ws.cstate[g] = sg
+                ws.E.append(g)
+            return
+        _, g = pend
+        cs = int(ws.cstate[g])
+        if abs(cs) == 2:
+            ws.cstate[g] = cs // 2
+            ws.E.append(g)
+        else:
+            ws.cstate[g] = 0
+
+    # -- the most violated row -------------------------------------------------------------
+    def most_violated(self, sol: _Sol):
+        """The pending row: the largest violation / ||(C_j, D_j)|| (box rows: the
+        violation), over the rows outside W, first in scan order on ties.  Scan
+        order: stage by stage, the stage's inputs, then its rows (each: slack
+        bound, lower side, upper side); the terminal rows last."""
+        qp, N, nu = self.qp, self.N, self.nu
+        tolf = TOL_FACTOR * EPS
+        x, u = sol.x, sol.u
+        ws = self.ws
+        # box rows
+        lo, hi = qp.lbu, qp.ubu
+        free = ws.ustate == 0
+        vlo = np.where(free & (u < lo), lo - u, 0.0)
+        vhi = np.where(free & (u > hi), u - hi, 0.0)
+        blo = vlo > tolf * (np.abs(lo) + np.abs(u))
+        bhi = vhi > tolf * (np.abs(hi) + np.abs(u))
+        vbox = np.where(blo, vlo, np.where(bhi, vhi, 0.0))
+        # general rows
+        gk = self.gk
+        ku = np.minimum(gk, N - 1)
+        xg, ug = x[gk], u[ku]
+        cval = np.sum(self.gC * xg, axis=1) + np.sum(self.gD * ug, axis=1)
+        sc = np.abs(self.gC) * np.abs(xg)
+        sc = np.sum(sc, axis=1) + np.sum(np.abs(self.gD) * np.abs(ug), axis=1)
+        cs = ws.cstate.astype(int)
+        nrm = self.gnorm
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(cs == 3, -self.gz / np.where(self.gZ > 0, self.gZ, 1.0), 0.0)
+            vsb = np.zeros(self.ng)
+            pen = np.abs(cs) == 2
+            sgp = np.where(cs > 0, 1.0, -1.0)
+            bet = np.where(cs > 0, self.guc, self.glc)
+            hp = np.where(pen, sgp * (cval - bet), 0.0)
+            ok = pen & (-hp > tolf * (sc + np.abs(np.where(pen, bet, 0.0))))
+            vsb = np.where(ok, -hp / nrm, vsb)
+            tr = cs == 3
+            ok3 = tr & (-s > tolf * np.abs(s))
+            vsb = np.where(ok3, -s / nrm, vsb)
+            cand = (cs == 0) | tr
+            vl = np.where(cand & np.isfinite(self.glc), (self.glc - cval) - s, 0.0)
+            vu = np.where(cand & np.isfinite(self.guc), (cval - self.guc) - s, 0.0)
+            alc = np.abs(np.where(np.isfinite(self.glc), self.glc, 0.0))
+            auc = np.abs(np.where(np.isfinite(self.guc), self.guc, 0.0))
+            okl = vl > tolf * (sc + alc + np.abs(s))
+            oku = vu > tolf * (sc + auc + np.abs(s))
+            vl = np.where(okl, vl / nrm, 0.0)
+            vu = np.where(oku, vu / nrm, 0.0)
+        nc = qp.nc
+        rows3 = np.stack([vsb, vl, vu], axis=1)  # (ng, 3)
+        stage_part = rows3[: N * nc].reshape(N, nc * 3)
+        scan = np.concatenate(
+            [np.concatenate([vbox, stage_part], axis=1).reshape(-1), rows3[N * nc :].reshape(-1)]
+        )
+        j = int(np.argmax(scan)) if scan.size else 0
+        if scan.size == 0 or not scan[j] > 0.0:
+            return None
+        width = nu + 3 * nc
+        if j < N * width:
+            k, r = divmod(j, width)
+            if r < nu:
+                return ("box", k, r, -1 if blo[k, r] else 1)
+            g, slot = divmod(r - nu, 3)
+            g += k * nc
+        else:
+            g, slot = divmod(j - N * width, 3)
+            g += N * nc
+        if slot == 0:
+            return ("sb", g)
+        return ("c", g, -1 if slot == 1 else 1)
+
+    # -- outputs --------------------------------------------------------------------------
+    def result(self, sol: _Sol | None, status: int) -> OCPResult:
+        qp, N = self.qp, self.N
+        ws = self.ws
+        u = np.zeros((N, self.nu)) if sol is None else sol.u.copy()
+        if not np.all(np.isfinite(u)):
+            u = np.zeros((N, self.nu))
+        u = np.minimum(np.maximum(u, qp.lbu), qp.ubu)
+        if status == OK:
+            x = sol.x.copy()
+            u[ws.ustate < 0] = qp.lbu[ws.ustate < 0]
+            u[ws.ustate > 0] = qp.ubu[ws.ustate > 0]
+        else:
+            x = simulate(qp, u)
+        if not np.all(np.isfinite(x)):
+            x = np.zeros_like(x)
+        s = np.zeros(self.ng)
+        lam_u = np.zeros((N, self.nu))
+        lam_c = np.zeros(self.ng)
+        if sol is not None and status == OK:
+            for k in range(N):
+                for i in range(self.nu):
+                    if ws.ustate[k, i] != 0:
+                        lam_u[k, i] = -sol.grad[k, i]
+            for j, g in enumerate(ws.E):
+                lam_c[g] = (1 if ws.cstate[g] > 0 else -1) * sol.lamE[j]
+            for g in range(self.ng):
+                cs = int(ws.cstate[g])
+                if abs(cs) == 2:
+                    sg = 1 if cs > 0 else -1
+                    s[g] = self.h(g, sg, x, u)
+                    lam_c[g] = sg * (self.gz[g] + self.gZ[g] * s[g])
+        out_ws = ws.copy()
+        out_ws.u = u.copy()
+        out_ws.x = x.copy()
+        out_ws.warm = status != SOLVER_FAILED
+        if status == SOLVER_FAILED:
+            out_ws = init_state(N, self.nx, self.nu, qp.nc, qp.ncN)
+        return OCPResult(u, x, s, lam_u, lam_c, status, self.it, out_ws)
+
+    # -- the method ------------------------------------------------------------------------
+    def run(self) -> OCPResult:
+        tolf = TOL_FACTOR * EPS
+        sol = None
+        try:
+            # warm start: dual feasibility by rounds of drops
+            while True:
+                sol = self.eqp()
+                if sol.dependent >= 0:
+                    if self.it >= self.max_iter:
+                        return self.result(sol, MAX_ITER)
+                    self.drop("c", self.ws.E[sol.dependent])
+                    self.it += 1
+                    continue
+                mem = self.members(sol)
+                scale = max([abs(m[2]) for m in mem], default=0.0)
+                wrong = [m for m in mem if m[2] < -tolf * scale]
+                if not wrong:
+                    break
+                if self.it >= self.max_iter:
+                    return self.result(sol, MAX_ITER)
+                for kind, idx, _, _ in wrong:
+                    if kind == "sb" and abs(int(self.ws.cstate[idx])) == 0:
+                        continue  # cannot happen (lam = z >= 0)
+                    self.drop(kind, idx)
+                self.it += 1
+            # Goldfarb-Idnani
+            while True:
+                pend = self.most_violated(sol)
+                if pend is None:
+                    return self.result(sol, OK)
+                lam_p = 0.0
+                while True:
+                    psol = self.eqp(pend, lam_p)
+                    if psol.dependent >= 0:
+                        # numerically dependent Schur rows: drop one (a safeguard)
+                        if self.it >= self.max_iter:
+                            return self.result(psol, MAX_ITER)
+                        self.drop("c", self.ws.E[psol.dependent])
+                        self.it += 1
+                        continue
+                    if self.it >= self.max_iter:
+                        return self.result(psol, MAX_ITER)
+                    self.it += 1
+                    mem = self.members(psol, pend, lam_p)
+                    rscale = max([abs(m[3]) for m in mem], default=0.0)
+                    t_d, block = np.inf, None
+                    for kind, idx, lam, rate in mem:
+                        if rate < -tolf * rscale:
+                            t = max(lam, 0.0) / -rate
+                            if t < t_d:
+                                t_d, block = t, (kind, idx)
+                    t_f = np.inf
+                    if not psol.dependent_p:
+                        t_f = max(psol.viol, 0.0) / psol.pivot
+                    if block is None and not np.isfinite(t_f):
+                        return self.result(psol, INFEASIBLE)
+                    if t_f <= t_d:
+                        self.add(pend)
+                        break
+                    lam_p += t_d
+                    self.drop(*block)
+                sol = self.eqp()
+                while sol.dependent >= 0:  # (a safeguard against round-off)
+                    if self.it >= self.max_iter:
+                        return self.result(sol, MAX_ITER)
+                    self.drop("c", self.ws.E[sol.dependent])
+                    self.it += 1
+                    sol = self.eqp()
+        except _Fail:
+            return self.result(sol, SOLVER_FAILED)
+
+
+def _checks(qp: OCPQP) -> bool:
+    """The C's input checks (True = valid)."""
+    fin = [qp.A, qp.B, qp.b, qp.Q, qp.q, qp.R, qp.r, qp.P, qp.p, qp.x0, qp.lbu, qp.ubu]
+    fin += [qp.C, qp.D, qp.CN, qp.z, qp.Z, qp.zN, qp.ZN]
+    if not all(np.all(np.isfinite(a)) for a in fin):
+        return False
+    if np.any(qp.lbu > qp.ubu):
+        return False
+    for lc, uc, soft, z, Z in (
+        (qp.lc, qp.uc, qp.soft, qp.z, qp.Z),
+        (qp.lcN, qp.ucN, qp.softN, qp.zN, qp.ZN),
+    ):
+        if np.any(np.isnan(lc)) or np.any(np.isnan(uc)):
+            return False
+        if np.any(lc > uc) or np.any(lc == np.inf) or np.any(uc == -np.inf):
+            return False
+        if np.any(soft & ((z < 0) | ~(Z > 0))):
+            return False
+    return True
+
+
+def _safe_u(lbu: np.ndarray, ubu: np.ndarray) -> np.ndarray:
+    lo, hi = np.asarray(lbu, float), np.asarray(ubu, float)
+    flo, fhi = np.isfinite(lo), np.isfinite(hi)
+    u = np.zeros(lo.shape)
+    ok = flo & fhi & (lo <= hi)
+    u[ok] = np.minimum(np.maximum(0.0, lo[ok]), hi[ok])
+    u[~ok & flo] = lo[~ok & flo]
+    u[~ok & ~flo & fhi] = hi[~ok & ~flo & fhi]
+    return u
+
+
+def solve(
+    qp: OCPQP,
+    ws: WorkingSet | None = None,
+    max_iter: int | None = None,
+    max_active: int | None = None,
+) -> OCPResult:
+    """Solve the OCP QP (see the module docstring); the arguments mirror ``..._ocp_solve``.
+
+    ``ws``: a :class:`WorkingSet` (warm when ``.warm``; not modified) or None
+    (cold).  ``max_iter`` defaults to :func:`default_max_iter`; ``max_active``
+    (the C's SE23_OCP_MAX_ACTIVE, the capacity of the Schur set E) to N nu.
+    """
+    if not isinstance(qp, OCPQP):
+        raise ConfigError("solve.qp", "an OCPQP", type(qp).__name__)
+    N, nx, nu, nc, ncN = qp.N, qp.nx, qp.nu, qp.nc, qp.ncN
+    if max_iter is None:
+        max_iter = default_max_iter(N, nu, nc, ncN)
+    if max_active is None:
+        max_active = N * nu
+    cold = init_state(N, nx, nu, nc, ncN)
+    if ws is not None and (
+        ws.ustate.shape != (N, nu) or ws.cstate.shape != (N * nc + ncN,) or not ws.warm
+    ):
+        ws = None
+    if not _checks(qp) or int(max_iter) < 0:
+        u = _safe_u(qp.lbu, qp.ubu)
+        keep = cold if ws is None else ws.copy()
+        return OCPResult(
+            u, np.zeros((N + 1, nx)), np.zeros(qp.ng), np.zeros((N, nu)), np.zeros(qp.ng),
+            INVALID_INPUT, 0, keep,
+        )  # fmt: skip
+    w = cold if ws is None else ws.copy()
+    # sanitise: fixed inputs sit at lbu; transient rows start inactive; E = the +-1 rows
+    w.ustate[(qp.lbu == qp.ubu)] = -1
+    w.cstate[w.cstate == 3] = 0
+    _, _, _, lcg, ucg, softg, _, _ = qp.rows()
+    bad = ((w.cstate < 0) & ~np.isfinite(lcg)) | ((w.cstate > 0) & ~np.isfinite(ucg))
+    bad |= (np.abs(w.cstate) == 2) & ~softg
+    w.cstate[bad] = 0
+    E = [g for g in w.E if abs(int(w.cstate[g])) == 1]
+    E += [g for g in range(w.cstate.size) if abs(int(w.cstate[g])) == 1 and g not in E]
+    w.E = E
+    return _Solver(qp, w, int(max_iter), int(max_active)).run()
