@@ -84,7 +84,8 @@ Statuses are the C codes (``se23_types.h``): OK = 0, MAX_ITER = 1,
 INVALID_INPUT = 2 (a non-finite entry -- lc / uc may be -inf / +inf --, lbu >
 ubu, lc > uc, lc = +inf, uc = -inf, a soft row with z < 0 or Z <= 0,
 max_iter < 0), SOLVER_FAILED = 3 (a bad Riccati pivot; more than
-``max_active`` rows in E), INFEASIBLE = 4 (hard rows that cannot be met).  u is
+``max_active`` rows in E; u = clip(0), the working set turns cold), INFEASIBLE =
+4 (hard rows that cannot be met; u = the iterate's inputs clipped).  u is
 always finite and within [lbu, ubu] (INVALID_INPUT: clip(0) where the box is
 valid, else a finite bound, else 0; x = 0).
 
@@ -513,7 +514,6 @@ def _bwd(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 class _Stage:
     """Riccati factors of one stage (the C keeps the same arrays) and what a pass needs."""
 
-    key: bytes
     PB: np.ndarray  # (nx, nu) P_{k+1} B_k
     Pb: np.ndarray  # (nx,) P_{k+1} b_k
     M: np.ndarray  # (nu, nu) R~ + B'P B
@@ -570,6 +570,15 @@ class _Solver:
         self.gnorm = np.sqrt(np.sum(self.gC**2, axis=1) + np.sum(self.gD**2, axis=1))
         self.gnorm = np.where(self.gnorm > 0, self.gnorm, 1.0)
         self.ueq = qp.lbu == qp.ubu
+        # constants of the violation scan
+        self._ku = np.minimum(self.gk, self.N - 1)
+        self._aC, self._aD = np.abs(self.gC), np.abs(self.gD)
+        self._flc, self._fuc = np.isfinite(self.glc), np.isfinite(self.guc)
+        self._lc0 = np.where(self._flc, self.glc, 0.0)
+        self._uc0 = np.where(self._fuc, self.guc, 0.0)
+        self._alc, self._auc = np.abs(self._lc0), np.abs(self._uc0)
+        Zs = np.where(self.gZ > 0, self.gZ, 1.0)
+        self._s3 = np.where(self.gsoft, -self.gz / Zs, 0.0)  # the transient slack -z/Z
         self.max_iter = max_iter
         self.max_active = max_active
         self.ws = ws
@@ -577,7 +586,7 @@ class _Solver:
         self.it = 0
         # caches (the twin's speed only; keyed by the factor version)
         self.version = 0
-        self._bumped = False
+        self.kdirty = self.N  # the highest stage whose factors are stale (-1: none)
         self._sweeps: dict = {}
         self._base = None
         self._corr = None
@@ -589,16 +598,6 @@ class _Solver:
 
     def beta(self, g: int, sigma: int) -> float:
         return float(self.glc[g] if sigma < 0 else self.guc[g])
-
-    def stage_key(self, k: int, pen=None) -> bytes:
-        """What stage k's factors depend on besides P_{k+1}: its box states and the
-        states of its penalised rows."""
-        if pen is None:
-            cs = self.ws.cstate
-            pen = np.where(np.abs(cs) == 2, cs, 0)
-        r = self.rows_at(k)
-        head = self.ws.ustate[k].tobytes() if k < self.N else b"N"
-        return head + pen[r.start : r.stop].tobytes()
 
     def rows_at(self, k: int):
         qp = self.qp
@@ -627,32 +626,22 @@ class _Solver:
 
     # -- Riccati factorisation (cached per stage) --------------------------------------
     def factor(self) -> None:
+        """Recompute the factors of the stages <= kdirty (all when it is N: the
+        terminal cost changed); a change at stage k leaves stages > k alone."""
         qp = self.qp
         N = self.N
-        cs = self.ws.cstate
-        pen = np.where(np.abs(cs) == 2, cs, 0)
-        keyN = self.stage_key(N, pen)
-        dirty = getattr(self, "_keyN", None) != keyN
-        if dirty:
+        kd = self.kdirty
+        if kd < 0:
+            return
+        self.version += 1
+        self.kdirty = -1
+        if kd >= N:
             dQN, _, _, dqN, _ = self.penalty(N)
             self._PN = qp.P + dQN
             self._pN = qp.p + dqN
-        self._keyN = keyN
-        self._bumped = False
-        if dirty:
-            self.version += 1
-            self._bumped = True
-        P = self._PN
-        for k in range(N - 1, -1, -1):
-            key = self.stage_key(k, pen)
-            st = self.stages[k]
-            if not dirty and st is not None and st.key == key:
-                P = st.P
-                continue
-            if not self._bumped:
-                self.version += 1
-                self._bumped = True
-            dirty = True
+            kd = N - 1
+        P = self._PN if kd == N - 1 else self.stages[kd + 1].P
+        for k in range(kd, -1, -1):
             A, B, b = qp.A[k], qp.B[k], qp.b[k]
             dQ, S, dR, dq, dr = self.penalty(k)
             PB = P @ B
@@ -677,7 +666,7 @@ class _Solver:
             BFt = B[:, F].T
             LB = Linv @ BFt
             self.stages[k] = _Stage(
-                key, PB, Pb, M, G, F, X, Ls, Kt, Pk, bn, dmin, ub, qt, rt, w0, Linv, BFt,
+                PB, Pb, M, G, F, X, Ls, Kt, Pk, bn, dmin, ub, qt, rt, w0, Linv, BFt,
                 qp.r[k] + dr, LB, A.T - Kt.T @ LB, Kt.T @ Linv, Linv.T @ Kt, Linv.T,
             )  # fmt: skip
             P = Pk
@@ -872,10 +861,15 @@ class _Solver:
             ddx, ddu, ddg = self.run_pass(eq, er, hom=True)
         else:
             ddx, ddu, ddg = np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N, nu))
-        x, u, grad = xc + lam_p * ddx, uc + lam_p * ddu, gc + lam_p * ddg
+        pivot = spp - float(v @ v) + slack_piv
+        dependent_p = not (pivot > DEP_FACTOR * EPS * (max(spp, refp) + slack_piv))
+        # a dependent pending row does not move the primal iterate (its direction is
+        # zero up to round-off, which lam_p would amplify); the multipliers move
+        lp = 0.0 if dependent_p else lam_p
+        x, u, grad = xc + lp * ddx, uc + lp * ddu, gc + lam_p * ddg
         sol = _Sol(x, u, grad, lamE0 + lam_p * dlamE)
-        sol.pivot = spp - float(v @ v) + slack_piv
-        sol.dependent_p = not (sol.pivot > DEP_FACTOR * EPS * (max(spp, refp) + slack_piv))
+        sol.pivot = pivot
+        sol.dependent_p = dependent_p
         sol.dlamE = dlamE
         sol.dx, sol.du, sol.dgrad = ddx, ddu, ddg
         if kind == "box":
@@ -944,10 +938,14 @@ class _Solver:
                     out.append(("sb", g, lam, -1.0 if own_c else 0.0))
         return out
 
+    def _touch(self, g: int) -> None:
+        self.kdirty = max(self.kdirty, int(self.gk[g]))
+
     def drop(self, kind, idx) -> None:
         ws = self.ws
         if kind == "box":
             ws.ustate[idx] = 0
+            self.kdirty = max(self.kdirty, idx[0])
             return
         g = idx
         cs = int(ws.cstate[g])
@@ -957,10 +955,12 @@ class _Solver:
                 ws.E.remove(g)
             else:  # penalised -> transient
                 ws.cstate[g] = 3
+                self._touch(g)
         else:  # slack bound leaves
             if abs(cs) == 1:
                 ws.cstate[g] = 2 * cs
                 ws.E.remove(g)
+                self._touch(g)
             else:  # 0 with its c-side pending
                 ws.cstate[g] = 3
 
@@ -969,11 +969,13 @@ class _Solver:
         if pend[0] == "box":
             _, k, i, sg = pend
             ws.ustate[k, i] = sg
+            self.kdirty = max(self.kdirty, k)
             return
         if pend[0] == "c":
             _, g, sg = pend
             if int(ws.cstate[g]) == 3:
                 ws.cstate[g] = 2 * sg
+                self._touch(g)
             else:
                 ws.cstate[g] = sg
                 ws.E.append(g)
@@ -983,8 +985,18 @@ class _Solver:
         if abs(cs) == 2:
             ws.cstate[g] = cs // 2
             ws.E.append(g)
+            self._touch(g)
         else:
             ws.cstate[g] = 0
+
+    def forcing(self, pend, sol: _Sol) -> float:
+        """The size of the direction's forcing, ||a_p|| + sum_e |dlam_e| ||a_e||: the
+        scale of the multiplier rates (the blocking test ignores rates below
+        TOL_FACTOR eps of it, round-off of a zero rate)."""
+        f = 1.0 if pend[0] == "box" else float(self.gnorm[pend[1]])
+        for j, g in enumerate(self.ws.E):
+            f += abs(float(sol.dlamE[j])) * float(self.gnorm[g])
+        return f
 
     # -- the most violated row -------------------------------------------------------------
     def most_violated(self, sol: _Sol):
@@ -1005,35 +1017,29 @@ class _Solver:
         bhi = vhi > tolf * (np.abs(hi) + np.abs(u))
         vbox = np.where(blo, vlo, np.where(bhi, vhi, 0.0))
         # general rows
-        gk = self.gk
-        ku = np.minimum(gk, N - 1)
-        xg, ug = x[gk], u[ku]
-        cval = np.sum(self.gC * xg, axis=1) + np.sum(self.gD * ug, axis=1)
-        sc = np.abs(self.gC) * np.abs(xg)
-        sc = np.sum(sc, axis=1) + np.sum(np.abs(self.gD) * np.abs(ug), axis=1)
-        cs = ws.cstate.astype(int)
+        xg, ug = x[self.gk], u[self._ku]
+        cval = np.einsum("ij,ij->i", self.gC, xg) + np.einsum("ij,ij->i", self.gD, ug)
+        sc = np.einsum("ij,ij->i", self._aC, np.abs(xg))
+        sc += np.einsum("ij,ij->i", self._aD, np.abs(ug))
+        cs = ws.cstate
         nrm = self.gnorm
-        with np.errstate(invalid="ignore", divide="ignore"):
-            s = np.where(cs == 3, -self.gz / np.where(self.gZ > 0, self.gZ, 1.0), 0.0)
-            vsb = np.zeros(self.ng)
-            pen = np.abs(cs) == 2
-            sgp = np.where(cs > 0, 1.0, -1.0)
-            bet = np.where(cs > 0, self.guc, self.glc)
-            hp = np.where(pen, sgp * (cval - bet), 0.0)
-            ok = pen & (-hp > tolf * (sc + np.abs(np.where(pen, bet, 0.0))))
+        pen = (cs == 2) | (cs == -2)
+        tr = cs == 3
+        s = np.where(tr, self._s3, 0.0)
+        vsb = np.zeros(self.ng)
+        if pen.any():
+            up = cs > 0
+            bet = np.where(up, self._uc0, self._lc0)
+            hp = np.where(up, cval - bet, bet - cval)
+            ok = pen & (-hp > tolf * (sc + np.abs(bet)))
             vsb = np.where(ok, -hp / nrm, vsb)
-            tr = cs == 3
-            ok3 = tr & (-s > tolf * np.abs(s))
-            vsb = np.where(ok3, -s / nrm, vsb)
-            cand = (cs == 0) | tr
-            vl = np.where(cand & np.isfinite(self.glc), (self.glc - cval) - s, 0.0)
-            vu = np.where(cand & np.isfinite(self.guc), (cval - self.guc) - s, 0.0)
-            alc = np.abs(np.where(np.isfinite(self.glc), self.glc, 0.0))
-            auc = np.abs(np.where(np.isfinite(self.guc), self.guc, 0.0))
-            okl = vl > tolf * (sc + alc + np.abs(s))
-            oku = vu > tolf * (sc + auc + np.abs(s))
-            vl = np.where(okl, vl / nrm, 0.0)
-            vu = np.where(oku, vu / nrm, 0.0)
+        if tr.any():
+            vsb = np.where(tr & (-s > tolf * np.abs(s)), -s / nrm, vsb)
+        cand = (cs == 0) | tr
+        vl = np.where(cand & self._flc, (self._lc0 - cval) - s, 0.0)
+        vu = np.where(cand & self._fuc, (cval - self._uc0) - s, 0.0)
+        vl = np.where(vl > tolf * (sc + self._alc + np.abs(s)), vl / nrm, 0.0)
+        vu = np.where(vu > tolf * (sc + self._auc + np.abs(s)), vu / nrm, 0.0)
         nc = qp.nc
         rows3 = np.stack([vsb, vl, vu], axis=1)  # (ng, 3)
         stage_part = rows3[: N * nc].reshape(N, nc * 3)
@@ -1142,7 +1148,9 @@ class _Solver:
                         return self.result(psol, MAX_ITER)
                     self.it += 1
                     mem = self.members(psol, pend, lam_p)
+                    # rates below TOL_FACTOR eps of the forcing's size are round-off
                     rscale = max([abs(m[3]) for m in mem], default=0.0)
+                    rscale = max(rscale, self.forcing(pend, psol))
                     t_d, block = np.inf, None
                     for kind, idx, lam, rate in mem:
                         if rate < -tolf * rscale:
@@ -1167,7 +1175,7 @@ class _Solver:
                     self.it += 1
                     sol = self.eqp()
         except _Fail:
-            return self.result(sol, SOLVER_FAILED)
+            return self.result(None, SOLVER_FAILED)
 
 
 def _checks(qp: OCPQP) -> bool:
