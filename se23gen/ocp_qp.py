@@ -66,6 +66,12 @@ Tolerances (eps of the scalar type, scale-relative): a box row is violated
 when sigma (u - bound) > TOL_FACTOR eps (|bound| + |u|), a general row when
 sigma (c - beta) - s > TOL_FACTOR eps (|beta| + |C||x| + |D||u| + |s|); a
 multiplier is of the wrong sign (warm start) below -TOL_FACTOR eps max|lam|;
+a multiplier rate blocks a step only below -TOL_FACTOR eps times the size of
+the direction's forcing (||a_p|| + sum |dlam_e| ||a_e||: smaller rates are the
+round-off of a zero rate); the pending row depends on W when its Schur pivot
+is <= DEP_FACTOR eps times the larger of S_pp and its uncancelled size (the
+sweep's sum of (||B_k|| ||p_k+1||)^2 / min Ls_ii^2), and then it does not move
+the primal iterate (its direction is round-off, which lam_p would amplify);
 a Riccati pivot L_jj^2 <= PIVOT_FACTOR eps M_jj fails (R + B'PB not positive
 definite on the free inputs: SOLVER_FAILED).
 
@@ -93,6 +99,45 @@ The C (``se23_ocp.c``) runs the same decisions (same working sets and
 iteration counts); its Riccati kernels are generated for the known sparsity
 of A_k, B_k (:mod:`se23gen.ocp_codegen`), so results agree to round-off, not
 bitwise.
+
+Measurements (``tests/ocp_callgrind.py``; callgrind instructions per solve,
+gcc 12 -O2, the project's ``mpc`` weights, nx = 12, nu = 4, Euler structure,
+closed loops of 40 steps on the circle, warm-started through shift; the
+condensed path is se23_mpc_condense + se23_qp_solve of the generated MPC at the
+same horizon, warm, on the same QPs).  Flops per stage: factorisation 2189
+(the dense 12 x 4 stage: 8628), pass 400, Schur sweep 208.
+
+==== ============================ ============ ============ ===========
+N    run                          this, cold   this, warm   condensed
+==== ============================ ============ ============ ===========
+10   quiet (no bound binds)           93 k          94 k        153 k
+20   quiet                           187 k         187 k        689 k
+50   quiet                           466 k         466 k      7 090 k
+100  quiet                           975 k         974 k     49 179 k
+10   box (thrust, rates saturate)  2 342 k         106 k        103 k
+20   box                           9 109 k         229 k        382 k
+50   box                          37 423 k         619 k      3 281 k
+100  box                         107 768 k       1 551 k     24 857 k
+10   box + xi_v rows (fixed)       4 287 k         290 k          -
+50   box + xi_v rows (fixed)     144 937 k       3 450 k          -
+100  box + xi_v rows (fixed)     664 291 k      78 932 k          -
+==== ============================ ============ ============ ===========
+
+(warm = mean over steps 2..40; the rows: soft, exact-penalty weight, xi_v <=
+xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N with the first step's xi_v(0);
+they bind over most of the horizon, with the bound moving along with xi_v(0)
+instead 8.0 M at N = 50.)  The cost
+of one pass is linear in N (quiet: 974 k / 466 k = 2.09 from N = 50 to 100);
+a warm step costs about one factorisation plus a few partial refactorisations
+(box: 0.5-0.7 working-set changes per step).  Two costs are not linear: a
+cold start with many bounds to add (one partial refactorisation per bound,
+O(N) bounds), and the Schur set: every factorisation change re-sweeps the m
+rows held as equalities and rebuilds S_EE, O(m N + m^2 N), so rows that bind
+over most of the horizon (m ~ N; the last three lines) cost O(N^2) and more
+per solve.  An interior-point method on the same kernels would pay one
+factorisation and two passes per iteration, ~10-12 iterations on these
+problems (Clarabel's counts at 1e-8: 7 quiet, 10.6 box, 12 rows at N = 50),
+about 6-7 M instructions per step at N = 50 for every run.
 """
 
 from __future__ import annotations

@@ -254,7 +254,6 @@ def measure(N: int, steps: int, work: Path) -> dict:
                 "mean_rest": float(np.mean(its[1:])),
                 "max_rest": int(np.max(its[1:])),
             },  # fmt: skip
-            "active_box_steps": int(sum(1 for qp, _, _ in probs if True)),
         }
         ir = callgrind(exe, data, "ocp", ["ocp_first", "ocp_rest"])
         run["ocp_Ir_first"] = ir["ocp_first"]

@@ -31,7 +31,7 @@ from se23gen.controllers.mpc import default_config, paper_config
 from se23gen.errors import ConfigError
 
 SEED = 20240613
-TOL = 1e-10  # C vs twin, relative to the bound range / the state size
+TOL = 1e-11  # C vs twin, relative to the bound range / the state size
 
 
 @pytest.fixture(scope="module")
