@@ -60,8 +60,14 @@ time too (seen on the 2-core VM this was measured on), so there it cannot
 separate a stall from slow code.  The garbage
 collector is frozen and disabled during the flight (a young-generation
 collection runs once a second).  A :class:`~firmware_bridge.safety.Watchdog`
-thread blocks the link's sends when the loop stalls past ``watchdog_s``, so
-a resumed loop cannot send a stale stream either.
+thread blocks the link's sends when the loop hangs past ``watchdog_s`` of
+watched time, so a resumed loop cannot send a stale stream either; a stall of
+the whole machine or process (the watcher was stopped too, or hypervisor
+steal explains the gap) is counted in the summary (``stalls``) and the stream
+goes on.  The timeouts that wait on the autopilot (heartbeat, parameters,
+pose, mode and arming confirmation) count only the time in which the loop ran
+(:class:`~firmware_bridge.safety.LiveClock`), so "no valid pose within 5 s"
+means the pose source or the link failed, not that the machine stalled.
 
 At exit: a summary (cycles, send-interval p50/p99/p99.9/max, missed deadlines,
 solve time p50/p99/max of the controller under test (the track phase; the
@@ -151,6 +157,9 @@ _NCOL = len(LOG_COLUMNS)
 _COL = {c: i for i, c in enumerate(LOG_COLUMNS)}
 #: Pre-flight: the controller's step (p90 of 50 timed steps) must fit in this share of a period.
 PREFLIGHT_STEP_FRAC = 0.5
+#: A cycle-to-cycle gap counts towards the peer-wait timeouts up to this many periods
+#: (at least 20 ms); a longer gap is the companion's own stall (sf.LiveClock).
+LIVE_GAP_CAP_PERIODS = 4
 _E3 = np.array([0.0, 0.0, 1.0])
 
 
@@ -510,7 +519,18 @@ class Companion:
         self.failsafes = sf.FailsafeCounter()
         shift = max(3 * self.period, (self.ctrl.n_stages - 1) * self.ctrl.window_step)
         self.ladder = sf.FallbackLadder(shift_s=shift, hover_s=1.0)
-        self.watchdog = sf.Watchdog(cfg.watchdog_s, self._on_watchdog, clock=self.clock.now)
+        # hypervisor steal only on the real clock (a manual clock's flight stays deterministic)
+        steal = sf.machine_steal_s if getattr(self.clock, "kind", "") == "monotonic" else None
+        self.watchdog = sf.Watchdog(
+            cfg.watchdog_s,
+            self._on_watchdog,
+            clock=self.clock.now,
+            steal=steal,
+            on_stall=self._on_stall,
+        )
+        # the peer-wait timeouts count only time in which this loop ran (sf.LiveClock)
+        self.live = sf.LiveClock(cap_s=max(LIVE_GAP_CAP_PERIODS * self.period, 0.02), steal=steal)
+        self.live_at_state = 0.0
         self.thrust_map = None
         self.mission: Mission | None = None
         self.fence: sf.Geofence | None = None
@@ -608,6 +628,7 @@ class Companion:
         if s != self.state:
             self.state = s
             self.t_state = now
+            self.live_at_state = self.live.t
             if why:
                 self._say(f"{STATE_NAMES[s]}: {why}")
 
@@ -622,6 +643,21 @@ class Companion:
     def _on_watchdog(self, gap: float) -> None:
         # called from the watchdog thread or the loop: only flags and blocks sends
         self.link.block_sends()
+
+    def _on_stall(self, gap: float) -> None:
+        # called from the loop (Watchdog.kick): the machine or this process stopped
+        self._say(
+            f"stall: the loop did not run for {gap * 1e3:.0f} ms (the machine or this "
+            "process was stopped, not the loop hung); counted, stream kept"
+        )
+
+    def _waited(self) -> float:
+        """Time in the current state during which the loop ran (s): see sf.LiveClock."""
+        return self.live.t - self.live_at_state
+
+    def _stall_note(self) -> str:
+        x = self.live.excluded_s
+        return f"; {x:.1f} s of machine stall not counted" if x >= 0.05 else ""
 
     # ---- handlers (receive path: never raise, validate everything) --------------------
 
@@ -913,10 +949,12 @@ class Companion:
                     )
             self._set_state(WAIT_POSE, now)
             return
-        if now - self.t_state > self.cfg.param_timeout_s:
+        if self._waited() > self.cfg.param_timeout_s:
             self._abort(
                 now,
-                f"parameters not read within {self.cfg.param_timeout_s:g} s: " + ", ".join(missing),
+                f"parameters not read within {self.cfg.param_timeout_s:g} s: "
+                + ", ".join(missing)
+                + self._stall_note(),
             )
             return
         if now >= self.t_next_param:
@@ -1013,11 +1051,15 @@ class Companion:
         if self.t_boot is None:
             self.t_boot = now
             self.t_state = now
-        # stalled loop: the watchdog's verdict (armed only while streaming)
+        self.live.advance(now)
+        # hung loop: the watchdog's verdict (armed only while streaming)
         if self.state in STREAMING and not self.watchdog.armed:
             self.watchdog.arm()
         if self.watchdog.check(now) and self.state not in (STOPPED, DONE, ABORTED):
-            self.exit_reason = f"watchdog: loop stalled {self.watchdog.trip_gap * 1e3:.0f} ms"
+            self.exit_reason = (
+                f"watchdog: loop hung {self.watchdog.trip_gap * 1e3:.0f} ms "
+                "(watched time, less steal)"
+            )
             self.exit_code = 4
             self._set_state(STOPPED, now, self.exit_reason + "; stream stopped")
         self.watchdog.kick()
@@ -1041,11 +1083,11 @@ class Companion:
             if self.autopilot is not None:
                 self._say(f"autopilot {self.autopilot} at {self.target[0]}/{self.target[1]}")
                 self._set_state(PARAMS, now)
-            elif now - self.t_state > cfg.heartbeat_timeout_s:
+            elif self._waited() > cfg.heartbeat_timeout_s:
                 self._abort(
                     now,
                     f"no HEARTBEAT from {self.target[0]}/{self.target[1]} within "
-                    f"{cfg.heartbeat_timeout_s:g} s",
+                    f"{cfg.heartbeat_timeout_s:g} s{self._stall_note()}",
                 )
         elif st == PARAMS:
             self._params_step(now)
@@ -1055,11 +1097,11 @@ class Companion:
                     self._set_state(PRESTREAM, self.clock.now(), "streaming idle setpoints")
                     now = self.clock.now()
                     self._reanchor = True  # the set-up took long: restart the schedule
-            elif now - self.t_state > cfg.pose_timeout_s:
+            elif self._waited() > cfg.pose_timeout_s:
                 self._abort(
                     now,
                     f"no valid pose within {cfg.pose_timeout_s:g} s "
-                    f"(rejected: {self.validator.rejected})",
+                    f"(rejected: {self.validator.rejected}{self._stall_note()})",
                 )
         elif st in (PRESTREAM, CONFIRM_MODE, ARMING):
             u = self._idle()
@@ -1076,9 +1118,11 @@ class Companion:
                     self.arm_requests += 1
                     self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
                     self._set_state(ARMING, now, "mode confirmed; arming")
-                elif now - self.t_state > cfg.mode_confirm_s:
+                elif self._waited() > cfg.mode_confirm_s:
                     self._abort(
-                        now, f"mode not confirmed by HEARTBEAT within {cfg.mode_confirm_s:g} s"
+                        now,
+                        f"mode not confirmed by HEARTBEAT within {cfg.mode_confirm_s:g} s"
+                        + self._stall_note(),
                     )
                     u = None
             elif st == ARMING:
@@ -1088,10 +1132,12 @@ class Companion:
                 elif self.ap_armed:
                     self.t_mission0 = now
                     self._set_state(FLYING, now, "armed; taking off")
-                elif now - self.t_state > cfg.arm_confirm_s:
-                    self._abort(now, f"not armed within {cfg.arm_confirm_s:g} s")
+                elif self._waited() > cfg.arm_confirm_s:
+                    self._abort(
+                        now, f"not armed within {cfg.arm_confirm_s:g} s{self._stall_note()}"
+                    )
                     u = None
-                elif now - self.t_state > 0.5 * self.arm_requests and self.arm_requests < 3:
+                elif self._waited() > 0.5 * self.arm_requests and self.arm_requests < 3:
                     self.arm_requests += 1
                     self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         if self.state in (FLYING, FAILSAFE_LAND, TOUCHDOWN, DISARMING) and self.state == st:
@@ -1113,10 +1159,10 @@ class Companion:
                     self.exit_reason = self.exit_reason or "flight complete"
                     self._set_state(DONE, now, "disarmed")
                     u = None
-                elif now - self.t_state > cfg.disarm_confirm_s:
-                    self._abort(now, "not disarmed after landing")
+                elif self._waited() > cfg.disarm_confirm_s:
+                    self._abort(now, "not disarmed after landing" + self._stall_note())
                     u = None
-                elif now - self.t_state > 0.5 * self.disarm_requests and self.disarm_requests < 5:
+                elif self._waited() > 0.5 * self.disarm_requests and self.disarm_requests < 5:
                     self.disarm_requests += 1
                     self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
         elif self.state in (OVERRIDE, STOPPED):
@@ -1377,6 +1423,10 @@ class Companion:
             "compute_max_ms": self.compute_max * 1e3,
             "compute_cpu_max_ms": self.compute_cpu_max * 1e3,
             "machine_steal_ms": self.machine_steal_s * 1e3,
+            "stalls": int(self.watchdog.stalls),
+            "stall_max_ms": self.watchdog.stall_max_s * 1e3,
+            "stall_total_ms": self.watchdog.stall_total_s * 1e3,
+            "live_excluded_ms": self.live.excluded_s * 1e3,
             "solve_us_p50": pct(sv, 50),
             "solve_us_p99": pct(sv, 99),
             "solve_us_max": float(sv.max()) if sv.size else math.nan,
@@ -1509,6 +1559,11 @@ def print_summary(s: dict, file=None) -> None:
         f"{s['solve_us_max']:.1f} us ({s['controller']}, "
         f"{s['backend']}); failsafe events {s['failsafe_events']}; position error RMS "
         f"{s['pos_err_rms_m']:.4f} m"
+        + (
+            f"; stalls {s['stalls']} (max {s['stall_max_ms']:.0f} ms, counted, stream kept)"
+            if s.get("stalls")
+            else ""
+        )
         + (
             f"; hypervisor steal during the flight {s['machine_steal_ms']:.0f} ms"
             if math.isfinite(s.get("machine_steal_ms", math.nan))

@@ -38,7 +38,14 @@ from dataclasses import dataclass, field
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge.mavlink_io import mavlink
 
-__all__ = ["FaultTap", "PoseFault", "SecondSender", "lockstep_flight", "run_lockstep_fly"]
+__all__ = [
+    "FaultTap",
+    "PoseFault",
+    "SecondSender",
+    "WatcherActor",
+    "lockstep_flight",
+    "run_lockstep_fly",
+]
 
 POSE_TYPES = frozenset({"ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATT_POS_MOCAP"})
 
@@ -268,6 +275,19 @@ def lockstep_flight(
     if run:
         ls.run(seconds, until=lambda: comp.state in (DONE, ABORTED))
     return comp, vehicle, ls, tap
+
+
+class WatcherActor:
+    """The companion's watchdog thread as a lockstep actor: :meth:`Watchdog.watch`
+    every check period, on the manual clock (``extra_actors=[WatcherActor]``)."""
+
+    def __init__(self, comp, vehicle, clock) -> None:
+        self.watchdog = comp.watchdog
+        self.period = self.watchdog.check_period_s
+        self.watchdog.start(thread=False)
+
+    def tick(self) -> None:
+        self.watchdog.watch()
 
 
 def corrupt_timestamp(frame: bytes, timestamp: int) -> bytes:

@@ -30,9 +30,14 @@ is finite.
   land from staleness, geofence breaches and every rung entered on the
   fallback ladder.
 * :class:`Watchdog` -- a thread that watches the loop's kicks; when the loop
-  stalls past the timeout it blocks the link's sends (the stream stops and
+  hangs past the timeout it blocks the link's sends (the stream stops and
   stays stopped, so the autopilot's own offboard-loss failsafe takes over).
-  It never sends anything itself.
+  It never sends anything itself.  A stall of the whole machine or process
+  (the watcher did not run either, or hypervisor steal explains the gap) is
+  counted, not tripped on.
+* :class:`LiveClock` -- the time the loop demonstrably ran, for the timeouts
+  that wait on the peer (heartbeat, parameters, pose, mode and arming
+  confirmation), so a machine stall is not read as a failed link.
 * :func:`check_autopilot_params` -- the pre-arm check of the parameters that
   decide what the autopilot does when the companion goes quiet.
 """
@@ -52,6 +57,7 @@ __all__ = [
     "FRESH",
     "HOVER",
     "LAND",
+    "LiveClock",
     "FailsafeCounter",
     "FallbackLadder",
     "Geofence",
@@ -313,39 +319,99 @@ class FailsafeCounter:
 
 
 class Watchdog:
-    """Detects a stalled loop; on a stall calls ``on_trip`` once (which stops the stream).
+    """Detects a hung loop; on a hang calls ``on_trip`` once (which stops the stream).
 
     ``kick()`` from every loop cycle; a daemon thread checks every
     ``timeout_s / 4`` on a monotonic clock.  It sends nothing.
+
+    A hung loop is told from a stalled machine.  The loop has hung when it
+    has not kicked for ``timeout_s`` of *watched* time: time during which this
+    watcher demonstrably ran on schedule (consecutive checks at most
+    ``2 * check period`` apart), less the hypervisor steal measured over it
+    (``steal``, cumulative seconds: :func:`machine_steal_s`).  A gap that the
+    watcher did not see either (the whole process, or the whole guest, was
+    not running: a long gap on every clock), or that steal explains, is a
+    *stall*: the loop resumes, and the stall is counted (``stalls``,
+    ``stall_max_s``, ``stall_total_s``; ``on_stall(gap)`` is called from the
+    loop's ``kick``).  That is what a vehicle needs: the companion froze, the
+    autopilot flew on its last setpoint and, past its own offboard-loss
+    timeout, took over; the resumed loop reads fresh pose data before it
+    computes (a stale pose still drives the staleness levels and the
+    fallback ladder).  A loop that is stuck while the rest of the process
+    runs (a blocking call, a deadlock, an endless solve) trips.
+
+    Without the thread (``start()`` not called: the lockstep harness) nothing
+    watches, so every gap counts as watched, as before.
     """
 
-    def __init__(self, timeout_s: float, on_trip, clock=time.monotonic) -> None:
+    def __init__(
+        self, timeout_s: float, on_trip, clock=time.monotonic, steal=None, on_stall=None
+    ) -> None:
         self.timeout_s = float(timeout_s)
         self.on_trip = on_trip
+        self.on_stall = on_stall
         self.clock = clock
+        self.steal = steal  # () -> cumulative steal in s, or None (no steal accounting)
+        self.check_period_s = max(0.005, self.timeout_s / 4.0)
         self.last_kick = clock()
         self.armed = False
         self.tripped = False
         self.trip_gap = 0.0
+        self.stalls = 0
+        self.stall_max_s = 0.0
+        self.stall_total_s = 0.0
+        self._watching = False  # the thread runs
+        self._last_watch: float | None = None  # the thread's last check (monotonic)
+        self._watched = 0.0  # watched time since the last kick, up to the thread's last check
+        self._steal_at_kick: float | None = None  # sampled by the thread after each kick
+        self._steal_now = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def kick(self) -> None:
-        self.last_kick = self.clock()
+        now = self.clock()
+        gap = now - self.last_kick
+        if self.armed and not self.tripped and gap > self.timeout_s:
+            # a gap past the timeout that did not trip: the machine (or process) stalled
+            self.stalls += 1
+            self.stall_total_s += gap
+            self.stall_max_s = max(self.stall_max_s, gap)
+            if self.on_stall is not None:
+                try:
+                    self.on_stall(gap)
+                except Exception:  # noqa: BLE001 - reporting must not break the loop
+                    pass
+        self.last_kick = now
+        self._watched = 0.0
+        self._steal_at_kick = None
 
     def arm(self) -> None:
         """Start watching (from now); before this, stalls are not stalls (set-up work)."""
         self.last_kick = self.clock()
+        self._watched = 0.0
+        self._steal_at_kick = None
         self.armed = True
 
+    def watched_gap(self, now: float) -> float:
+        """Watched time since the last kick, less the steal measured over it (s)."""
+        if not self._watching:
+            return now - self.last_kick
+        tail = 0.0
+        if self._last_watch is not None and now - self._last_watch <= 2.0 * self.check_period_s:
+            tail = max(0.0, now - max(self._last_watch, self.last_kick))
+        stolen = 0.0
+        if self._steal_at_kick is not None:
+            stolen = max(0.0, self._steal_now - self._steal_at_kick)
+        return self._watched + tail - stolen
+
     def check(self, now: float | None = None) -> bool:
-        """Trip if the last kick is older than the timeout; True when tripped."""
+        """Trip if the loop has hung past the timeout; True when tripped."""
         if self.tripped:
             return True
         if not self.armed:
             return False
         now = self.clock() if now is None else now
-        gap = now - self.last_kick
+        gap = self.watched_gap(now)
         if gap > self.timeout_s:
             self.tripped = True
             self.trip_gap = gap
@@ -355,11 +421,32 @@ class Watchdog:
                 pass
         return self.tripped
 
-    def start(self) -> None:
+    def watch(self, now: float | None = None) -> bool:
+        """One check of the watcher (the thread's body; tests call it on a manual clock)."""
+        now = self.clock() if now is None else now
+        last = self._last_watch
+        if last is not None and now - last <= 2.0 * self.check_period_s:
+            self._watched += max(0.0, now - max(last, self.last_kick))
+        self._last_watch = now
+        if self.steal is not None:
+            s = self.steal()
+            if math.isfinite(s):
+                self._steal_now = s
+                if self._steal_at_kick is None:
+                    self._steal_at_kick = s
+        return self.check(now)
+
+    def start(self, thread: bool = True) -> None:
+        """Start the watcher thread; ``thread=False``: the caller calls :meth:`watch`
+        on schedule itself (a lockstep actor on a manual clock)."""
+        self._watching = True
+        self._last_watch = self.clock()
+        if not thread:
+            return
+
         def watch():
-            period = max(0.005, self.timeout_s / 4.0)
-            while not self._stop.wait(period):
-                if self.check():
+            while not self._stop.wait(self.check_period_s):
+                if self.watch():
                     return
 
         self._thread = threading.Thread(target=watch, name="se23-watchdog", daemon=True)
@@ -369,6 +456,55 @@ class Watchdog:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
+
+
+class LiveClock:
+    """Time this process demonstrably ran, for the timeouts that wait on the peer.
+
+    ``advance(now)`` every loop cycle: each cycle-to-cycle gap counts up to
+    ``cap_s`` (a longer gap is the loop's own stall: the machine, or this
+    process, was not running), and every ``steal_every_s`` the hypervisor
+    steal measured since (``steal``, cumulative s) is taken off what the
+    capped gaps did not already exclude -- the peer on the same machine (the
+    SITL) may have been the one stopped.  A timeout such as "no valid pose
+    within 5 s" then means five seconds in which the companion ran and the
+    pose did not come: the link or the pose source failed, not the machine.
+    ``excluded_s`` is the time not counted.
+    """
+
+    def __init__(self, cap_s: float, steal=None, steal_every_s: float = 0.25) -> None:
+        self.cap_s = float(cap_s)
+        self.steal = steal
+        self.steal_every_s = float(steal_every_s)
+        self.t = 0.0  # live time
+        self.excluded_s = 0.0
+        self._prev: float | None = None
+        self._since_steal = 0.0  # wall time since the last steal sample
+        self._capped_since_steal = 0.0  # of it, excluded by the cap
+        self._steal0 = steal() if steal is not None else math.nan
+
+    def advance(self, now: float) -> float:
+        if self._prev is None:
+            self._prev = now
+            return self.t
+        gap = max(0.0, now - self._prev)
+        self._prev = now
+        counted = min(gap, self.cap_s)
+        self.t += counted
+        self.excluded_s += gap - counted
+        self._since_steal += gap
+        self._capped_since_steal += gap - counted
+        if self.steal is not None and self._since_steal >= self.steal_every_s:
+            s = self.steal()
+            if math.isfinite(s) and math.isfinite(self._steal0):
+                extra = max(0.0, (s - self._steal0) - self._capped_since_steal)
+                extra = min(extra, self._since_steal - self._capped_since_steal)
+                self.t -= extra
+                self.excluded_s += extra
+            self._steal0 = s
+            self._since_steal = 0.0
+            self._capped_since_steal = 0.0
+        return self.t
 
 
 #: PX4 COM_OBL_RC_ACT values accepted before arming (hold, altitude, return, land, hold).

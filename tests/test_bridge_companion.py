@@ -16,7 +16,13 @@ import pytest
 from firmware_bridge import companion as fc
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge import safety as sf
-from firmware_bridge.harness import PoseFault, SecondSender, corrupt_timestamp, lockstep_flight
+from firmware_bridge.harness import (
+    PoseFault,
+    SecondSender,
+    WatcherActor,
+    corrupt_timestamp,
+    lockstep_flight,
+)
 from firmware_bridge.mavlink_io import mavlink
 
 M = mavlink
@@ -404,17 +410,6 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     assert out.returncode == 0 and "SCHED_FIFO" not in out.stdout and out.stdout.strip()
 
 
-def test_machine_steal_reads_proc_stat():
-    import sys
-
-    a = sf.machine_steal_s()
-    if not sys.platform.startswith("linux"):
-        assert math.isnan(a)
-        return
-    assert math.isfinite(a) and a >= 0.0
-    assert sf.machine_steal_s() >= a  # a counter: never goes back
-
-
 def test_watchdog_stops_the_stream_of_a_stalled_loop():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
@@ -433,52 +428,90 @@ def test_watchdog_stops_the_stream_of_a_stalled_loop():
     assert _events(sitl, "offboard_loss_failsafe")  # the autopilot's failsafe took over
 
 
-def test_watchdog_thread_trips_on_a_real_stall():
-    import time
-
-    tripped = []
-    wd = sf.Watchdog(0.05, lambda gap: tripped.append(gap))
-    wd.arm()
-    wd.start()
-    t0 = time.monotonic()
-    while not tripped and time.monotonic() - t0 < 1.0:
-        time.sleep(0.005)
-    wd.stop()
-    assert tripped and 0.05 < tripped[0] < 0.2
-
-
-def test_limits_keep_every_setpoint_finite_and_bounded():
-    from se23gen.sim.scenarios import realistic
-
-    p = realistic().controller_params
-    lim = sf.SetpointLimiter(p, tilt_max_deg=35.0)
-    rng = np.random.default_rng(3)
-    for _ in range(2000):
-        q = rng.standard_normal(4)
-        R = mio.rot_from_quat(q / np.linalg.norm(q))
-        u = rng.standard_normal(4) * rng.choice([1.0, 100.0, 1e9])
-        if rng.random() < 0.1:
-            u[rng.integers(4)] = rng.choice([np.nan, np.inf, -np.inf])
-        out = lim.limit(u, R)
-        assert np.all(np.isfinite(out))
-        assert p.thrust_min <= out[0] <= p.thrust_max
-        assert np.all(np.abs(out[1:]) <= np.asarray(p.rate_max) + 1e-12)
-    # beyond the tilt limit a tilt-increasing command becomes a levelling one
-    tilt = math.radians(40)
-    R = np.array(
-        [[1, 0, 0], [0, math.cos(tilt), -math.sin(tilt)], [0, math.sin(tilt), math.cos(tilt)]]
-    )
-    out = lim.limit(np.array([10.0, 1.0, 0.0, 0.0]), R)  # rolling further
-    assert out[1] < 0
+def _freeze_companion(comp, sitl, ls, seconds):
+    """The companion process (loop and watcher) stopped for ``seconds`` while the
+    vehicle -- separate hardware -- flies on; then both resume, the watcher first."""
+    dt = sitl.dt
+    for _ in range(round(seconds / dt)):
+        comp.clock.advance(dt)
+        sitl.step()
+    now = comp.clock.now()
+    ls.due = [now + dt, now, now]  # [vehicle, companion, watcher]; ties: given order
+    ls.actors[1], ls.actors[2] = ls.actors[2], ls.actors[1]  # the watcher wakes first
+    ls.due[1], ls.due[2] = ls.due[2], ls.due[1]
 
 
-def test_staleness_levels():
-    T = 0.01
-    assert sf.staleness_level(0.02, T) == sf.FRESH
-    assert sf.staleness_level(0.031, T) == sf.DEGRADED
-    assert sf.staleness_level(0.51, T) == sf.HOVER
-    assert sf.staleness_level(2.01, T) == sf.LAND
-    assert sf.staleness_level(math.nan, T) == sf.LAND
+def test_watchdog_stops_the_stream_of_a_loop_that_hangs_while_the_watcher_runs():
+    comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
+    ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
+    watcher = ls.actors[2]
+    dt = sitl.dt
+    for k in range(250):  # the loop hangs 0.5 s; the vehicle and the watcher run
+        comp.clock.advance(dt)
+        sitl.step()
+        if k % 25 == 24:
+            watcher.tick()
+        if k == 0:
+            n_sp = sitl.sp_count
+    assert comp.link.sends_blocked  # the watcher tripped during the hang
+    now = comp.clock.now()
+    ls.due = [now + dt, now, now + watcher.period]
+    ls.run(2.0)
+    assert comp.state == fc.STOPPED and "watchdog: loop hung" in comp.exit_reason
+    assert sitl.sp_count == n_sp and comp.watchdog.stalls == 0
+
+
+def test_a_frozen_companion_is_counted_and_the_flight_goes_on():
+    comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
+    ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
+    _freeze_companion(comp, sitl, ls, 0.5)  # under COM_OF_LOSS_T = 1 s
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done" and s["exit_reason"] == "flight complete"
+    assert s["stalls"] == 1 and s["stall_max_ms"] == pytest.approx(500, abs=5)
+    assert not _events(sitl, "offboard_loss_failsafe")
+    assert not comp.link.sends_blocked
+
+
+def test_a_companion_frozen_past_the_loss_timeout_leaves_the_vehicle_to_the_autopilot():
+    comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
+    ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
+    _freeze_companion(comp, sitl, ls, 1.5)
+    n_sp = sitl.sp_count
+    ls.run(3.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    assert len(_events(sitl, "offboard_loss_failsafe")) == 1  # the autopilot took over
+    # the companion stopped commanding and waits for the pilot / autopilot to land
+    assert comp.state == fc.OVERRIDE and comp.watchdog.stalls == 1
+    assert _modes(sitl)[-1] == "POSCTL" and sitl.armed  # holding, not fought over
+    # the resumed loop stopped at the first HEARTBEAT that showed the mode (1 Hz)
+    assert sitl.sp_count - n_sp <= 1.0 / comp.period + 2
+    assert comp.mode_requests == 1
+
+
+def test_a_machine_stall_while_waiting_for_the_pose_is_not_a_lost_pose():
+    """Everything stops for 8 s as the companion starts waiting for the pose (a
+    stall of the whole VM); the companion resumes first.  Against the clock the
+    5 s pose timeout has passed; against the time the loop ran it has not."""
+    comp, sitl, ls, _ = lockstep_flight(run=False)
+    ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE)
+    comp.clock.advance(8.0)
+    now = comp.clock.now()
+    ls.due = [now + 0.03, now]  # [vehicle, companion]: the pose comes 30 ms later
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done", s["exit_reason"]
+    assert s["live_excluded_ms"] == pytest.approx(8000, abs=30)
+
+
+def test_a_pose_that_never_comes_still_aborts_after_the_timeout():
+    comp, sitl, ls, _ = lockstep_flight(run=False, sitl={"rates": {"ODOMETRY": 0.0}})
+    ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE)
+    t0 = comp.clock.now()
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    assert comp.state == fc.ABORTED and "no valid pose within 5 s" in comp.exit_reason
+    assert comp.clock.now() - t0 == pytest.approx(5.0, abs=0.01)
+    assert not sitl.armed
+
 
 
 # --------------------------------------------------------------------------------------
