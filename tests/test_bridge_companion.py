@@ -15,7 +15,6 @@ import pytest
 
 from firmware_bridge import companion as fc
 from firmware_bridge import mavlink_io as mio
-from firmware_bridge import safety as sf
 from firmware_bridge.harness import (
     PoseFault,
     SecondSender,
@@ -511,7 +510,6 @@ def test_a_pose_that_never_comes_still_aborts_after_the_timeout():
     assert comp.state == fc.ABORTED and "no valid pose within 5 s" in comp.exit_reason
     assert comp.clock.now() - t0 == pytest.approx(5.0, abs=0.01)
     assert not sitl.armed
-
 
 
 # --------------------------------------------------------------------------------------

@@ -146,7 +146,11 @@ def test_geofence_contains_clamps_and_wraps_a_path():
         ("px4", {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0}, ["MPC_THR_HOVER: not read"]),
         ("ardupilot", {"GUID_TIMEOUT": 1.0, "GUID_OPTIONS": 8, "MOT_THST_HOVER": 0.4}, []),
         ("ardupilot", {"GUID_TIMEOUT": 1.0, "GUID_OPTIONS": 0, "MOT_THST_HOVER": 0.4}, ["bit 3"]),
-        ("ardupilot", {"GUID_TIMEOUT": math.nan, "GUID_OPTIONS": 8, "MOT_THST_HOVER": 0.4}, ["not read"]),
+        (
+            "ardupilot",
+            {"GUID_TIMEOUT": math.nan, "GUID_OPTIONS": 8, "MOT_THST_HOVER": 0.4},
+            ["not read"],
+        ),
         ("other", {}, ["unknown"]),
     ],
 )
