@@ -7,17 +7,16 @@ Not a test module (no ``test_`` prefix).  Everything is seeded.
 from __future__ import annotations
 
 import ctypes
-import os
-import shutil
 import subprocess
 from pathlib import Path
 
 import jinja2
 import numpy as np
+from conftest import ARM_FLAGS, STRICT_FLAGS, have, in_ci  # noqa: F401 (re-exported)
 
 ROOT = Path(__file__).resolve().parents[1]
 TEMPLATES = ROOT / "templates"
-WARN_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
+WARN_FLAGS = STRICT_FLAGS
 
 # A test-only translation unit compiled beside the solver: the workspace size
 # for ctypes (the template exports only the se23_qp_* API).
@@ -70,9 +69,6 @@ def compile_so(
     return so
 
 
-ARM_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
-
-
 def compile_check(
     src_dir: Path, real: str, cc: str, extra=(), opt: str = "-O2"
 ) -> subprocess.CompletedProcess:
@@ -82,14 +78,6 @@ def compile_check(
     cmd = compiler_cmd(cc, src_dir, real, [*extra, "-c"])
     cmd = [cmd[0], opt, *cmd[2:]] + [str(src_dir / "se23_qp.c"), "-o", str(obj)]
     return subprocess.run(cmd, capture_output=True, text=True)
-
-
-def have(cc: str) -> bool:
-    return shutil.which(cc) is not None
-
-
-def in_ci() -> bool:
-    return bool(os.environ.get("CI"))
 
 
 def workspace_struct(n: int, creal) -> type:

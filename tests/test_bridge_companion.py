@@ -395,10 +395,17 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
         monkeypatch.setattr(time, "sleep", lambda s: pytest.fail("slept in --spin mode"))
         yields = []
         monkeypatch.setattr(mio, "_yield", lambda: yields.append(1))  # (hands over the GIL)
-        t_deadline = time.monotonic() + 0.003
-        comp.clock.sleep_until(t_deadline)
-        assert time.monotonic() >= t_deadline and len(yields) > 10
+        t = [1000.0]  # an injected clock: 0.1 ms per reading, so the count is exact
+
+        def fake_monotonic():
+            t[0] += 1e-4
+            return t[0]
+
+        monkeypatch.setattr(time, "monotonic", fake_monotonic)
+        comp.clock.sleep_until(1000.003)
+        assert t[0] >= 1000.003 and len(yields) >= 25  # spun, yielding, to the deadline
     finally:
+        monkeypatch.undo()  # subprocess.run below waits with time.sleep
         comp.link.close()
     # (in a child process: the priority it asks for must not change the test run's own)
     code = (

@@ -34,7 +34,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from bridge_procs import free_port, stop
+from conftest import StallWatch, free_port, stop
 from pymavlink import mavutil
 
 from firmware_bridge import mavlink_io as mio
@@ -200,8 +200,8 @@ class GcsRig:
 
     def wait(self, condition, timeout: float, what: str):
         """Poll the observer until ``condition()`` is truthy (returned) or ``timeout`` s pass."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        watch = StallWatch()  # the timeout counts live time only (conftest)
+        while watch.elapsed() < timeout:
             self.observer.pump(0.05)
             value = condition()
             if value:
@@ -209,7 +209,7 @@ class GcsRig:
             if self.gcs.proc.poll() is not None or self.sitl.poll() is not None:
                 break
         raise AssertionError(
-            f"{what}: not within {timeout} s (MAVProxy exit {self.gcs.proc.poll()}, "
+            f"{what}: not within {timeout} s; {watch.describe()} (MAVProxy exit {self.gcs.proc.poll()}, "
             f"SITL exit {self.sitl.poll()}); MAVProxy printed:\n{self.gcs.output[-3000:]}"
         )
 

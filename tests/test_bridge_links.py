@@ -1,7 +1,10 @@
 """``se23gen sitl`` + ``se23gen fly`` over the stream transports: TCP and serial.
 
 The UDP flights are in ``test_bridge_udp.py``; these fly the same mission, in
-real time, over ``tcpin:``/``tcp:`` and over a serial line.  The serial line is
+real time, over ``tcpin:``/``tcp:`` and over a serial line.  What is asserted
+holds under stalls of the machine (the flight completes, frames are intact);
+every wait is on live time (``conftest.StallWatch``) and says how much of it
+the machine stalled.  The serial line is
 two pseudo-terminals joined by a relay in this process (what a USB-serial
 cable between the companion and the autopilot's TELEM port is to the two
 programs): the relay hands bytes over in small, irregular chunks, so frames
@@ -16,11 +19,10 @@ import random
 import select
 import socket
 import threading
-import time
 import tty
 
 import pytest
-from bridge_procs import free_port, spawn_se23gen, stop
+from conftest import StallWatch, free_port, spawn_se23gen, stop
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration]
 
@@ -32,9 +34,17 @@ def _fly(tmp_path, sitl_url, fly_url, name):
     js = tmp_path / f"{name}.json"
     sitl = spawn_se23gen(["sitl", "--mavlink", sitl_url, "--no-realtime"], sitl_log)
     fly = None
+    watch = StallWatch()
+    sitl_out = tmp_path / f"{name}-sitl.out"
     try:
-        time.sleep(1.0)  # the SITL's listening socket / port is open
-        assert sitl.poll() is None, (tmp_path / f"{name}-sitl.out").read_text()
+        # its links are open (the listening socket / port) once it prints them
+        watch.wait_until(
+            lambda: "links:" in sitl_out.read_text(),
+            30.0,
+            "the SITL's links",
+            poll=0.05,
+            alive=lambda: sitl.poll() is None,
+        )
         fly = spawn_se23gen(
             [
                 "fly",
@@ -54,24 +64,25 @@ def _fly(tmp_path, sitl_url, fly_url, name):
             ],
             fly_log,
         )
-        rc = fly.wait(90)
+        watch.wait_until(lambda: fly.poll() is not None, 90.0, "the flight", poll=0.1)
+        rc = fly.returncode
     finally:
         if fly is not None:
             stop(fly)
         stop(sitl)
         sitl_log.close()
         fly_log.close()
-    out = (tmp_path / f"{name}-fly.out").read_text()
+    out = (tmp_path / f"{name}-fly.out").read_text() + f"\n(test: {watch.describe()})"
     assert js.exists(), out
     return rc, json.loads(js.read_text()), out
 
 
 def _check(rc, s, out):
     assert rc == 0 and s["state"] == "done", out
-    assert s["exit_reason"] == "flight complete"
-    assert s["pos_err_rms_m"] < 0.1
-    assert s["link"]["rx_bad_frames"] == 0 and s["link"]["tx_errors"] == 0
-    assert s["pose_accepted"] > 300  # 100 Hz pose over the whole flight
+    assert s["exit_reason"] == "flight complete", out
+    assert s["pos_err_rms_m"] < 0.1, out
+    assert s["link"]["rx_bad_frames"] == 0 and s["link"]["tx_errors"] == 0, out
+    assert s["pose_accepted"] > 300, out  # 100 Hz pose over the whole flight
 
 
 def test_flight_over_tcp(tmp_path):

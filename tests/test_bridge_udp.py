@@ -20,11 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bridge_procs import free_port, spawn_se23gen, stop
+from conftest import StallWatch, free_port, spawn_se23gen, stop
 
 from firmware_bridge import mavlink_io as mio
-
-pytestmark = [pytest.mark.slow, pytest.mark.integration]
 
 PERIOD = 0.002
 
@@ -65,6 +63,8 @@ def _truth(path):
     return {k: data[:, i] for i, k in enumerate(head)}
 
 
+@pytest.mark.slow
+@pytest.mark.integration
 def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     from se23gen import simulate
 
@@ -116,6 +116,7 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     )
     seen = []  # (t_rx, x, y, z) NED from LOCAL_POSITION_NED
     modes = []
+    watch = StallWatch()
     try:
         t_end = time.monotonic() + duration + 60.0
         while fly.poll() is None and time.monotonic() < t_end:
@@ -126,7 +127,7 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
                     seen.append((r.t_rx, m.x, m.y, m.z))
                 elif m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1:
                     modes.append(mio.px4_mode_of(m.custom_mode)[0])
-        assert fly.poll() == 0, (tmp_path / "fly.out").read_text()[-2000:]
+        assert fly.poll() == 0, f"{watch.describe()}\n" + (tmp_path / "fly.out").read_text()[-2000:]
     finally:
         stop(fly)
         stop(sitl)
@@ -154,7 +155,7 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     # the ground station's view of the tracked circle
     t0, t1 = s["t_track_start_mono"], s["t_track_end_mono"]
     G = np.array([row for row in seen if t0 <= row[0] <= t1])
-    assert len(G) > 0.8 * 50 * duration  # LOCAL_POSITION_NED at 50 Hz
+    assert len(G) > 0.8 * 50 * duration, watch.describe()  # LOCAL_POSITION_NED at 50 Hz
     east, north, up = G[:, 2], G[:, 1], -G[:, 3]
     A = np.column_stack([east, north, np.ones_like(east)])
     sol, *_ = np.linalg.lstsq(A, east**2 + north**2, rcond=None)
@@ -166,9 +167,10 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
         f"\nground station: radius {radius:.4f} m, radial RMS {radial_rms:.4f} m, "
         f"height {height:.4f} m; send p99 {s['interval_p99_ms']:.3f} ms"
     )
-    assert abs(radius - 1.0) <= 0.05, radius
-    assert radial_rms <= 0.03, radial_rms
-    assert abs(height - 1.0) <= 0.05, height
+    stalls = f"companion stalls {s['stalls']} (max {s['stall_max_ms']:.0f} ms); {watch.describe()}"
+    assert abs(radius - 1.0) <= 0.05, (radius, stalls)
+    assert radial_rms <= 0.03, (radial_rms, stalls)
+    assert abs(height - 1.0) <= 0.05, (height, stalls)
 
     # ground truth against the simulation-only run of the same scenario
     T = _truth(truth)
@@ -182,10 +184,59 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
         "pos_err_rms_m"
     ]
     print(f"ground truth RMS {flown:.4f} m vs simulation {sim:.4f} m ({controller}, {backend})")
-    assert flown <= 2.0 * sim, (flown, sim)
+    assert flown <= 2.0 * sim, (flown, sim, stalls)
 
 
-def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_path):
+#: The most stall the kill checks absorb (the issue's bound: 2 s of steal).
+MAX_STALL_S = 2.0
+
+
+def kill_verdict(events, t_kill: float, t_dead: float, stall_s: float, loss_timeout: float = 1.0):
+    """What is wrong with a kill's outcome (an empty list: nothing), from the SITL's events.
+
+    ``t_kill`` / ``t_dead``: monotonic times just before SIGKILL and once the
+    process was reaped; ``stall_s``: the stall measured over the window (steal,
+    the SITL's own real-time slips, the test's own gaps), which widens each
+    real-time bound by that much, up to :data:`MAX_STALL_S`.
+    """
+    problems = []
+    if stall_s > MAX_STALL_S:
+        return [f"the machine stalled {stall_s:.2f} s, more than the {MAX_STALL_S:g} s tolerated"]
+    fs = [e for e in events if e["event"] == "offboard_loss_failsafe"]
+    if len(fs) != 1:
+        return [f"{len(fs)} offboard-loss failsafes, expected exactly 1"]
+    t_last = fs[0]["t_last_setpoint"]
+    if not (t_kill - 0.05 - stall_s < t_last <= t_dead + 2 * PERIOD + stall_s):
+        problems.append(
+            f"last setpoint {1e3 * (t_last - t_kill):+.1f} ms after the kill (process gone "
+            f"{1e3 * (t_dead - t_kill):+.1f} ms): the stream did not stop with the process"
+        )
+    delay = fs[0]["t_mono"] - t_last
+    if abs(delay - loss_timeout) > 0.05 + stall_s:
+        problems.append(
+            f"failsafe {1e3 * delay:.1f} ms after the last setpoint: COM_OF_LOSS_T = "
+            f"{loss_timeout:g} s +- {50 + 1e3 * stall_s:.0f} ms expected"
+        )
+    modes = [e["new"] for e in events if e["event"] == "mode"]
+    if not modes or modes[-1] != "POSCTL":
+        problems.append(f"final mode {modes[-1:]}: position hold (COM_OBL_RC_ACT = 0) expected")
+    return problems
+
+
+def _stall_in(events, t0: float, t1: float) -> float:
+    """Seconds the SITL's own loop fell behind (its realtime_slip events) in [t0, t1]."""
+    return sum(
+        e["behind_s"] for e in events if e["event"] == "realtime_slip" and t0 <= e["t_mono"] <= t1
+    )
+
+
+def _kill_flight(tmp_path, sitl_args=(), pause_sitl_s: float = 0.0):
+    """Fly, SIGKILL the companion 4 s after arming (hover / track), watch the SITL.
+
+    ``pause_sitl_s``: SIGSTOP the SITL right after the kill for that long (an
+    injected stall of the vehicle's process).  Returns (events, t_kill, t_dead,
+    stall_s, truth) with ``stall_s`` as :func:`kill_verdict` takes it.
+    """
     controller, backend = _controller()
     p_comp = free_port()
     p_gcs = free_port()
@@ -217,25 +268,41 @@ def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_pat
             f"udpout:127.0.0.1:{p_gcs}",
             "--log",
             str(truth),
+            *sitl_args,
         ],
         slog,
     )
+    watch = StallWatch()
     try:
-        t_end = time.monotonic() + 40.0
-        armed = None
-        while time.monotonic() < t_end and fly.poll() is None:
-            time.sleep(0.05)
-            ev = [e for e in _events(truth) if e["event"] == "armed"]
-            if ev:
-                armed = ev[0]["t_mono"]
-                break
-        assert armed is not None, (tmp_path / "fly.out").read_text()[-2000:]
-        while time.monotonic() < armed + 4.0:  # airborne, in the hover / track phases
-            time.sleep(0.01)
+        ev = watch.wait_until(
+            lambda: [e for e in _events(truth) if e["event"] == "armed"],
+            40.0,
+            "the SITL armed",
+            poll=0.05,
+            alive=lambda: fly.poll() is None,
+        )
+        armed = ev[0]["t_mono"]
+        watch.wait_until(lambda: time.monotonic() >= armed + 4.0, 10.0, "airborne", poll=0.01)
+        window = StallWatch()
         t_kill = time.monotonic()
         os.kill(fly.pid, signal.SIGKILL)
         fly.wait(5)
-        time.sleep(1.8)
+        t_dead = time.monotonic()
+        if pause_sitl_s > 0:
+            sitl.send_signal(signal.SIGSTOP)
+            time.sleep(pause_sitl_s)
+            sitl.send_signal(signal.SIGCONT)
+        # the failsafe fires COM_OF_LOSS_T after the last setpoint; the events are
+        # flushed twice a second: wait (live time) for it, then 0.6 s more of hold
+        window.wait_until(
+            lambda: [e for e in _events(truth) if e["event"] == "offboard_loss_failsafe"],
+            4.0,
+            "the offboard-loss failsafe in the event log",
+            poll=0.05,
+        )
+        window.wait_until(lambda: _held(truth), 3.0, "0.6 s of ground truth past the failsafe")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\n{(tmp_path / 'fly.out').read_text()[-2000:]}") from None
     finally:
         stop(fly)
         stop(sitl)
@@ -243,16 +310,102 @@ def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_pat
         slog.close()
     ev = _events(truth)
     fs = [e for e in ev if e["event"] == "offboard_loss_failsafe"]
-    assert len(fs) == 1, ev[-5:]
-    t_last = fs[0]["t_last_setpoint"]
-    assert t_kill - 0.05 < t_last <= t_kill + 2 * PERIOD  # the stream stopped with the process
-    print(
-        f"\nlast setpoint {1e3 * (t_last - t_kill):+.2f} ms after the kill; failsafe "
-        f"{1e3 * (fs[0]['t_mono'] - t_last):.1f} ms after the last setpoint"
-    )
-    assert fs[0]["t_mono"] - t_last == pytest.approx(1.0, abs=0.05)  # COM_OF_LOSS_T +- 50 ms
-    modes = [e["new"] for e in ev if e["event"] == "mode"]
-    assert modes[-1] == "POSCTL"  # COM_OBL_RC_ACT = 0: position hold, in HEARTBEAT
+    t_end = fs[0]["t_mono"] if fs else time.monotonic()
+    stall = max(window.steal_s(), window.live.excluded_s, _stall_in(ev, t_kill - 0.2, t_end + 0.1))
+    return ev, t_kill, t_dead, stall, truth
+
+
+def _held(truth) -> bool:
+    """The ground truth reaches 0.6 s past the failsafe (the hold can be judged)."""
+    fs = [e for e in _events(truth) if e["event"] == "offboard_loss_failsafe"]
+    if not fs:
+        return False
+    try:
+        T = _truth(truth)
+    except (OSError, ValueError, IndexError):
+        return False
+    return T["t_mono"].size > 0 and T["t_mono"][-1] > fs[0]["t_mono"] + 0.6
+
+
+def _check_hold(ev, truth):
+    fs = [e for e in ev if e["event"] == "offboard_loss_failsafe"]
     T = _truth(truth)
     after = T["t_mono"] > fs[0]["t_mono"] + 0.5
+    assert after.any()
     assert np.all(T["armed"][after] == 1) and np.all(T["pz"][after] > 0.3)  # holding, airborne
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_killing_the_companion_stops_the_stream_and_the_failsafe_engages(tmp_path):
+    ev, t_kill, t_dead, stall, truth = _kill_flight(tmp_path)
+    problems = kill_verdict(ev, t_kill, t_dead, stall)
+    fs = [e for e in ev if e["event"] == "offboard_loss_failsafe"]
+    if fs:
+        print(
+            f"\nlast setpoint {1e3 * (fs[0]['t_last_setpoint'] - t_kill):+.2f} ms after the "
+            f"kill; failsafe {1e3 * (fs[0]['t_mono'] - fs[0]['t_last_setpoint']):.1f} ms after "
+            f"the last setpoint; stall measured {1e3 * stall:.0f} ms"
+        )
+    assert problems == [], f"{problems} (stall measured over the window: {stall:.3f} s)"
+    _check_hold(ev, truth)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_kill_checks_absorb_a_stalled_vehicle_process(tmp_path):
+    """Test of the test: the SITL stopped (SIGSTOP) for 1.5 s right after the kill.
+
+    The failsafe then fires about 1.5 s late, at the SITL's first step after
+    the stall; its real-time slip is measured and the checks hold."""
+    ev, t_kill, t_dead, stall, truth = _kill_flight(tmp_path, pause_sitl_s=1.5)
+    fs = [e for e in ev if e["event"] == "offboard_loss_failsafe"]
+    assert fs and fs[0]["t_mono"] - fs[0]["t_last_setpoint"] > 1.3  # the stall happened
+    assert 1.3 < stall <= MAX_STALL_S
+    assert kill_verdict(ev, t_kill, t_dead, stall) == []
+    _check_hold(ev, truth)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_the_kill_checks_catch_a_late_failsafe(tmp_path):
+    """Test of the test: a regression injected into the vehicle (its offboard-loss
+    timeout 2.5 s instead of 1 s) fails the check, with the reason."""
+    ev, t_kill, t_dead, stall, _ = _kill_flight(
+        tmp_path, sitl_args=["--param", "COM_OF_LOSS_T=2.5"]
+    )
+    problems = kill_verdict(ev, t_kill, t_dead, min(stall, 0.5))
+    assert any("failsafe" in p and "COM_OF_LOSS_T" in p for p in problems), problems
+
+
+def _nominal_events(t_kill, delay=1.001, t_last=None):
+    t_last = t_kill + 0.001 if t_last is None else t_last
+    return [
+        {"event": "mode", "t_mono": t_kill - 5.0, "new": "OFFBOARD"},
+        {"event": "offboard_loss_failsafe", "t_mono": t_last + delay, "t_last_setpoint": t_last},
+        {"event": "mode", "t_mono": t_last + delay, "new": "POSCTL"},
+    ]
+
+
+def test_kill_verdict_passes_the_nominal_outcome_and_fails_each_regression():
+    """The checks of the kill test on event logs with each fault written in."""
+    t_kill, t_dead = 100.0, 100.004
+    assert kill_verdict(_nominal_events(t_kill), t_kill, t_dead, 0.0) == []
+    # a stream that goes on after the process died: no failsafe at all
+    streaming = [e for e in _nominal_events(t_kill) if e["event"] != "offboard_loss_failsafe"]
+    assert "0 offboard-loss failsafes" in kill_verdict(streaming, t_kill, t_dead, 0.0)[0]
+    # ... or one that stopped only 0.3 s later
+    late_stop = _nominal_events(t_kill, t_last=t_kill + 0.3)
+    assert any("did not stop" in p for p in kill_verdict(late_stop, t_kill, t_dead, 0.0))
+    # a failsafe that fires late, with no stall to explain it
+    late = _nominal_events(t_kill, delay=1.3)
+    assert any("failsafe" in p for p in kill_verdict(late, t_kill, t_dead, 0.0))
+    # the same lateness under a measured 0.3 s stall passes; 1.9 s of stall is absorbed too
+    assert kill_verdict(late, t_kill, t_dead, 0.3) == []
+    assert kill_verdict(_nominal_events(t_kill, delay=2.9), t_kill, t_dead, 1.9) == []
+    # beyond 2 s of stall the test does not pretend to judge the timing
+    assert "more than the 2 s" in kill_verdict(late, t_kill, t_dead, 2.5)[0]
+    # the autopilot's loss action: position hold
+    wrong = _nominal_events(t_kill)
+    wrong[-1]["new"] = "AUTO.LAND"
+    assert any("final mode" in p for p in kill_verdict(wrong, t_kill, t_dead, 0.0))

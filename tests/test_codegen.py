@@ -14,6 +14,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import ARM_FLAGS, STRICT_FLAGS, need_compiler
 
 from se23gen import build, codegen
 from se23gen.cli import main
@@ -27,19 +28,9 @@ from se23gen.sim import scenarios
 REPO = Path(__file__).resolve().parent.parent
 GENERATED = REPO / "generated"
 PACKAGED = ("mpc", "mpc-paper")
-STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
-ARM = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
+STRICT = STRICT_FLAGS
+ARM = ARM_FLAGS
 SOURCES = ["se23_model.c", "se23_qp.c", "se23_mpc.c", "se23_lqr.c"]
-
-
-def need_compiler(cc: str) -> str:
-    """The compiler's path; a missing one skips locally and fails in CI."""
-    path = shutil.which(cc)
-    if path is None:
-        if os.environ.get("CI"):
-            pytest.fail(f"{cc} is required in CI (the compile tests need it)")
-        pytest.skip(f"{cc} is not installed (CI installs it)")
-    return path
 
 
 def base_config(name="t", **mpc_changes) -> codegen.CodegenConfig:
@@ -409,7 +400,9 @@ def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real):
-    """templates/se23_qp.c.j2 (the QP solver's owner) under the same flags, n = 40, 24, 4."""
+    """templates/se23_qp.c.j2 (the QP solver's owner) under the same flags, n = 40, 24, 4.
+
+    (The one compile-hygiene test of the QP solver: test_qp.py tests its numbers.)"""
     path = need_compiler(cc)
     jobs = []
     for d in _variant_dirs(variants, "zoh", "paper-n1"):
@@ -425,7 +418,7 @@ def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
     work = _sources_in(tmp_path, GENERATED / name)
     flags = [*STRICT, *ARM, "-DSE23_REAL=float", "-DSE23_STATIC_WORKSPACE", "-DSE23_NO_TIMER"]
     sources = MINE if files == "mine" else ["se23_qp.c"]
-    for opt in ("-O0", "-O2"):
+    for opt in ("-O0", "-O2", "-Os"):
         _compile(path, work, [*flags, opt], sources, tmp_path)
 
 

@@ -512,33 +512,6 @@ def test_object_exports_only_se23_symbols_and_needs_no_allocator(tmp_path):
     assert names <= {"sqrt", "sqrtf", "memcpy", "memset", "memmove"}, names
 
 
-@pytest.mark.parametrize("cc", ["gcc", "clang"])
-@pytest.mark.parametrize("real", ["double", "float"])
-def test_compiles_without_warnings(tmp_path, cc, real):
-    if not hz.have(cc):
-        if hz.in_ci():
-            pytest.fail(f"{cc} is missing in CI")
-        pytest.skip(f"{cc} not installed")
-    for n in (1, 4, 40):
-        src = hz.render(tmp_path / f"n{n}", n)
-        for opt in ("-O0", "-O2"):
-            res = hz.compile_check(src, real, cc, opt=opt)
-            assert res.returncode == 0 and not res.stderr.strip(), (n, opt, res.stderr)
-
-
-@pytest.mark.parametrize("real", ["float", "double"])
-def test_cross_compiles_for_cortex_m4(tmp_path, real):
-    cc = "arm-none-eabi-gcc"
-    if not hz.have(cc):
-        if hz.in_ci():
-            pytest.fail(f"{cc} is missing in CI")
-        pytest.skip(f"{cc} not installed")
-    src = hz.render(tmp_path, 40)
-    for opt in ("-O0", "-O2", "-Os"):
-        res = hz.compile_check(src, real, cc, extra=hz.ARM_FLAGS, opt=opt)
-        assert res.returncode == 0 and not res.stderr.strip(), (opt, res.stderr)
-
-
 def test_header_and_source_of_different_n_do_not_compile(tmp_path):
     hz.render(tmp_path, 8)
     env = jinja2.Environment(
