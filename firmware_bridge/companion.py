@@ -160,6 +160,8 @@ PREFLIGHT_STEP_FRAC = 0.5
 #: A cycle-to-cycle gap counts towards the peer-wait timeouts up to this many periods
 #: (at least 20 ms); a longer gap is the companion's own stall (sf.LiveClock).
 LIVE_GAP_CAP_PERIODS = 4
+#: The estimator's prediction takes at most this many steps per call.
+PREDICT_MAX_STEPS = 64
 _E3 = np.array([0.0, 0.0, 1.0])
 
 
@@ -424,8 +426,11 @@ class StateEstimator:
         w = self._rates(now)
         full = (now - self.t_sample) <= 0.5
         m, g, D = self.m, self.g, self.D
+        # steps of at most one period, and at most PREDICT_MAX_STEPS of them per call (a
+        # late sample costs a bounded time; steps lengthen only past that span)
+        max_step = max(self.max_step, (now - self.t) / PREDICT_MAX_STEPS)
         while now - self.t > 1e-9:
-            h = min(self.max_step, now - self.t)
+            h = min(max_step, now - self.t)
             R = self.R
             if full:
                 a = (self.f_cmd / m) * R[:, 2] - (R @ (D @ (R.T @ self.v))) / m
@@ -1060,6 +1065,8 @@ class Companion:
                 f"watchdog: loop hung {self.watchdog.trip_gap * 1e3:.0f} ms "
                 "(watched time, less steal)"
             )
+            if self.watchdog.trip_where:
+                self._say(f"watchdog: the loop was at {self.watchdog.trip_where}")
             self.exit_code = 4
             self._set_state(STOPPED, now, self.exit_reason + "; stream stopped")
         self.watchdog.kick()
@@ -1507,7 +1514,13 @@ class Companion:
         period = self.period
         if self.cfg.realtime:
             self._say(f"scheduling: {sf.realtime_priority(fifo=not self.cfg.spin)}")
+        runq = None
         if self.cfg.watchdog_thread:
+            if self.watchdog.steal is not None:
+                # the loop thread's run-queue wait counts as taken away, like steal
+                runq = sf.RunQueueWait()
+                steal = self.watchdog.steal
+                self.watchdog.steal = lambda: steal() + runq()
             self.watchdog.start()
         gc.collect()
         gc.freeze()
@@ -1530,6 +1543,8 @@ class Companion:
         finally:
             gc.enable()
             self.watchdog.stop()
+            if runq is not None:
+                runq.close()
             self.machine_steal_s = sf.machine_steal_s() - steal0
         return self.summary()
 

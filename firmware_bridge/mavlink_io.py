@@ -945,14 +945,47 @@ class _UdpTransport:
             pass
 
 
+#: Bytes a stream link may hold back when the peer does not keep up (about 0.3 s
+#: of the companion's stream); a frame that would overflow it is dropped whole.
+STREAM_TX_QUEUE_MAX = 16384
+
+
 class _StreamTransport:
-    """TCP or serial through the pymavlink mavfile's own recv / write."""
+    """TCP or serial through the pymavlink mavfile's own recv; writes of our own.
+
+    A real-time loop must never block on a write: the descriptor is made
+    non-blocking and what the kernel does not take at once waits in a bounded
+    queue (whole frames; a partly written frame is finished first), flushed
+    at every send.  A frame that would overflow the queue is dropped whole and
+    counted (``dropped``; the link's ``tx_dropped``), so the peer's parser
+    never sees a torn frame and the loop never waits for a slow peer.
+    """
 
     datagram = False
 
     def __init__(self, conn) -> None:
         self.conn = conn
         self.locked_peer = None
+        self._txq = bytearray()
+        self.dropped = 0
+        self.last_dropped = False
+        self._fd: int | None = None  # the descriptor made non-blocking (tcpin: per client)
+
+    def _write_fd(self) -> int | None:
+        """The descriptor to write to, non-blocking; None: use the mavfile's write;
+        -1: a listening TCP link with no client yet (nothing to write to)."""
+        if getattr(self.conn, "listen", None) is not None and self.conn.port is None:
+            return -1
+        fd = self.fileno()
+        if fd != self._fd:
+            self._txq.clear()  # a new peer (tcpin) never starts mid-frame
+            self._fd = fd
+            if fd is not None:
+                try:
+                    os.set_blocking(fd, False)
+                except OSError:
+                    self._fd = None
+        return self._fd
 
     def fileno(self):
         try:
@@ -972,11 +1005,38 @@ class _StreamTransport:
         return bytes(data), None
 
     def send(self, buf) -> bool:
-        try:
-            self.conn.write(buf)
-            return True
-        except Exception:  # noqa: BLE001
-            return False
+        self.last_dropped = False
+        fd = self._write_fd()
+        if fd == -1:
+            return True  # as a datagram to a port nobody listens on
+        if fd is None:
+            try:
+                self.conn.write(buf)
+                return True
+            except Exception:  # noqa: BLE001
+                return False
+        if len(self._txq) + len(buf) > STREAM_TX_QUEUE_MAX:
+            self.flush()
+            if len(self._txq) + len(buf) > STREAM_TX_QUEUE_MAX:
+                self.dropped += 1
+                self.last_dropped = True
+                return False
+        self._txq += buf
+        return self.flush()
+
+    def flush(self) -> bool:
+        """Write what the kernel takes now; False on a hard error (a dead port)."""
+        while self._txq:
+            try:
+                n = os.write(self._fd, self._txq)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError:
+                return False
+            if n <= 0:
+                return True
+            del self._txq[:n]
+        return True
 
     def close(self) -> None:
         try:
@@ -1053,7 +1113,8 @@ class Link:
     ``rx_bad_frames``, ``rx_garbage_bytes``, ``rejected_address`` (datagrams
     from a peer other than the locked one), the signing rejections
     (``rejected_unsigned``, ``rejected_bad_signature``, ``rejected_replay``),
-    ``tx_messages``, ``tx_errors``, ``tx_blocked``.
+    ``tx_messages``, ``tx_errors``, ``tx_blocked``, ``tx_dropped`` (a stream
+    link's frames dropped whole because the peer did not keep up).
     """
 
     url: str
@@ -1075,6 +1136,7 @@ class Link:
             "tx_messages",
             "tx_errors",
             "tx_blocked",
+            "tx_dropped",
         ):
             self.counters.setdefault(k, 0)
         self.parser = FrameParser(self.mav)
@@ -1162,7 +1224,12 @@ class Link:
             self.counters["tx_blocked"] += 1
             return False
         ok = self.transport.send(buf)
-        self.counters["tx_messages" if ok else "tx_errors"] += 1
+        if ok:
+            self.counters["tx_messages"] += 1
+        elif getattr(self.transport, "last_dropped", False):
+            self.counters["tx_dropped"] += 1
+        else:
+            self.counters["tx_errors"] += 1
         return ok
 
     def block_sends(self) -> None:

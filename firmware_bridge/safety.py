@@ -46,9 +46,13 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import threading
 import time
+import traceback
+from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -58,6 +62,7 @@ __all__ = [
     "HOVER",
     "LAND",
     "LiveClock",
+    "RunQueueWait",
     "FailsafeCounter",
     "FallbackLadder",
     "Geofence",
@@ -126,7 +131,12 @@ class PoseValidator:
     accepted: int = 0
     rejected: dict = field(default_factory=dict)
     last: PoseSample | None = None
-    _offset: float = math.inf  # min over samples of (t_rx - t_src)
+    #: The latency reference is the fastest sample of the last ``offset_window_s``
+    #: of receipts, not of all time: a sender whose clock paused (a simulator that
+    #: stalled and re-anchored its time, as ``se23gen sitl`` and PX4's lockstep SITL
+    #: do) would otherwise make every later sample look that much older, for good.
+    offset_window_s: float = 0.5
+    _lat: deque = field(default_factory=deque)  # (t_rx, t_rx - t_src), latencies increasing
 
     def _reject(self, reason: str) -> tuple[bool, str]:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -163,9 +173,12 @@ class PoseValidator:
                 return self._reject("out_of_order")
             if np.array_equal(s.p, last.p) and np.array_equal(s.R, last.R):
                 return self._reject("stuck")
-        # latency relative to the fastest sample seen: the validity time on our clock
+        # latency relative to the fastest recent sample: the validity time on our clock
         lat = s.t_rx - s.t_src
-        offset = min(self._offset, lat)
+        window = self._lat
+        while window and window[0][0] < s.t_rx - self.offset_window_s:
+            window.popleft()
+        offset = min(window[0][1], lat) if window else lat
         t_valid = s.t_rx - (lat - offset)
         if predicted is not None:
             p_pred, v_pred, R_pred, t_pred = predicted
@@ -176,7 +189,9 @@ class PoseValidator:
             c = 0.5 * (float(np.trace(R_pred.T @ s.R)) - 1.0)
             if math.degrees(math.acos(max(-1.0, min(1.0, c)))) > self.jump_deg:
                 return self._reject("attitude_jump")
-        self._offset = offset
+        while window and window[-1][1] >= lat:  # a sliding-window minimum (monotonic deque)
+            window.pop()
+        window.append((s.t_rx, lat))
         s.t_valid = t_valid
         self.last = s
         self.accepted += 1
@@ -327,10 +342,12 @@ class Watchdog:
     A hung loop is told from a stalled machine.  The loop has hung when it
     has not kicked for ``timeout_s`` of *watched* time: time during which this
     watcher demonstrably ran on schedule (consecutive checks at most
-    ``2 * check period`` apart), less the hypervisor steal measured over it
-    (``steal``, cumulative seconds: :func:`machine_steal_s`).  A gap that the
+    ``2 * check period`` apart), less the time the CPU was taken away from the
+    loop over it (``steal``: cumulative seconds, the hypervisor's steal
+    (:func:`machine_steal_s`) plus the loop thread's run-queue wait
+    (:class:`RunQueueWait`): the machine was overloaded, the code did not hang).  A gap that the
     watcher did not see either (the whole process, or the whole guest, was
-    not running: a long gap on every clock), or that steal explains, is a
+    not running: a long gap on every clock), or that taken time explains, is a
     *stall*: the loop resumes, and the stall is counted (``stalls``,
     ``stall_max_s``, ``stall_total_s``; ``on_stall(gap)`` is called from the
     loop's ``kick``).  That is what a vehicle needs: the companion froze, the
@@ -357,6 +374,8 @@ class Watchdog:
         self.armed = False
         self.tripped = False
         self.trip_gap = 0.0
+        self.trip_where = ""  # the loop thread's stack when the watcher tripped
+        self._loop_ident: int | None = None
         self.stalls = 0
         self.stall_max_s = 0.0
         self.stall_total_s = 0.0
@@ -385,8 +404,22 @@ class Watchdog:
         self._watched = 0.0
         self._steal_at_kick = None
 
+    def _loop_stack(self) -> str:
+        """Where the loop thread is (innermost frames), seen from the watcher thread."""
+        if self._loop_ident is None or self._loop_ident == threading.get_ident():
+            return ""
+        frame = sys._current_frames().get(self._loop_ident)
+        if frame is None:
+            return ""
+        return " <- ".join(
+            f"{Path(fs.filename).name}:{fs.lineno} {fs.name}"
+            for fs in reversed(traceback.extract_stack(frame, limit=8))
+        )
+
     def arm(self) -> None:
-        """Start watching (from now); before this, stalls are not stalls (set-up work)."""
+        """Start watching (from now); before this, stalls are not stalls (set-up work).
+        Called from the loop's thread (whose stack a trip records)."""
+        self._loop_ident = threading.get_ident()
         self.last_kick = self.clock()
         self._watched = 0.0
         self._steal_at_kick = None
@@ -415,6 +448,7 @@ class Watchdog:
         if gap > self.timeout_s:
             self.tripped = True
             self.trip_gap = gap
+            self.trip_where = self._loop_stack()
             try:
                 self.on_trip(gap)
             except Exception:  # noqa: BLE001 - the watchdog must not die
@@ -605,14 +639,52 @@ def machine_steal_s() -> float:
     flight's difference says how much of the machine was taken away underneath
     it: time no scheduling priority can win back.
     """
+    global _PROC_STAT_FD
     try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        if fields[0] != "cpu" or len(fields) < 9:
+        if _PROC_STAT_FD is None:
+            _PROC_STAT_FD = os.open("/proc/stat", os.O_RDONLY)  # kept open: pread is cheap
+        fields = os.pread(_PROC_STAT_FD, 256, 0).split(b"\n", 1)[0].split()
+        if fields[0] != b"cpu" or len(fields) < 9:
             return math.nan
         return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return math.nan
+
+
+_PROC_STAT_FD: int | None = None
+
+
+class RunQueueWait:
+    """Time a thread has spent runnable but not running, cumulative (s), or NaN.
+
+    The second field of Linux's ``/proc/self/task/TID/schedstat`` (ns): the
+    time the guest kernel kept the thread waiting for a CPU that other work
+    held.  Together with :func:`machine_steal_s` (the host taking the CPU) it
+    is the time a loop lost to the machine rather than to its own code; a
+    thread blocked in a call, or waiting for the GIL, is not on the run queue
+    and is not counted.  ``tid``: a native thread id (default: the caller's).
+    Reads by ``pread`` on a descriptor kept open (about a microsecond).
+    """
+
+    def __init__(self, tid: int | None = None) -> None:
+        tid = threading.get_native_id() if tid is None else int(tid)
+        try:
+            self._fd: int | None = os.open(f"/proc/self/task/{tid}/schedstat", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def __call__(self) -> float:
+        if self._fd is None:
+            return math.nan
+        try:
+            return int(os.pread(self._fd, 128, 0).split()[1]) * 1e-9
+        except (OSError, ValueError, IndexError):
+            return math.nan
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def _lock_memory() -> str:

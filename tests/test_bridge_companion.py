@@ -509,6 +509,23 @@ def test_a_machine_stall_while_waiting_for_the_pose_is_not_a_lost_pose():
     assert s["live_excluded_ms"] == pytest.approx(8000, abs=30)
 
 
+def test_a_vehicle_whose_clock_stalled_still_gives_a_fresh_pose():
+    """The vehicle process (its simulated clock with it) stops for 3 s after
+    its first two pose samples and resumes where it stopped; the companion ran all
+    along.  Its samples are dated by their own recent latency, so they are fresh
+    again at once, and the flight goes on."""
+    comp, sitl, ls, _ = lockstep_flight(run=False)
+    ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE and comp.validator.accepted >= 2)
+    for _ in range(1500):  # 3 s of companion cycles, no vehicle step
+        comp.clock.advance(comp.period)
+        comp.cycle()
+    now = comp.clock.now()
+    ls.due = [now, now + comp.period]
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done", s["exit_reason"]
+
+
 def test_a_pose_that_never_comes_still_aborts_after_the_timeout():
     comp, sitl, ls, _ = lockstep_flight(run=False, sitl={"rates": {"ODOMETRY": 0.0}})
     ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE)

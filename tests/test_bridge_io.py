@@ -279,6 +279,58 @@ def test_blocked_link_sends_nothing():
     assert rx.poll() == [] and tx.counters["tx_blocked"] == 1
 
 
+def test_a_serial_peer_that_does_not_read_never_blocks_the_sender_and_gets_whole_frames():
+    """Nobody reads the far end of a serial line: every send returns at once (the
+    test would hang on the first blocking write), frames beyond the bounded
+    queue are dropped whole and counted, and what the peer then reads parses
+    without a single bad frame."""
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    tty.setraw(master)
+    os.set_blocking(master, False)
+    try:
+        link = mio.open_link(f"{os.ttyname(slave)},921600", 1, 191)
+        sent = 0
+        for _ in range(3000):  # about 150 kB: far more than the pty and the queue hold
+            sent += link.send(_hb())
+        c = link.counters
+        assert c["tx_dropped"] > 0 and c["tx_errors"] == 0
+        assert c["tx_messages"] == sent and sent + c["tx_dropped"] == 3000
+        # the peer drains the line, then the queue is flushed by later sends
+        rx = mio.Link("rx", mio._MemoryTransport("rx"), mio.packer(255, 190), mio.MonotonicClock())
+        got = bytearray()
+        for _ in range(200):
+            try:
+                got += os.read(master, 65536)
+            except BlockingIOError:
+                pass
+            link.send(_hb())
+            if not link.transport._txq:
+                break
+        while True:
+            try:
+                chunk = os.read(master, 65536)
+            except (BlockingIOError, OSError):
+                break
+            if not chunk:
+                break
+            got += chunk
+        rx.transport.inject(bytes(got))
+        msgs = rx.poll(100_000)
+        assert rx.counters["rx_bad_frames"] == 0 and rx.counters["rx_garbage_bytes"] == 0
+        assert len(msgs) >= sent
+        link.close()
+    finally:
+        for fd in (master, slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
 # --------------------------------------------------------------------------------------
 # parsing and fuzz
 # --------------------------------------------------------------------------------------

@@ -22,13 +22,15 @@ import threading
 import tty
 
 import pytest
-from conftest import StallWatch, free_port, spawn_se23gen, stop
+from conftest import StallWatch, flight_controller, free_port, spawn_se23gen, stop
 
 pytestmark = [pytest.mark.slow, pytest.mark.integration]
 
 
 def _fly(tmp_path, sitl_url, fly_url, name):
-    """Fly 2 s of circle (Python LQR) between a SITL and a companion process."""
+    """Fly 2 s of circle between a SITL and a companion process (the generated C MPC
+    where it is built: the transport is under test, not the controller's speed)."""
+    controller, backend = flight_controller()
     sitl_log = open(tmp_path / f"{name}-sitl.out", "w")
     fly_log = open(tmp_path / f"{name}-fly.out", "w")
     js = tmp_path / f"{name}.json"
@@ -51,9 +53,9 @@ def _fly(tmp_path, sitl_url, fly_url, name):
                 "--connect",
                 fly_url,
                 "--controller",
-                "lqr",
+                controller,
                 "--backend",
-                "python",
+                backend,
                 "--duration",
                 "2",
                 "--no-realtime",

@@ -286,11 +286,16 @@ def test_watchdog_thread_trips_on_a_real_hang():
     wd = sf.Watchdog(0.05, lambda gap: tripped.append(gap))
     wd.arm()
     wd.start()
-    t0 = time.monotonic()
-    while not tripped and time.monotonic() - t0 < 2.0:
-        time.sleep(0.005)
+
+    def a_loop_that_hangs_here():
+        t0 = time.monotonic()
+        while not tripped and time.monotonic() - t0 < 2.0:
+            time.sleep(0.005)
+
+    a_loop_that_hangs_here()
     wd.stop()
     assert tripped and tripped[0] > 0.05
+    assert "a_loop_that_hangs_here" in wd.trip_where  # where the loop was, for the log
 
 
 # --------------------------------------------------------------------------------------
@@ -330,3 +335,59 @@ def test_live_clock_takes_off_steal_the_capped_gaps_did_not_explain():
         live.advance(t)
     # the 1 s gap was all steal: none of it counts, the 0.25 s after it does
     assert live.t == pytest.approx(0.15 + 0.25, abs=0.005)
+
+
+def test_validity_time_follows_a_sender_clock_that_paused():
+    """A simulator that stalled 3 s and resumed its own time where it stopped: its
+    samples are fresh (age 0), not 3 s old for good (an all-time fastest-sample
+    reference would keep them old, and the pose never counts as fresh again)."""
+    val = sf.PoseValidator()
+    t_rx, t_src = 50.0, 7.0
+    for k in range(100):  # 1 s at 100 Hz, 3 ms +- 1 ms of delivery latency
+        s = _sample(t_rx, p=(0.0, 0.0, 1.0 + 1e-3 * k))
+        s.t_src = t_src - 0.003 + 0.001 * (k % 3 - 1)
+        assert val.check(s)[0]
+        t_rx, t_src = t_rx + 0.01, t_src + 0.01
+    t_rx += 3.0  # the sender stopped; its clock did not move
+    for k in range(3):
+        s = _sample(t_rx, p=(0.0, 0.0, 1.2 + 1e-3 * k))
+        s.t_src = t_src - 0.003
+        assert val.check(s)[0]
+        assert t_rx - s.t_valid == pytest.approx(0.0, abs=0.003)
+        t_rx, t_src = t_rx + 0.01, t_src + 0.01
+    # a sample that really was delayed is still dated back by its extra latency
+    t_rx, t_src = t_rx + 0.2, t_src + 0.2
+    s = _sample(t_rx, p=(0.0, 0.0, 1.3))
+    s.t_src = t_src - 0.003 - 0.1
+    assert val.check(s)[0] and t_rx - s.t_valid == pytest.approx(0.1, abs=0.003)
+
+
+def test_run_queue_wait_grows_when_the_cpu_is_shared():
+    """Pinned to one CPU beside a busy process, this thread waits on the run queue."""
+    import os
+    import subprocess
+    import time
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("schedstat is Linux's")
+    wait = sf.RunQueueWait()
+    before = wait()
+    assert math.isfinite(before) and before >= 0.0
+    old = os.sched_getaffinity(0)
+    cpu = min(old)
+    hog = subprocess.Popen(
+        [sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"]
+    )
+    try:
+        os.sched_setaffinity(0, {cpu})
+        time.sleep(0.2)  # the hog is running
+        t_cpu = time.thread_time()
+        while time.thread_time() - t_cpu < 0.2:  # 0.2 s of our own CPU time, shared
+            pass
+    finally:
+        os.sched_setaffinity(0, old)
+        hog.kill()
+        hog.wait()
+    assert wait() - before > 0.05  # (about 0.2 s: the hog had the CPU half the time)
+    wait.close()
+    assert math.isnan(wait())

@@ -20,26 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import StallWatch, free_port, spawn_se23gen, stop
+from conftest import StallWatch, flight_controller, free_port, spawn_se23gen, stop
 
 from firmware_bridge import mavlink_io as mio
 
 PERIOD = 0.002
-
-
-def _controller():
-    """The generated C MPC when it loads, else the Python LQR (fast enough for 500 Hz)."""
-    from se23gen import simulate
-
-    try:
-        from se23gen.runtime import make_c_controller
-
-        params = simulate.make_scenario("realistic").controller_params
-        ref = simulate.make_reference("circle", params, 30.0)
-        make_c_controller("mpc", ref, params, dt=PERIOD, duration=30.0)
-        return "mpc", "c"
-    except Exception:  # noqa: BLE001
-        return "lqr", "python"
 
 
 def _events(path):
@@ -68,7 +53,7 @@ def _truth(path):
 def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     from se23gen import simulate
 
-    controller, backend = _controller()
+    controller, backend = flight_controller(PERIOD)
     duration = 30.0
     gcs = mio.open_link("udpin:127.0.0.1:0", 255, 190)
     p_gcs = gcs.transport.sock.getsockname()[1]
@@ -237,7 +222,7 @@ def _kill_flight(tmp_path, sitl_args=(), pause_sitl_s: float = 0.0):
     injected stall of the vehicle's process).  Returns (events, t_kill, t_dead,
     stall_s, truth) with ``stall_s`` as :func:`kill_verdict` takes it.
     """
-    controller, backend = _controller()
+    controller, backend = flight_controller(PERIOD)
     p_comp = free_port()
     p_gcs = free_port()
     truth = tmp_path / "truth.csv"
