@@ -39,6 +39,7 @@ def _finite(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
+@pytest.mark.slow
 def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
     doc, _ = tiny
     assert set(doc) >= {"results", "realtime_factor"}
@@ -75,6 +76,7 @@ def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
     assert all(isinstance(t["met"], bool) for t in doc["targets"])
 
 
+@pytest.mark.slow
 def test_generated_rows_agree_with_the_tight_reference(tiny):
     doc, _ = tiny
     for r in doc["results"]:

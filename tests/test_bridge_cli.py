@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from firmware_bridge import companion as fc
 from se23gen import cli
@@ -17,6 +18,7 @@ from se23gen import cli
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_plot_log_turns_a_flight_log_into_figures(tmp_path):
     from firmware_bridge.harness import lockstep_flight
 
@@ -36,6 +38,7 @@ def test_plot_log_turns_a_flight_log_into_figures(tmp_path):
     assert any(n.startswith("intervals_") for n in names)
 
 
+@pytest.mark.slow
 def test_plot_log_says_where_the_late_cycles_spent_their_time():
     from firmware_bridge.harness import lockstep_flight
 
@@ -114,6 +117,7 @@ def _lockstep_fly(tmp_path, name, *extra):
     return rc, json.loads(js.read_text()), log, truth
 
 
+@pytest.mark.slow
 def test_fly_lockstep_flies_the_in_process_sitl_deterministically(tmp_path, capsys):
     rc, s, log, truth = _lockstep_fly(tmp_path, "a")
     assert rc == 0 and s["state"] == "done" and s["clock"] == "lockstep"
@@ -134,6 +138,7 @@ def test_fly_lockstep_flies_the_in_process_sitl_deterministically(tmp_path, caps
     assert np.array_equal(np.load(log)["log"], np.load(log2)["log"], equal_nan=True)
 
 
+@pytest.mark.slow
 def test_fly_lockstep_ardupilot_profile_and_refusals(tmp_path, capsys):
     rc, s, _, _ = _lockstep_fly(tmp_path, "apm", "--autopilot", "ardupilot")
     assert rc == 0 and s["autopilot"] == "ardupilot" and s["state"] == "done"

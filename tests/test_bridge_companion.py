@@ -50,6 +50,7 @@ def nominal():
     return lockstep_flight(sitl={"record": True, "log": None})
 
 
+@pytest.mark.slow
 def test_staged_engagement_and_a_complete_flight(nominal):
     comp, sitl, _, _ = nominal
     s = comp.summary()
@@ -81,6 +82,7 @@ def test_staged_engagement_and_a_complete_flight(nominal):
         assert k in s
 
 
+@pytest.mark.slow
 def test_tracking_matches_the_simulation(nominal):
     """Ground truth over the track phase within 2x of the simulator's run of the same setup."""
     from se23gen import simulate
@@ -92,6 +94,7 @@ def test_tracking_matches_the_simulation(nominal):
     assert comp.summary()["pos_err_rms_m"] < 2.0 * sim
 
 
+@pytest.mark.slow
 def test_integral_is_frozen_on_the_ground():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.state == fc.FLYING)
@@ -103,6 +106,7 @@ def test_integral_is_frozen_on_the_ground():
     assert not sitl.landed and not pid.freeze_integral
 
 
+@pytest.mark.slow
 def test_deterministic_in_lockstep():
     a = lockstep_flight(fly={"duration": 2.0})[0].log
     b = lockstep_flight(fly={"duration": 2.0})[0].log
@@ -128,6 +132,7 @@ FAULT_CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(FAULT_CASES))
 def test_pose_fault_ends_in_the_expected_state(name):
     faults, state, kinds, reason = FAULT_CASES[name]
@@ -147,6 +152,7 @@ def test_pose_fault_ends_in_the_expected_state(name):
     assert _truth_track_error(comp, sitl) < (0.15 if kinds else 0.10)
 
 
+@pytest.mark.slow
 def test_permanent_pose_loss_hovers_then_lands_through_the_autopilot():
     comp, sitl, _, _ = lockstep_flight(faults=[PoseFault("dropout", 4.0, 1e9)])
     s = comp.summary()
@@ -162,6 +168,7 @@ def test_permanent_pose_loss_hovers_then_lands_through_the_autopilot():
     assert log[1]["t"] - t_last == pytest.approx(2.0, abs=0.015)
 
 
+@pytest.mark.slow
 def test_second_sender_is_ignored():
     def foreign(comp, sitl, clock):  # another system behind the vehicle's address (a router)
         return SecondSender(comp.link.transport, clock, ids=(2, 1), addr=("a", 0))
@@ -201,6 +208,7 @@ def test_unsafe_autopilot_parameters_are_refused(sitl_cfg, words):
     assert sitl.sp is None and not _events(sitl, "armed")  # nothing streamed, never armed
 
 
+@pytest.mark.slow
 def test_ardupilot_guided_flight():
     comp, sitl, _, _ = lockstep_flight(
         sitl={"autopilot": "ardupilot", "params": {"GUID_OPTIONS": 8}, "record": True}
@@ -211,6 +219,7 @@ def test_ardupilot_guided_flight():
     assert _truth_track_error(comp, sitl) < 0.10
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source, rates", [("local", {}), ("mocap", {"ATT_POS_MOCAP": 100.0})])
 def test_other_pose_sources(source, rates):
     comp, sitl, _, _ = lockstep_flight(
@@ -246,6 +255,7 @@ def test_no_heartbeat_times_out():
     assert comp.state == fc.ABORTED and "HEARTBEAT" in comp.exit_reason
 
 
+@pytest.mark.slow
 def test_pilot_takes_over_and_the_companion_never_asks_again():
     comp, sitl, ls, _ = lockstep_flight(run=False, fly={"override_wait_s": 2.0})
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
@@ -309,6 +319,7 @@ class _Failing:
         return u, info
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["status", "nan"])
 def test_fallback_ladder_shifted_then_level_hover_then_recovers(mode):
     comp, sitl, ls, _ = lockstep_flight(run=False, sitl={"record": True})
@@ -327,6 +338,7 @@ def test_fallback_ladder_shifted_then_level_hover_then_recovers(mode):
     )
 
 
+@pytest.mark.slow
 def test_fallback_ladder_lands_when_the_controller_keeps_failing():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     comp.ctrl = _Failing(comp.ctrl, comp, 4.0, 1e9)
@@ -362,6 +374,7 @@ def _stall_once(fn, comp, at, stall, cpu_clock, cpu):
     ],
     ids=["stall-outside-solve", "late-but-in-time", "slow-solve", "solve-in-time"],
 )
+@pytest.mark.slow
 def test_missed_deadlines_and_missed_solves_are_counted_apart(where, stall, cpu, deadlines, solves):
     comp, sitl, ls, _ = lockstep_flight(run=False)
     cpu_clock = [0.0]
@@ -416,6 +429,7 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     assert out.returncode == 0 and "SCHED_FIFO" not in out.stdout and out.stdout.strip()
 
 
+@pytest.mark.slow
 def test_watchdog_stops_the_stream_of_a_stalled_loop():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
@@ -447,6 +461,7 @@ def _freeze_companion(comp, sitl, ls, seconds):
     ls.due[1], ls.due[2] = ls.due[2], ls.due[1]
 
 
+@pytest.mark.slow
 def test_watchdog_stops_the_stream_of_a_loop_that_hangs_while_the_watcher_runs():
     comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
@@ -467,6 +482,7 @@ def test_watchdog_stops_the_stream_of_a_loop_that_hangs_while_the_watcher_runs()
     assert sitl.sp_count == n_sp and comp.watchdog.stalls == 0
 
 
+@pytest.mark.slow
 def test_a_frozen_companion_is_counted_and_the_flight_goes_on():
     comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
@@ -479,6 +495,7 @@ def test_a_frozen_companion_is_counted_and_the_flight_goes_on():
     assert not comp.link.sends_blocked
 
 
+@pytest.mark.slow
 def test_a_companion_frozen_past_the_loss_timeout_leaves_the_vehicle_to_the_autopilot():
     comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
@@ -494,6 +511,7 @@ def test_a_companion_frozen_past_the_loss_timeout_leaves_the_vehicle_to_the_auto
     assert comp.mode_requests == 1
 
 
+@pytest.mark.slow
 def test_a_machine_stall_while_waiting_for_the_pose_is_not_a_lost_pose():
     """Everything stops for 8 s as the companion starts waiting for the pose (a
     stall of the whole VM); the companion resumes first.  Against the clock the
@@ -509,6 +527,7 @@ def test_a_machine_stall_while_waiting_for_the_pose_is_not_a_lost_pose():
     assert s["live_excluded_ms"] == pytest.approx(8000, abs=30)
 
 
+@pytest.mark.slow
 def test_a_vehicle_whose_clock_stalled_still_gives_a_fresh_pose():
     """The vehicle process (its simulated clock with it) stops for 3 s after
     its first two pose samples and resumes where it stopped; the companion ran all
@@ -544,6 +563,7 @@ KEY = hashlib.sha256(b"flight key").digest()
 EVIL = hashlib.sha256(b"not the key").digest()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("attacker_key", [None, EVIL], ids=["unsigned", "wrong-key"])
 def test_signed_flight_rejects_every_injected_class(attacker_key):
     faults = [
@@ -572,6 +592,7 @@ def test_signed_flight_rejects_every_injected_class(attacker_key):
     assert _truth_track_error(comp, sitl) < 0.10
 
 
+@pytest.mark.slow
 def test_signed_flight_rejects_replays_and_survives_forged_future_timestamps():
     box = {}
 

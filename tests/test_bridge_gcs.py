@@ -319,6 +319,7 @@ def _disarm_and_check_the_session(rig: GcsRig) -> None:
     assert M.MAV_RESULT_UNSUPPORTED not in {r for rs in acks.values() for r in rs}, acks
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rig", ["px4"], indirect=True)
 def test_mavproxy_connects_arms_switches_modes_and_disarms_px4(rig):
     _connect_and_download(
@@ -354,6 +355,7 @@ def test_mavproxy_connects_arms_switches_modes_and_disarms_px4(rig):
     _disarm_and_check_the_session(rig)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rig", ["ardupilot"], indirect=True)
 def test_mavproxy_connects_arms_switches_modes_and_disarms_ardupilot(rig):
     _connect_and_download(

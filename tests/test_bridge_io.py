@@ -431,6 +431,7 @@ def _crc_valid_mutant(rng: random.Random, base: bytes) -> bytes:
     return bytes(b) + struct.pack("<H", crc.crc)
 
 
+@pytest.mark.slow
 def test_fuzz_100k_crc_valid_mutants_through_the_receive_path():
     """>= 100,000 CRC-valid mutated frames into the companion's receive path: no exception."""
     from firmware_bridge.companion import Companion, FlyConfig

@@ -202,6 +202,7 @@ def test_offboard_needs_a_stream_and_falls_back_after_the_loss_timeout():
     assert r.sitl.armed  # holding position
 
 
+@pytest.mark.slow
 def test_offboard_loss_action_land_lands_and_disarms():
     r = Rig(params={"COM_OBL_RC_ACT": 4})
     hover = r.sitl.nominal.mass * r.sitl.nominal.g / r.sitl.F_max

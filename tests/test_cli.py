@@ -30,6 +30,7 @@ def test_console_entry_point_runs_as_module():
     assert out.stdout.startswith("se23gen ")
 
 
+@pytest.mark.slow
 def test_verify_passes_and_writes_json(tmp_path, capsys):
     path = tmp_path / "verify.json"
     assert main(["verify", "--samples", "20", "--json", str(path)]) == 0
@@ -100,6 +101,7 @@ def test_unknown_trajectory_is_an_argparse_error(capsys):
 # ---------------------------------------------------------------- sim / compare / montecarlo
 
 
+@pytest.mark.slow
 def test_sim_writes_the_per_run_json_and_plots(tmp_path, capsys):
     path = tmp_path / "run.json"
     plots = tmp_path / "plots"

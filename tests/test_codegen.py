@@ -150,6 +150,7 @@ def test_hover_terminal_cost_is_the_dare_of_the_hover_model():
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(variants):
     cfg, d, _ = variants["mpc"]
     names = sorted(p.name for p in d.iterdir() if p.is_file())
@@ -171,6 +172,7 @@ def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(varian
     assert build.is_current(d)
 
 
+@pytest.mark.slow
 def test_every_exported_symbol_starts_with_se23(variants):
     nm = need_compiler("nm")
     _, d, _ = variants["mpc"]
@@ -384,6 +386,7 @@ def _variant_dirs(variants, *keys):
     return [GENERATED / n for n in PACKAGED] + [variants[k][1] for k in keys]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
@@ -397,6 +400,7 @@ def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
     _compile_all(path, jobs, [*MINE, "se23_timer_posix.c"], tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real):
@@ -411,6 +415,7 @@ def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real)
     _compile_all(path, jobs, ["se23_qp.c"], tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PACKAGED)
 @pytest.mark.parametrize("files", ["mine", "qp"])
 def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
@@ -451,6 +456,7 @@ int main(void) {
 """
 
 
+@pytest.mark.slow
 def test_static_workspace_build_runs(tmp_path):
     """-DSE23_STATIC_WORKSPACE: create hands out the one static instance; NO_TIMER reads 0."""
     cc = need_compiler("gcc")
@@ -557,6 +563,7 @@ def test_dense_zoh_condensing_equals_the_dense_formula(variants):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_codegen_and_build_commands(tmp_path, capsys):
     out = tmp_path / "one"
     assert (

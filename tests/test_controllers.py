@@ -481,6 +481,7 @@ def test_piv_gain_rule():
     assert PIVController(PARAMS, tau=0.005).gains.kp == pytest.approx((50 / 4) ** 2)
 
 
+@pytest.mark.slow
 def test_piv_tilt_limit():
     ref = reference.hover(position=HOVER_P, params=PARAMS)
     c = PIVController(PARAMS)
@@ -523,6 +524,7 @@ def _closed_loop(c, ref, x0, params, T=3.0, dt=0.002):
 OFFSET = 0.1 * np.array([0.6, 0.64, 0.48])  # 10 cm
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["lqr", "mpc", "mpc-paper", "pid"])
 def test_closed_loop_on_the_control_model_reduces_a_10cm_offset(name):
     """Each controller cuts a 10 cm hover offset by >= 5x in 3 s (ideal rate tracking).
@@ -538,6 +540,7 @@ def test_closed_loop_on_the_control_model_reduces_a_10cm_offset(name):
     assert e <= 0.1 / 5
 
 
+@pytest.mark.slow
 def test_paper_mpc_with_px4_rate_limits_converges_from_1cm_but_not_10cm():
     params = PARAMS.replace(rate_max=(3.84, 3.84, 3.49))
     ref = reference.hover(position=HOVER_P, duration=5.0, params=params)

@@ -87,6 +87,7 @@ def _assert_kkt(H, g, lb, ub, U, tol=KKT_TOL):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_1000_random_problems_c_equals_twin_and_matches_the_reference(build):
     """Random SPD H with cond up to ~1e10 (badly scaled and intrinsically
     ill-conditioned), 10-60 % active bounds, cold starts."""
@@ -121,6 +122,7 @@ def test_1000_random_problems_c_equals_twin_and_matches_the_reference(build):
     assert worst_true <= ACC
 
 
+@pytest.mark.slow
 def test_degenerate_problems_do_not_cycle(build):
     """Bounds through the unconstrained minimiser (zero multipliers): decisions at
     round-off level, where a naive rule cycles (drop, zero step back, drop...)."""
@@ -180,6 +182,7 @@ def test_a_round_off_multiplier_does_not_cycle(build):
     _assert_kkt(H, g, lb, ub, U)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper", "default"])
 @pytest.mark.parametrize("N", [10, 20, 40])
 def test_closed_loop_qps_warm_and_cold(build, closed_loop, name, N):
@@ -217,6 +220,7 @@ def test_closed_loop_qps_warm_and_cold(build, closed_loop, name, N):
     assert it_warm < it_cold
 
 
+@pytest.mark.slow
 def test_paper_mpc_saturates_and_warm_start_needs_few_steps(build, closed_loop):
     qps = closed_loop[("paper", 10)]
     c = build(40)
@@ -254,6 +258,7 @@ def test_float_variant_on_closed_loop_qps(build, closed_loop):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_max_iter_returns_the_best_feasible_iterate(build):
     """Each step lowers the objective: capped solves return the iterates in order."""
     rng = np.random.default_rng(SEED + 1)
@@ -521,6 +526,7 @@ def test_header_and_source_of_different_n_do_not_compile(tmp_path):
     assert hz.compile_check(tmp_path, "double", "gcc").returncode != 0
 
 
+@pytest.mark.slow
 def test_float_and_clang_builds_solve(build):
     """The float library (and the clang one when available) on a random problem."""
     rng = np.random.default_rng(SEED + 7)

@@ -161,6 +161,7 @@ def test_step_raw_integrates_over_the_elapsed_time(cmpc):
     assert np.all(c.xi_int != 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["mpc-paper", "mpc", "lqr"])
 def test_closed_loop_c_backend_reproduces_the_python_trajectory(name):
     rc = simulate.run_named(name, "circle", "paper", 3.0, 0, backend="c")
@@ -346,6 +347,7 @@ def test_edited_source_says_run_make_codegen(gen_root):
         runtime.CMPC("mpc")
 
 
+@pytest.mark.slow
 def test_a_stale_or_missing_build_is_rebuilt(gen_root):
     d = gen_root / "mpc"
     assert not build.library_path(d).exists()

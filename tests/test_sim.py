@@ -246,6 +246,7 @@ def test_rotor_drag_decelerates_a_level_vehicle_exponentially():
     "tau, substeps, tol_w",
     [(0.030, None, 1e-7), (0.005, 4, 1e-7), (0.005, None, 1e-6)],
 )
+@pytest.mark.slow
 def test_fused_rk4_matches_a_reference_integration(tau, substeps, tol_w):
     """1 s of time-varying commands and a gust against solve_ivp (DOP853, rtol 1e-10).
 
