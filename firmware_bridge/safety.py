@@ -132,10 +132,15 @@ class PoseValidator:
     rejected: dict = field(default_factory=dict)
     last: PoseSample | None = None
     #: The latency reference is the fastest sample of the last ``offset_window_s``
-    #: of receipts, not of all time: a sender whose clock paused (a simulator that
-    #: stalled and re-anchored its time, as ``se23gen sitl`` and PX4's lockstep SITL
-    #: do) would otherwise make every later sample look that much older, for good.
-    offset_window_s: float = 0.5
+    #: of receipts (a slow drift of the sender's clock is followed), and it starts
+    #: afresh when the sender's clock stood still while ours ran: a gap between
+    #: two samples longer on our clock than on the sender's by more than
+    #: ``clock_pause_s`` (a simulator that stalled and resumed its own time, as
+    #: ``se23gen sitl`` and PX4's lockstep SITL do).  Without that, every later
+    #: sample would look that much older, for good.  A transport delay that
+    #: grows by less than that is dated as a delay.
+    offset_window_s: float = 10.0
+    clock_pause_s: float = 0.3
     _lat: deque = field(default_factory=deque)  # (t_rx, t_rx - t_src), latencies increasing
 
     def _reject(self, reason: str) -> tuple[bool, str]:
@@ -176,6 +181,8 @@ class PoseValidator:
         # latency relative to the fastest recent sample: the validity time on our clock
         lat = s.t_rx - s.t_src
         window = self._lat
+        if last is not None and (s.t_rx - last.t_rx) - (s.t_src - last.t_src) > self.clock_pause_s:
+            window.clear()  # the sender's clock paused: its samples are not late
         while window and window[0][0] < s.t_rx - self.offset_window_s:
             window.popleft()
         offset = min(window[0][1], lat) if window else lat

@@ -355,11 +355,13 @@ def test_validity_time_follows_a_sender_clock_that_paused():
         assert val.check(s)[0]
         assert t_rx - s.t_valid == pytest.approx(0.0, abs=0.003)
         t_rx, t_src = t_rx + 0.01, t_src + 0.01
-    # a sample that really was delayed is still dated back by its extra latency
-    t_rx, t_src = t_rx + 0.2, t_src + 0.2
-    s = _sample(t_rx, p=(0.0, 0.0, 1.3))
-    s.t_src = t_src - 0.003 - 0.1
-    assert val.check(s)[0] and t_rx - s.t_valid == pytest.approx(0.1, abs=0.003)
+    # a transport delay of 0.1 s from here on, for 2 s: dated back by it throughout
+    t_rx, t_src = t_rx + 0.1, t_src + 0.1
+    for k in range(200):
+        s = _sample(t_rx, p=(0.0, 0.0, 1.3 + 1e-3 * k))
+        s.t_src = t_src - 0.003 - 0.1
+        assert val.check(s)[0] and t_rx - s.t_valid == pytest.approx(0.1, abs=0.003)
+        t_rx, t_src = t_rx + 0.01, t_src + 0.01
 
 
 def test_run_queue_wait_grows_when_the_cpu_is_shared():
