@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass
 from functools import cache, lru_cache
 from typing import Any
@@ -31,6 +30,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from se23gen import validate
 from se23gen.errors import ConfigError
 from se23gen.lie import skew
 
@@ -46,31 +46,11 @@ NU = 4
 
 def _as_matrix3(name: str, value: Any, *, diagonal_only: bool = False) -> tuple:
     """Normalise a 3-vector (diagonal) or 3x3 nested sequence to a tuple of 3 tuples."""
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(name, "a 3-vector (diagonal) or a 3x3 matrix of numbers", value) from exc
-    if a.shape == (3,):
-        a = np.diag(a)
-    if a.shape != (3, 3):
-        raise ConfigError(name, "a 3-vector (diagonal) or a 3x3 matrix", value, f"shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(name, "finite entries", value)
-    if diagonal_only and np.any(a != np.diag(np.diag(a))):
-        raise ConfigError(name, "a diagonal matrix (rotor drag acts along body axes)", value)
-    return tuple(tuple(float(x) for x in row) for row in a)
+    return validate.matrix3(name, value, diagonal_only=diagonal_only)
 
 
 def _check_range(name: str, value: Any, lo: float, hi: float, unit: str, *, lo_open=True) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(name, f"a number in ({lo}, {hi}] {unit}", value) from exc
-    ok_lo = x > lo if lo_open else x >= lo
-    if not (math.isfinite(x) and ok_lo and x <= hi):
-        bracket = "(" if lo_open else "["
-        raise ConfigError(name, f"{bracket}{lo}, {hi}] {unit}", value)
-    return x
+    return validate.number(name, value, lo, hi, lo_open=lo_open, unit=unit)
 
 
 @dataclass(frozen=True)
@@ -145,14 +125,13 @@ class QuadrotorParams:
             )
         s(self, "thrust_min", fmin)
         s(self, "thrust_max", fmax)
-        try:
-            rm = tuple(float(x) for x in self.rate_max)
-        except TypeError:
-            rm = (float(self.rate_max),) * 3
-        if len(rm) != 3:
-            raise ConfigError(
-                f"{cls}.rate_max", "3 per-axis limits in (0, 100] rad/s", self.rate_max
-            )
+        rm = validate.vector(
+            f"{cls}.rate_max",
+            self.rate_max,
+            3,
+            broadcast=True,
+            allowed="3 per-axis limits (or one for all) in (0, 100] rad/s",
+        )
         for i, r in enumerate(rm):
             _check_range(f"{cls}.rate_max[{i}]", r, 0.0, 100.0, "rad/s")
         s(self, "rate_max", rm)

@@ -60,6 +60,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from se23gen import validate
 from se23gen.errors import TrajectoryError
 from se23gen.lie import so3_vee
 from se23gen.model import QuadrotorParams
@@ -176,35 +177,15 @@ def _sample_from_row(t: float, row: np.ndarray) -> RefSample:
 
 
 def _finite(field: str, value: Any, unit: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError) as exc:
-        raise TrajectoryError(field, f"a finite number ({unit})", value) from exc
-    if not math.isfinite(x):
-        raise TrajectoryError(field, f"a finite number ({unit})", value)
-    return x
+    return validate.number(field, value, unit=unit, error=TrajectoryError)
 
 
 def _positive(field: str, value: Any, unit: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError) as exc:
-        raise TrajectoryError(field, f"> 0 {unit} (finite)", value) from exc
-    if not (math.isfinite(x) and x > 0.0):
-        raise TrajectoryError(field, f"> 0 {unit} (finite)", value)
-    return x
+    return validate.number(field, value, 0.0, lo_open=True, unit=unit, error=TrajectoryError)
 
 
 def _finite_vector(field: str, value: Any, n: int, unit: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TrajectoryError(field, f"{n} finite numbers ({unit})", value) from exc
-    if a.shape != (n,):
-        raise TrajectoryError(field, f"{n} finite numbers ({unit})", value, f"shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise TrajectoryError(field, f"{n} finite numbers ({unit})", value)
-    return a
+    return np.array(validate.vector(field, value, n, unit=unit, error=TrajectoryError))
 
 
 def _params(field: str, params: Any) -> QuadrotorParams:
@@ -224,13 +205,7 @@ def _yaw_mode(field: str, yaw: Any, modes: tuple[str, ...]):
         if yaw in modes:
             return yaw
         raise TrajectoryError(field, allowed, yaw)
-    try:
-        x = float(yaw)
-    except (TypeError, ValueError) as exc:
-        raise TrajectoryError(field, allowed, yaw) from exc
-    if not math.isfinite(x):
-        raise TrajectoryError(field, allowed, yaw)
-    return x
+    return validate.number(field, yaw, allowed=allowed, error=TrajectoryError)
 
 
 # --------------------------------------------------------------------------------------

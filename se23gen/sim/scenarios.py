@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from se23gen import validate
 from se23gen.errors import ConfigError
 from se23gen.model import QuadrotorParams
 
@@ -96,34 +97,15 @@ def fd_lowpass_alpha(vel_sigma: float, pos_sigma: float, period: float) -> float
 
 
 def _number(field: str, value: Any, allowed: str) -> float:
-    if isinstance(value, bool):
-        raise ConfigError(field, allowed, value)
-    try:
-        x = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(field, allowed, value) from exc
-    if not math.isfinite(x):
-        raise ConfigError(field, allowed, value)
-    return x
+    return validate.number(field, value, allowed=allowed)
 
 
 def _nonneg(field: str, value: Any, unit: str) -> float:
-    allowed = f">= 0 {unit} (finite)"
-    x = _number(field, value, allowed)
-    if x < 0.0:
-        raise ConfigError(field, allowed, value)
-    return x
+    return validate.number(field, value, 0.0, allowed=f">= 0 {unit} (finite)")
 
 
 def _vector3(field: str, value: Any, unit: str) -> tuple:
-    allowed = f"3 finite numbers ({unit})"
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(field, allowed, value) from exc
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ConfigError(field, allowed, value)
-    return tuple(float(x) for x in a)
+    return validate.vector(field, value, 3, allowed=f"3 finite numbers ({unit})")
 
 
 def _multiple_of_dt(field: str, value: float, dt: float, unit: str = "s") -> int:
