@@ -104,7 +104,7 @@ CASADI_FILES = ("se23_model.c", "se23_model.h")
 #: Every generated source file (manifest.json lists them with their sha256).
 GENERATED_FILES = tuple(sorted((*TEMPLATES, *CASADI_FILES)))
 
-_NAME_RE = re.compile(r"^[a-z][a-z0-9-]{0,63}$")
+_NAME_RE = re.compile(r"[a-z][a-z0-9-]{0,63}")  # fullmatch: no trailing newline
 _NU = 4
 
 
@@ -124,10 +124,11 @@ class QPSettings:
     max_iter: int = 100
 
     def __post_init__(self) -> None:
-        mi = self.max_iter
-        if isinstance(mi, bool) or not isinstance(mi, (int, np.integer)) or not 1 <= mi <= 10000:
-            raise ConfigError("qp.max_iter", "an integer in [1, 10000]", mi)
-        object.__setattr__(self, "max_iter", int(mi))
+        from se23gen import validate
+
+        object.__setattr__(
+            self, "max_iter", validate.integer("qp.max_iter", self.max_iter, 1, 10000)
+        )
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -138,6 +139,8 @@ class CodegenConfig:
     """One generated controller: name, MPC settings, believed vehicle, QP settings.
 
     ``mpc`` is a validated :class:`~se23gen.controllers.mpc.MPCConfig`;
+    ``limits`` the :class:`~se23gen.controllers.base.InputLimits` baked into the
+    C's input checks (``[limits]``; default limits when absent);
     codegen supports ``terminal`` "none" and "dare-hover" (the per-step DARE
     of ``"dare"`` is not generated).  ``params`` is the
     :class:`~se23gen.model.QuadrotorParams` the controller believes.
@@ -147,11 +150,12 @@ class CodegenConfig:
     mpc: Any  # MPCConfig (imported lazily: se23gen.controllers pulls in clarabel)
     params: QuadrotorParams = dataclasses.field(default_factory=QuadrotorParams)
     qp: QPSettings = dataclasses.field(default_factory=QPSettings)
+    limits: Any = None  # InputLimits (default limits when None)
 
     def __post_init__(self) -> None:
         from se23gen.controllers.mpc import MPCConfig
 
-        if not isinstance(self.name, str) or not _NAME_RE.match(self.name):
+        if not isinstance(self.name, str) or not _NAME_RE.fullmatch(self.name):
             raise ConfigError("name", "lower-case letters, digits and '-', starting a-z", self.name)
         if not isinstance(self.mpc, MPCConfig):
             raise ConfigError("mpc", "an MPCConfig", self.mpc)
@@ -166,6 +170,12 @@ class CodegenConfig:
             raise ConfigError("params", "a QuadrotorParams", self.params)
         if not isinstance(self.qp, QPSettings):
             raise ConfigError("qp", "a QPSettings", self.qp)
+        from se23gen.controllers.base import InputLimits
+
+        if self.limits is None:
+            object.__setattr__(self, "limits", InputLimits())
+        if not isinstance(self.limits, InputLimits):
+            raise ConfigError("limits", "an InputLimits", self.limits)
 
     @property
     def nx(self) -> int:
@@ -177,6 +187,7 @@ class CodegenConfig:
             "mpc": self.mpc.to_dict(),
             "params": self.params.to_dict(),
             "qp": self.qp.to_dict(),
+            "limits": self.limits.to_dict(),
         }
 
     def to_json(self) -> str:
@@ -187,21 +198,33 @@ class CodegenConfig:
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
 
-_SECTIONS = {"mpc", "params", "qp"}
+_SECTIONS = {"mpc", "params", "qp", "limits"}
 
 
 def config_from_dict(data: dict, *, source: str = "config", default_name: str | None = None):
     """A :class:`CodegenConfig` from a parsed TOML / JSON mapping (errors name the field)."""
+    from se23gen.controllers.base import InputLimits
     from se23gen.controllers.mpc import MPCConfig
 
     if not isinstance(data, dict):
-        raise ConfigError(source, "a table with name, [mpc], [params], [qp]", type(data).__name__)
+        raise ConfigError(
+            source, "a table with name, [mpc], [params], [qp], [limits]", type(data).__name__
+        )
     unknown = sorted(set(data) - _SECTIONS - {"name"})
     if unknown:
-        raise ConfigError(f"{source}: {unknown[0]}", "one of name, [mpc], [params], [qp]", unknown)
+        raise ConfigError(
+            f"{source}: {unknown[0]}", "one of name, [mpc], [params], [qp], [limits]", unknown
+        )
     name = data.get("name", default_name)
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
+        raise ConfigError("name", "lower-case letters, digits and '-', starting a-z", name)
     sections = {}
-    for sec, cls in (("mpc", MPCConfig), ("params", QuadrotorParams), ("qp", QPSettings)):
+    for sec, cls in (
+        ("mpc", MPCConfig),
+        ("params", QuadrotorParams),
+        ("qp", QPSettings),
+        ("limits", InputLimits),
+    ):
         table = data.get(sec, {})
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: [{sec}]", "a table", table)
@@ -216,6 +239,19 @@ def config_from_dict(data: dict, *, source: str = "config", default_name: str | 
             sections[sec] = cls(**args)
         except ConfigError as exc:
             raise ConfigError(f"{source}: {exc.field}", exc.allowed, exc.value) from exc
+    # what the user did not write is named as missing, not as a default's error
+    if not data.get("mpc"):
+        raise ConfigError(
+            f"{source}: [mpc]",
+            "a table of MPCConfig fields (required; at least terminal = 'none' | 'dare-hover')",
+            "missing",
+        )
+    if "terminal" not in data["mpc"]:
+        raise ConfigError(
+            f"{source}: mpc.terminal",
+            "'none' or 'dare-hover' (required: the MPCConfig default 'dare' is not generated)",
+            "missing",
+        )
     return CodegenConfig(name=name, **sections)
 
 
@@ -225,11 +261,12 @@ def _tuples(v):
 
 def load_config(path) -> CodegenConfig:
     """Read and validate a codegen TOML file (``name`` defaults to the file stem)."""
+    from se23gen import validate
+
     path = Path(path)
+    text = validate.read_text(f"--config {path}", path)
     try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise Se23genError(f"--config {path}: cannot read ({exc.strerror})") from exc
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise Se23genError(f"--config {path}: not valid TOML ({exc})") from exc
     return config_from_dict(data, source=str(path), default_name=path.stem)

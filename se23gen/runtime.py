@@ -44,6 +44,7 @@ __all__ = [
     "C_CONTROLLERS",
     "CLQR",
     "CMPC",
+    "ClosedError",
     "GeneratedCodeError",
     "InputError",
     "load_library",
@@ -62,6 +63,10 @@ _STATUS = {int(s): s for s in Status}
 
 class InputError(Se23genError, ValueError):
     """An array of the wrong size or dtype passed to a generated-code call."""
+
+
+class ClosedError(Se23genError, RuntimeError):
+    """A step (or any call) on a controller whose C workspace was freed by ``close()``."""
 
 
 class _MPCInfo(ctypes.Structure):
@@ -186,7 +191,7 @@ def _declare(lib) -> None:
         "se23_mpc_get_integral": (ci, [vp, P]),
         "se23_mpc_condense": (ci, [vp, P, P, P, P]),
         "se23_mpc_config_sha256": (ctypes.c_char_p, []),
-        "se23_lqr_create": (vp, [P, ci, ci, cd, cd, cd]),
+        "se23_lqr_create": (vp, [P, ci, ci, cd, cd, cd, cd]),
         "se23_lqr_free": (None, [vp]),
         "se23_lqr_reset": (None, [vp]),
         "se23_lqr_set_integral_frozen": (None, [vp, ci]),
@@ -209,14 +214,26 @@ def _as_f8(name: str, x, shape: tuple) -> np.ndarray:
     """x as a C-contiguous float64 array of ``shape``, else InputError."""
     if not isinstance(x, np.ndarray):
         try:
-            x = np.asarray(x, dtype=np.float64)
+            a = np.asarray(x)
+            if a.dtype.kind not in "fiu":
+                raise TypeError(f"dtype {a.dtype}")
+            x = a.astype(np.float64)
         except (TypeError, ValueError) as exc:
-            raise InputError(f"{name}: expected float64 numbers of shape {shape}") from exc
+            raise InputError(
+                f"{name}: expected real float64 numbers of shape {shape} ({exc})"
+            ) from exc
     if x.dtype != _F8:
         raise InputError(f"{name}: dtype {x.dtype}, expected float64")
     if x.shape != shape:
         raise InputError(f"{name}: shape {x.shape}, expected {shape}")
     return x
+
+
+def _finite_time(t) -> bool:
+    """t is a finite real number (a bool, a string or None is not)."""
+    if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
+        return False
+    return math.isfinite(float(t))
 
 
 def _check_params(field: str, params, baked: dict) -> None:
@@ -255,12 +272,30 @@ class _CWorkspace:
     def _c(self, suffix: str):
         return getattr(self._lib, f"{self._prefix}_{suffix}")
 
+    def _open(self):
+        """The workspace, or ClosedError after :meth:`close` (never a freed pointer)."""
+        if self._ws is None:
+            raise ClosedError(
+                f"{type(self).__name__}({self.name!r}) is closed: its C workspace was freed; "
+                "make a new controller"
+            )
+        return self._ws
+
+    @property
+    def closed(self) -> bool:
+        return self._ws is None
+
     def reset(self) -> None:
-        self._c("reset")(self._ws)
+        self._c("reset")(self._open())
         self.saturated = False
 
     def close(self) -> None:
-        """Free the C workspace (also done when the object is collected)."""
+        """Free the C workspace (also done when the object is collected).
+
+        Afterwards every call that needs the workspace (``step``, ``step_raw``,
+        ``reset``, ``xi_int``, ...) raises :class:`ClosedError`: a closed
+        controller never returns a stale or made-up input.  Closing twice is fine.
+        """
         if self._ws is not None:
             self._c("free")(self._ws)
             self._ws = None
@@ -278,12 +313,12 @@ class _CWorkspace:
     @freeze_integral.setter
     def freeze_integral(self, value: bool) -> None:
         self._frozen = bool(value)
-        self._c("set_integral_frozen")(self._ws, int(self._frozen))
+        self._c("set_integral_frozen")(self._open(), int(self._frozen))
 
     @property
     def xi_int(self) -> np.ndarray:
         out, p = _buffer(3)
-        self._c("get_integral")(self._ws, p)
+        self._c("get_integral")(self._open(), p)
         return out
 
 
@@ -363,16 +398,17 @@ class CMPC(_CWorkspace):
         return fallback_input(window, self.params)
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
-        """The controller interface (see the class docstring); never raises on bad data."""
-        try:
-            t = float(t)
-        except (TypeError, ValueError):
-            t = math.nan
-        # the control period per step, as the Python controllers integrate; NaN (so
-        # INVALID_INPUT) for a non-finite t
-        dt = self._dt_step if (t == t and abs(t) != math.inf) else math.nan
+        """The controller interface (see the class docstring); never raises on bad data
+        (but :class:`ClosedError` after :meth:`close`)."""
+        ws = self._open()
+        # the control period per step, as the Python controllers integrate
+        dt = self._dt_step
         rates = self._p_rates
         try:
+            if not _finite_time(t):
+                raise InputError("t: not a finite number")
+            if state.dtype.kind not in "fiu" or window.dtype.kind not in "fiu":
+                raise InputError("state / window: not real numbers")
             shape = state.shape
             if shape == (18,):
                 self._x18[:] = state
@@ -389,9 +425,7 @@ class CMPC(_CWorkspace):
                 raise InputError("window: shape")
         except (AttributeError, TypeError, ValueError):
             return self._fallback(window), StepInfo(Status.INVALID_INPUT, 0.0, 0)
-        status = self._step(
-            self._ws, self._p_state, rates, dt, self._p_window, self._p_u, self._p_info
-        )
+        status = self._step(ws, self._p_state, rates, dt, self._p_window, self._p_u, self._p_info)
         info = self._info
         self.saturated = bool(info.saturated)
         return self._u.copy(), StepInfo(
@@ -400,20 +434,21 @@ class CMPC(_CWorkspace):
 
     def step_raw(self, state, rates, dt: float, window) -> tuple[np.ndarray, StepInfo]:
         """se23_mpc_step directly: state (15,), rates (3,) or None, elapsed dt (s),
-        window (N + 1, 19); InputError for a wrong size or dtype."""
+        window (N + 1, 19); InputError for a wrong size or dtype (complex included),
+        ClosedError after :meth:`close`."""
+        ws = self._open()
         self._x18[:15] = _as_f8("state", state, (15,))
         p_rates = None
         if rates is not None:
             self._x18[15:] = _as_f8("rates", rates, (3,))
             p_rates = self._p_rates
         self._window[:] = _as_f8("window", window, (self.n_stages, STAGE_SIZE))
-        try:
-            dt = float(dt)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"dt: {dt!r} is not a number") from exc
-        status = self._step(
-            self._ws, self._p_state, p_rates, dt, self._p_window, self._p_u, self._p_info
-        )
+        if isinstance(dt, (bool, np.bool_)) or not isinstance(
+            dt, (int, float, np.integer, np.floating)
+        ):
+            raise InputError(f"dt: {dt!r} is not a number")
+        dt = float(dt)
+        status = self._step(ws, self._p_state, p_rates, dt, self._p_window, self._p_u, self._p_info)
         info = self._info
         self.saturated = bool(info.saturated)
         return self._u.copy(), StepInfo(
@@ -441,7 +476,7 @@ class CMPC(_CWorkspace):
         lb, plb = _buffer(self.nv)
         ub, pub = _buffer(self.nv)
         x0, px0 = _buffer(self.nx)
-        if self._lib.se23_mpc_get_qp(self._ws, pH, pg, plb, pub, px0) != 0:
+        if self._lib.se23_mpc_get_qp(self._open(), pH, pg, plb, pub, px0) != 0:
             return None
         return {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0}
 
@@ -460,7 +495,7 @@ class CMPC(_CWorkspace):
         H, pH = _buffer(self.nv, self.nv)
         g, pg = _buffer(self.nv)
         st = self._lib.se23_mpc_condense(
-            self._ws, m.ctypes.data_as(_REAL_P), x.ctypes.data_as(_REAL_P), pH, pg
+            self._open(), m.ctypes.data_as(_REAL_P), x.ctypes.data_as(_REAL_P), pH, pg
         )
         if st != 0:
             raise Se23genError(f"se23_mpc_condense returned status {st}")
@@ -480,9 +515,11 @@ class CLQR(_CWorkspace):
 
     ``gains`` (n_steps, 4, nx) with nx 12 (integral) or 9; row k is the gain at
     ``t0 + k dt``; ``c1`` the integral constant.  The limits are those baked
-    into the library (``generated/NAME``, default ``"mpc"``); ``params``, when
-    given, must equal them.  The table is copied once and kept alive here (the
-    C reads it in place).
+    into the library (``generated/NAME``, default ``"mpc"``, or ``directory``:
+    any generated folder, e.g. another vehicle's); ``params``, when given, must
+    equal them.  ``integral_max`` clamps every |xi_int_i| (anti-windup).  The
+    table is always copied (a caller that later changes its array changes
+    nothing here) and kept alive here (the C reads it in place).
     """
 
     n_stages = 1
@@ -499,9 +536,19 @@ class CLQR(_CWorkspace):
         library: str = LQR_LIBRARY,
         directory=None,
         params: QuadrotorParams | None = None,
+        integral_max: float = 2.0,
     ) -> None:
+        from se23gen import validate
+
         self._ws = None
-        G = np.ascontiguousarray(np.asarray(gains, dtype=np.float64))
+        self.name = name
+        try:
+            a = np.asarray(gains)
+            if a.dtype.kind not in "fiu":
+                raise TypeError(f"dtype {a.dtype}")
+            G = np.array(a, dtype=np.float64, order="C", copy=True)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"gains: expected a real (n_steps, 4, 9 or 12) array ({exc})") from exc
         if G.ndim != 3 or G.shape[1] != 4 or G.shape[2] not in (9, 12) or G.shape[0] < 1:
             raise InputError(f"gains: shape {G.shape}, expected (n_steps, 4, 9 or 12)")
         if not np.all(np.isfinite(G)):
@@ -509,19 +556,30 @@ class CLQR(_CWorkspace):
         self._lib, self.manifest = load_library(library, directory=directory)
         self.params = QuadrotorParams(**self.manifest["config"]["params"])
         _check_params(f"CLQR({name!r}).params", params, self.manifest["config"]["params"])
-        self.name = name
+        G.setflags(write=False)
         self.gains = G
         self.nx = int(G.shape[2])
-        self.t0 = float(t0)
-        self.dt = float(dt)
+        self.t0 = validate.number("CLQR.t0", t0, unit="s")
+        self.dt = validate.number("CLQR.dt", dt, 0.0, lo_open=True, unit="s")
         self.window_step = self.dt
-        self.c1 = float(c1)
+        self.c1 = validate.number("CLQR.c1", c1, 0.0, lo_open=True)
+        self.integral_max = validate.number(
+            "CLQR.integral_max", integral_max, 0.0, 1e6, lo_open=True, unit="m"
+        )
         ws = self._lib.se23_lqr_create(
-            G.ctypes.data_as(_REAL_P), int(G.shape[0]), self.nx, self.t0, self.dt, self.c1
+            G.ctypes.data_as(_REAL_P),
+            int(G.shape[0]),
+            self.nx,
+            self.t0,
+            self.dt,
+            self.c1,
+            self.integral_max,
         )
         if not ws:
             raise ConfigError(
-                "CLQR", "finite t0, dt > 0, c1 > 0 (se23_lqr_create refused)", (t0, dt, c1)
+                "CLQR",
+                "finite t0, dt > 0, c1 > 0, integral_max > 0 (se23_lqr_create refused)",
+                (t0, dt, c1, integral_max),
             )
         self._ws = ctypes.c_void_p(ws)
         self._x18, self._p_state = _buffer(18)
@@ -535,13 +593,16 @@ class CLQR(_CWorkspace):
         self.saturated = False
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
-        try:
-            t = float(t)
-        except (TypeError, ValueError):
-            t = math.nan
+        """The controller interface; never raises on bad data (ClosedError after close())."""
+        ws = self._open()
         dt = self.dt  # the control period per step, as TVLQR integrates
         rates = self._p_rates
         try:
+            if not _finite_time(t):
+                raise InputError("t: not a finite number")
+            t = float(t)
+            if state.dtype.kind not in "fiu" or window.dtype.kind not in "fiu":
+                raise InputError("state / window: not real numbers")
             if state.shape == (18,):
                 self._x18[:] = state
             elif state.shape == (15,):
@@ -560,9 +621,7 @@ class CLQR(_CWorkspace):
             from se23gen.controllers.lqr import fallback_input
 
             return fallback_input(window, self.params), StepInfo(Status.INVALID_INPUT, 0.0, 0)
-        status = self._step(
-            self._ws, t, self._p_state, rates, dt, self._p_stage, self._p_u, self._p_info
-        )
+        status = self._step(ws, t, self._p_state, rates, dt, self._p_stage, self._p_u, self._p_info)
         info = self._info
         self.saturated = bool(info.saturated)
         return self._u.copy(), StepInfo(
@@ -575,22 +634,46 @@ class CLQR(_CWorkspace):
 # --------------------------------------------------------------------------------------
 
 
-def make_c_controller(name: str, ref, params, dt: float = 0.002, duration: float | None = None):
+def make_c_controller(
+    name: str,
+    ref,
+    params,
+    dt: float = 0.002,
+    duration: float | None = None,
+    *,
+    directory=None,
+):
     """The C backend of a named controller ("mpc", "mpc-paper", "lqr").
 
-    "mpc" / "mpc-paper" load ``generated/NAME/``; their baked params and step
+    "mpc" / "mpc-paper" load ``generated/NAME/`` (or ``directory``: any
+    generated folder, e.g. another vehicle's); their baked params and step
     must equal ``params`` and ``dt``.  "lqr" computes the gain table with the
     Python :class:`~se23gen.controllers.lqr.TVLQR` (same arguments as
-    :func:`se23gen.controllers.make_controller`) and applies it in C.  "pid"
-    (and any other name) has no C backend: ConfigError.
+    :func:`se23gen.controllers.make_controller`) and applies it in C with the
+    limits of ``generated/mpc/`` (or of ``directory``, whose baked params must
+    equal ``params``).  ``ref`` must have been built for ``params``' mass
+    (ConfigError).  "pid" (and any other name) has no C backend: ConfigError.
     """
+    from se23gen.controllers.lqr import check_reference_mass
+
+    if params is not None:
+        check_reference_mass(f"make_c_controller({name!r}).ref", ref, params)
     if name in ("mpc", "mpc-paper"):
-        return CMPC(name, params=params, dt=dt)
+        return CMPC(name, params=params, dt=dt, directory=directory)
     if name == "lqr":
         from se23gen.controllers.lqr import TVLQR
 
         tv = TVLQR(ref, params, dt, duration=duration)
-        c = CLQR(tv.gains, t0=tv.t0, dt=tv.dt, c1=tv.c1, name="lqr", params=params)
+        c = CLQR(
+            tv.gains,
+            t0=tv.t0,
+            dt=tv.dt,
+            c1=tv.c1,
+            name="lqr",
+            params=params,
+            directory=directory,
+            integral_max=tv.integral_max,
+        )
         return c
     raise ConfigError(
         "controller",

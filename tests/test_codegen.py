@@ -105,7 +105,7 @@ def test_canonical_json_is_sorted_compact_and_hashed():
     cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
     js = cfg.to_json()
     data = json.loads(js)
-    assert set(data) == {"name", "mpc", "params", "qp"} and " " not in js
+    assert set(data) == {"name", "mpc", "params", "qp", "limits"} and " " not in js
     assert js == json.dumps(data, sort_keys=True, separators=(",", ":"))
     assert cfg.sha256() == codegen.load_config(codegen.CONFIG_DIR / "mpc.toml").sha256()
     other = codegen.CodegenConfig(name="mpc", mpc=cfg.mpc.replace(c1=2.0), params=cfg.params)

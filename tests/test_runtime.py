@@ -264,13 +264,14 @@ def test_controller_interface_never_raises_on_malformed_arrays(cmpc):
     assert info.status == Status.OK and _within_limits(u)
 
 
-def test_extreme_states_still_give_finite_limited_inputs(cmpc):
+def test_extreme_states_are_refused_with_finite_limited_inputs(cmpc):
+    """Implausible states (|p| > position_max, |v| > speed_max) are INVALID_INPUT (issue 11)."""
     c = cmpc["mpc"]
     x, W = _good(c)
     for xb in (np.r_[1e300, x[1:]], np.r_[x[:3], 1e150, x[4:]], np.r_[x[:3], -1e8, x[4:]]):
         c.reset()
         u, info = c.step(1.0, xb, W)
-        assert info.status in (Status.OK, Status.MAX_ITER, Status.SOLVER_FAILED)
+        assert info.status == Status.INVALID_INPUT
         assert _within_limits(u)
 
 
@@ -390,9 +391,12 @@ def test_sources_from_another_config_or_templates_say_run_make_codegen(
 
 def test_params_dt_and_controller_names_are_checked():
     ref = reference.circle(params=PARAMS)
+    heavy = PARAMS.replace(mass=1.2)
     with pytest.raises(ConfigError) as exc:
-        runtime.make_c_controller("mpc", ref, PARAMS.replace(mass=1.2), dt=0.002)
+        runtime.make_c_controller("mpc", reference.circle(params=heavy), heavy, dt=0.002)
     assert "mass" in str(exc.value) and "make codegen" in str(exc.value)
+    with pytest.raises(ConfigError, match="reference built for the controller's vehicle"):
+        runtime.make_c_controller("mpc", ref, heavy, dt=0.002)  # a 1 kg reference
     with pytest.raises(ConfigError, match="prediction step"):
         runtime.make_c_controller("mpc-paper", ref, PARAMS, dt=0.004)
     with pytest.raises(ConfigError, match="pid"):

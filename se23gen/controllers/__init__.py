@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from se23gen.controllers.base import Controller, Status, StepInfo
-from se23gen.controllers.lqr import DARELQR, TVLQR, dare
+from se23gen.controllers.base import RESET_AFTER_FAILS, Controller, InputLimits, Status, StepInfo
+from se23gen.controllers.lqr import DARELQR, TVLQR, check_reference_mass, dare
 from se23gen.controllers.mpc import SE23MPC, MPCConfig, default_config, paper_config
 from se23gen.controllers.piv import PIVController, PIVGains
 from se23gen.errors import ConfigError
@@ -32,6 +32,8 @@ __all__ = [
     "SE23MPC",
     "TVLQR",
     "Controller",
+    "InputLimits",
+    "RESET_AFTER_FAILS",
     "Status",
     "StepInfo",
     "dare",
@@ -48,6 +50,7 @@ _MPC_FIELDS = {f.name for f in dataclasses.fields(MPCConfig)}
 
 def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MPC:
     config = options.pop("config", None)
+    limits = options.pop("limits", None)
     if config is None:
         overrides = {k: options.pop(k) for k in list(options) if k in _MPC_FIELDS}
         overrides.setdefault("step", dt)  # h = dt unless told otherwise
@@ -58,7 +61,7 @@ def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MP
             f"config= or MPCConfig fields ({', '.join(sorted(_MPC_FIELDS))})",
             sorted(options),
         )
-    return SE23MPC(config, params, dt, name=name)
+    return SE23MPC(config, params, dt, name=name, limits=limits)
 
 
 def make_controller(
@@ -73,9 +76,13 @@ def make_controller(
     controllers do not need it.  ``options`` go to the constructor: TVLQR /
     DARELQR / PIVController keyword arguments, or for the MPCs
     ``config=MPCConfig(...)`` or MPCConfig fields overriding the preset
-    (``step`` defaults to ``dt``).
+    (``step`` defaults to ``dt``); every controller takes ``limits=InputLimits(...)``.
+    ``ref`` (when given) must have been built for ``params``' mass: ConfigError
+    otherwise.
     """
     options = dict(options)
+    if params is not None:
+        check_reference_mass(f"make_controller({name!r}).ref", ref, params)
     try:
         if name == "lqr":
             return TVLQR(ref, params, dt, duration=duration, **options)

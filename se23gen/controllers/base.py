@@ -17,6 +17,7 @@ Status codes are shared with the generated C (``se23_status`` in ``se23_mpc.h``)
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -37,6 +38,54 @@ class StepInfo:
     status: Status = Status.OK
     solve_time_s: float = 0.0
     iterations: int = 0
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """Plausibility limits of a controller's inputs (INVALID_INPUT beyond them).
+
+    A state or window outside these is refused before anything in the
+    controller changes (the same tests in the generated C, baked from the
+    codegen config's ``[limits]``):
+
+    * ``speed_max``: |v| of the measured state and |v_r| of every stage, m/s;
+    * ``position_max``: every |p_i| of the state and |p_r,i| of every stage, m;
+    * ``thrust_mass_tol``: windows of two or more stages must be flyable by the
+      controller's mass m: with the window's mean acceleration
+      a = (v_r,N - v_r,0) / (N h), |m (a + g e3) - mean_k f_r,k R_r,k e3| <=
+      thrust_mass_tol * m g (a reference built for another vehicle, e.g.
+      ``reference.circle()`` for 1 kg flown by a 2 kg controller, is refused;
+      the tolerance leaves room for drag-aware thrust and a few % of mass error).
+
+    Besides these, every stage's R_r must be a rotation and its f_r within
+    [thrust_min, thrust_max] of the controller's vehicle parameters.
+    """
+
+    speed_max: float = 20.0
+    position_max: float = 100.0
+    thrust_mass_tol: float = 0.25
+
+    def __post_init__(self) -> None:
+        from se23gen import validate
+
+        for name, hi, unit in (
+            ("speed_max", 1e4, "m/s"),
+            ("position_max", 1e7, "m"),
+            ("thrust_mass_tol", 10.0, ""),
+        ):
+            v = validate.number(
+                f"limits.{name}", getattr(self, name), 0.0, hi, lo_open=True, unit=unit
+            )
+            object.__setattr__(self, name, v)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+#: Consecutive failed steps (SOLVER_FAILED / INFEASIBLE) after which a controller
+#: resets its integral state and warm start by itself (the generated C does the same,
+#: SE23_MPC_RESET_AFTER_FAILS).
+RESET_AFTER_FAILS = 25
 
 
 @runtime_checkable

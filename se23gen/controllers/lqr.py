@@ -27,8 +27,12 @@ du_w)`` (eq:inputs-quad solved for u), then u is clamped to the vehicle limits
 (thrust in [thrust_min, thrust_max], |w_i| <= rate_max_i; the attribute
 ``saturated`` tells whether the last step clamped).  The integral state
 accumulates with the control period after the control is computed,
-``xi_int += dt (c1 xi_p + xi_v)``, unless ``freeze_integral`` is set (e.g. on
-the ground).  The controllers' model ignores rotor drag unless
+``xi_int += dt (c1 xi_p + xi_v)``, clamped to ``|xi_int_i| <= integral_max``
+(anti-windup), unless ``freeze_integral`` is set (e.g. on the ground).  An
+input that is not finite, not a rotation or implausible
+(:class:`~se23gen.controllers.base.InputLimits`: |v|, |p|, the reference
+thrust within the vehicle's limits, R_r a rotation) is INVALID_INPUT and
+changes nothing.  The controllers' model ignores rotor drag unless
 ``model_drag=True`` (the paper's mismatch: drag only in the plant).
 
 This module also holds the plumbing shared by every controller of the package
@@ -45,8 +49,8 @@ from functools import cache
 import casadi as ca
 import numpy as np
 
-from se23gen import error
-from se23gen.controllers.base import Status, StepInfo
+from se23gen import error, validate
+from se23gen.controllers.base import InputLimits, Status, StepInfo
 from se23gen.errors import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
@@ -101,28 +105,86 @@ def saturate(u: np.ndarray, params: QuadrotorParams) -> np.ndarray:
 
 
 def fallback_input(window, params: QuadrotorParams) -> np.ndarray:
-    """A safe finite input: the reference's (f_r, w_r) if finite, else hover (m g, 0)."""
+    """A safe finite input: the reference's (f_r, w_r) if finite with f_r within
+    [thrust_min, thrust_max] (w_r clamped), else hover (m g, 0)."""
     try:
-        s = np.asarray(window, dtype=float)
-        s = s.reshape(-1, STAGE_SIZE)[0]
-        u = np.concatenate([[s[15]], s[16:19]])
-        if np.all(np.isfinite(u)):
-            return saturate(u, params)
+        s = np.asarray(window)
+        if s.dtype.kind in "fiu":
+            s = s.astype(float).reshape(-1, STAGE_SIZE)[0]
+            u = np.concatenate([[s[15]], s[16:19]])
+            if np.all(np.isfinite(u)) and params.thrust_min <= u[0] <= params.thrust_max:
+                return saturate(u, params)
     except (TypeError, ValueError, IndexError):
         pass
     return saturate(np.array([params.hover_thrust, 0.0, 0.0, 0.0]), params)
 
 
-def check_inputs(state, window, n_stages: int):
+def _is_rotation(R: np.ndarray) -> bool:
+    return bool(np.max(np.abs(R.T @ R - np.eye(3))) <= ORTHONORMALITY_TOL and np.linalg.det(R) > 0)
+
+
+def plausible(x: np.ndarray, w: np.ndarray, params: QuadrotorParams, limits: InputLimits) -> bool:
+    """The plausibility tests of :class:`~se23gen.controllers.base.InputLimits` on a
+    finite state (15+,) and window (n, 19); the generated C makes the same ones."""
+    pm, vm = limits.position_max, limits.speed_max
+    v = x[3:6]
+    if np.max(np.abs(x[0:3])) > pm or np.max(np.abs(v)) > vm or float(v @ v) > vm * vm:
+        return False
+    if (
+        np.max(np.abs(w[:, 0:3])) > pm
+        or np.max(np.abs(w[:, 3:6])) > vm
+        or np.max(np.einsum("ij,ij->i", w[:, 3:6], w[:, 3:6])) > vm * vm
+    ):
+        return False
+    f = w[:, 15]
+    if np.any(f < params.thrust_min) or np.any(f > params.thrust_max):
+        return False
+    for k in range(w.shape[0]):
+        if not _is_rotation(w[k, 6:15].reshape(3, 3)):
+            return False
+    return True
+
+
+def window_mass_plausible(
+    w: np.ndarray, h: float, params: QuadrotorParams, limits: InputLimits
+) -> bool:
+    """A window of n + 1 >= 2 stages at spacing h is flyable by the params' mass
+    (:class:`~se23gen.controllers.base.InputLimits`, ``thrust_mass_tol``)."""
+    n = w.shape[0] - 1
+    if n < 1:
+        return True
+    m, g = params.mass, params.g
+    a = (w[n, 3:6] - w[0, 3:6]) / (n * h)
+    # mean over stages 0..n-1 of f_r R_r e3 (the third column of row-major R_r)
+    fz = np.mean(w[:n, 15:16] * w[:n, [8, 11, 14]], axis=0)
+    r = m * (a + np.array([0.0, 0.0, g])) - fz
+    return float(r @ r) <= (limits.thrust_mass_tol * m * g) ** 2
+
+
+def check_inputs(
+    state,
+    window,
+    n_stages: int,
+    params: QuadrotorParams | None = None,
+    limits: InputLimits | None = None,
+    h: float | None = None,
+):
     """(state (15+,), window (n_stages, 19)) as float arrays, or None if unusable.
 
-    Unusable: wrong shapes, non-finite entries, fewer than ``n_stages`` stages,
-    or an attitude that is not a rotation (|R^T R - I| > 1e-3 or det R <= 0).
+    Unusable: wrong shapes, a dtype that is not real (complex is refused, never
+    truncated), non-finite entries, fewer than ``n_stages`` stages, or an
+    attitude that is not a rotation (|R^T R - I| > 1e-3 or det R <= 0).  With
+    ``params`` and ``limits`` also an implausible state or window
+    (:func:`plausible`; with ``h`` also :func:`window_mass_plausible`).
     Extra stages beyond ``n_stages`` are ignored.
     """
     try:
-        x = np.asarray(state, dtype=float).reshape(-1)
-        w = np.asarray(window, dtype=float)
+        x = np.asarray(state)
+        w = np.asarray(window)
+        if x.dtype.kind not in "fiu" or w.dtype.kind not in "fiu":
+            return None
+        x = x.astype(float).reshape(-1)
+        w = w.astype(float)
     except (TypeError, ValueError):
         return None
     if x.size < 15 or not np.all(np.isfinite(x)):
@@ -134,25 +196,51 @@ def check_inputs(state, window, n_stages: int):
     w = w[:n_stages]
     if not np.all(np.isfinite(w)):
         return None
-    R = x[6:15].reshape(3, 3)
-    if np.max(np.abs(R.T @ R - np.eye(3))) > ORTHONORMALITY_TOL or np.linalg.det(R) <= 0:
+    if not _is_rotation(x[6:15].reshape(3, 3)):
         return None
+    if params is not None and limits is not None:
+        if not plausible(x, w, params, limits):
+            return None
+        if h is not None and not window_mass_plausible(w, h, params, limits):
+            return None
     return x[:15], w
 
 
-def check_step(t, state, window, n_stages: int):
+def check_step(t, state, window, n_stages: int, params=None, limits=None, h=None):
     """(t, state, window) of a controller step, or None if unusable.
 
-    ``t`` must be a finite number; state and window as in :func:`check_inputs`.
+    ``t`` must be a finite real number (a bool or a string is refused); state
+    and window as in :func:`check_inputs`.
     """
-    try:
-        t = float(t)
-    except (TypeError, ValueError):
+    if isinstance(t, (bool, np.bool_, str, bytes)) or not isinstance(
+        t, (int, float, np.integer, np.floating)
+    ):
         return None
+    t = float(t)
     if not math.isfinite(t):
         return None
-    checked = check_inputs(state, window, n_stages)
+    checked = check_inputs(state, window, n_stages, params, limits, h)
     return None if checked is None else (t, *checked)
+
+
+def check_reference_mass(field: str, ref, params: QuadrotorParams) -> None:
+    """ConfigError unless ``ref`` (a Reference, or None) was built for ``params``' hover
+    thrust m g: a reference's f_r is m_ref |a + g e3|, so one built for another mass
+    (``reference.circle()`` defaults to 1 kg) would be flown with a wrong feed-forward."""
+    if ref is None:
+        return
+    rp = getattr(ref, "params", None)
+    if not isinstance(rp, QuadrotorParams):
+        return
+    want, got = params.hover_thrust, rp.hover_thrust
+    if abs(got - want) > 1e-9 * want:
+        raise ConfigError(
+            field,
+            f"a reference built for the controller's vehicle (hover thrust m g = {want:.6g} N, "
+            f"mass {params.mass:g} kg)",
+            f"{ref.name} built for mass {rp.mass:g} kg (m g = {got:.6g} N)",
+            "pass params= to the reference factory",
+        )
 
 
 @cache
@@ -223,8 +311,7 @@ def stage_models(
     S = np.asarray(stages, dtype=float).reshape(-1, STAGE_SIZE)
     n = S.shape[0]
     nx = error.NXI_AUG if integral else error.NXI
-    if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
-        raise ConfigError("stage_models.h", "a finite step > 0 s", h)
+    h = validate.number("stage_models.h", h, 0.0, lo_open=True, unit="s")
     if method not in ("euler", "zoh"):
         raise ConfigError("stage_models.method", "'euler' or 'zoh'", method)
     fn = _stage_model_function(bool(integral), float(c1), float(h), method)
@@ -248,13 +335,7 @@ def _weight(name: str, w, n: int) -> np.ndarray:
 
 
 def _positive(name: str, x, unit: str) -> float:
-    try:
-        v = float(x)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(name, f"a finite number > 0 {unit}", x) from exc
-    if not (math.isfinite(v) and v > 0):
-        raise ConfigError(name, f"a finite number > 0 {unit}", x)
-    return v
+    return validate.number(name, x, 0.0, lo_open=True, unit=unit)
 
 
 # --------------------------------------------------------------------------------------
@@ -356,16 +437,22 @@ class _ErrorStateLQR:
     name = "lqr"
     n_stages = 1
 
-    def __init__(self, params, dt, Q, R, c1, integral, model_drag):
+    def __init__(self, params, dt, Q, R, c1, integral, model_drag, integral_max=2.0, limits=None):
         if not isinstance(params, QuadrotorParams):
             raise ConfigError(f"{type(self).__name__}.params", "a QuadrotorParams", params)
         self.params = params
         self.dt = _positive(f"{type(self).__name__}.dt", dt, "s")
         self.window_step = self.dt
-        self.integral = bool(integral)
+        self.integral = validate.boolean(f"{type(self).__name__}.integral", integral)
         self.nx = error.NXI_AUG if self.integral else error.NXI
         self.c1 = _positive(f"{type(self).__name__}.c1", c1, "")
-        self.model_drag = bool(model_drag)
+        self.integral_max = validate.number(
+            f"{type(self).__name__}.integral_max", integral_max, 0.0, 1e6, lo_open=True, unit="m"
+        )
+        self.limits = InputLimits() if limits is None else limits
+        if not isinstance(self.limits, InputLimits):
+            raise ConfigError(f"{type(self).__name__}.limits", "an InputLimits", limits)
+        self.model_drag = validate.boolean(f"{type(self).__name__}.model_drag", model_drag)
         self.Q = _weight(f"{type(self).__name__}.Q", Q, self.nx)
         self.R = _weight(f"{type(self).__name__}.R", R, error.NU)
         if np.min(np.linalg.eigvalsh(self.R)) <= 0:
@@ -383,7 +470,7 @@ class _ErrorStateLQR:
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
-        checked = check_step(t, state, window, self.n_stages)
+        checked = check_step(t, state, window, self.n_stages, self.params, self.limits)
         if checked is None:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
@@ -396,7 +483,8 @@ class _ErrorStateLQR:
         u = saturate(u_raw, self.params)
         self.saturated = bool(np.any(u != u_raw))
         if self.integral and not self.freeze_integral:
-            self.xi_int = self.xi_int + self.dt * (self.c1 * xi[6:9] + xi[3:6])
+            lim = self.integral_max
+            self.xi_int = np.clip(self.xi_int + self.dt * (self.c1 * xi[6:9] + xi[3:6]), -lim, lim)
         return u, StepInfo(Status.OK, time.perf_counter() - t_start, 0)
 
 
@@ -416,6 +504,11 @@ class TVLQR(_ErrorStateLQR):
         terminal_cost: P_N; default the DARE solution of the final stage's model.
         model_drag: include the params' rotor drag D in A, B (default False).
         discretization: "euler" (the paper's) or "zoh".
+        integral_max: anti-windup clamp of each |xi_int_i| (m), default 2.
+        limits: :class:`~se23gen.controllers.base.InputLimits` (plausibility of the
+            inputs; default limits).
+
+    ``ref`` must have been built for ``params``' mass (ConfigError otherwise).
 
     Attributes:
         gains: (n_steps, 4, nx) numpy gain table, K_k for t_k.
@@ -438,8 +531,11 @@ class TVLQR(_ErrorStateLQR):
         terminal_cost=None,
         model_drag: bool = False,
         discretization: str = "euler",
+        integral_max: float = 2.0,
+        limits: InputLimits | None = None,
     ) -> None:
-        super().__init__(params, dt, Q, R, c1, integral, model_drag)
+        super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits)
+        check_reference_mass("TVLQR.ref", ref, params)
         T = ref.duration if duration is None else _positive("TVLQR.duration", duration, "s")
         self.t0 = float(ref.start)
         n = int(round(T / self.dt)) + 1
@@ -505,8 +601,10 @@ class DARELQR(_ErrorStateLQR):
         stage=None,
         model_drag: bool = False,
         discretization: str = "euler",
+        integral_max: float = 2.0,
+        limits: InputLimits | None = None,
     ) -> None:
-        super().__init__(params, dt, Q, R, c1, integral, model_drag)
+        super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits)
         s = hover_stage(params) if stage is None else np.asarray(stage, float).reshape(STAGE_SIZE)
         As, Bs = stage_models(
             s,

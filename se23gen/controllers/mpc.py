@@ -45,8 +45,8 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from se23gen import error
-from se23gen.controllers.base import Status, StepInfo
+from se23gen import error, validate
+from se23gen.controllers.base import RESET_AFTER_FAILS, InputLimits, Status, StepInfo
 from se23gen.controllers.lqr import (
     PAPER_C1,
     PAPER_LQR_Q,
@@ -84,15 +84,7 @@ __all__ = [
 
 
 def _floats(field: str, value: Any, n: int, *, positive: bool, allowed: str) -> tuple:
-    try:
-        a = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(field, allowed, value) from exc
-    if a.size != n or not np.all(np.isfinite(a)):
-        raise ConfigError(field, allowed, value)
-    if (positive and np.any(a <= 0)) or np.any(a < 0):
-        raise ConfigError(field, allowed, value)
-    return tuple(float(x) for x in a)
+    return validate.vector(field, value, n, 0.0, lo_open=positive, allowed=allowed)
 
 
 #: Terminal costs of :class:`MPCConfig` (``terminal``).
@@ -118,6 +110,9 @@ class MPCConfig:
             advances only while |xi_p| <= integral_band (m); 0 = always.  Without
             it, a large initial error (Cohen's 1 m / 90 deg Monte-Carlo starts)
             winds the fast integral up and the recovery overshoots.
+        integral_max: anti-windup clamp: every |xi_int_i| <= integral_max (m),
+            in (0, 1e6]; default 2 (the integral of the project's flights stays
+            below 0.13).
         discretization: "euler" (the paper's) or "zoh".
         model_drag: put the params' rotor drag D in A, B (default False: D = 0).
         tight: Clarabel tolerances tol_gap_abs/rel, tol_feas = 1e-12 (else ``tol``).
@@ -135,6 +130,7 @@ class MPCConfig:
     integral: bool = True
     c1: float = PAPER_C1
     integral_band: float = 0.0
+    integral_max: float = 2.0
     discretization: str = "euler"
     model_drag: bool = False
     tight: bool = False
@@ -146,24 +142,11 @@ class MPCConfig:
         cls = "MPCConfig"
         s = object.__setattr__
         for name in ("integral", "model_drag", "tight", "polish"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ConfigError(f"{cls}.{name}", "True or False", getattr(self, name))
-            s(self, name, bool(getattr(self, name)))
-        N = self.horizon
-        if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or not 1 <= N <= 200:
-            raise ConfigError(f"{cls}.horizon", "an integer in [1, 200]", N)
-        s(self, "horizon", int(N))
-        try:
-            h = float(self.step)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{cls}.step", "a number in (0, 1] s", self.step) from exc
-        if not (math.isfinite(h) and 0.0 < h <= 1.0):
-            raise ConfigError(f"{cls}.step", "a number in (0, 1] s", self.step)
-        s(self, "step", h)
-        if self.terminal not in TERMINALS:
-            raise ConfigError(f"{cls}.terminal", "'none', 'dare' or 'dare-hover'", self.terminal)
-        if self.discretization not in ("euler", "zoh"):
-            raise ConfigError(f"{cls}.discretization", "'euler' or 'zoh'", self.discretization)
+            s(self, name, validate.boolean(f"{cls}.{name}", getattr(self, name)))
+        s(self, "horizon", validate.integer(f"{cls}.horizon", self.horizon, 1, 200))
+        s(self, "step", validate.number(f"{cls}.step", self.step, 0.0, 1.0, lo_open=True, unit="s"))
+        validate.choice(f"{cls}.terminal", self.terminal, TERMINALS)
+        validate.choice(f"{cls}.discretization", self.discretization, ("euler", "zoh"))
         nq = error.NXI_AUG if self.integral else error.NXI
         what = "(theta, v, p, int)" if self.integral else "(theta, v, p)"
         strict = self.terminal != "none"
@@ -178,33 +161,21 @@ class MPCConfig:
                 f"{cls}.R", self.R, 4, positive=True, allowed="4 finite diagonal weights (f, w) > 0"
             ),
         )
-        try:
-            c1 = float(self.c1)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{cls}.c1", "a finite number > 0", self.c1) from exc
-        if not (math.isfinite(c1) and c1 > 0):
-            raise ConfigError(f"{cls}.c1", "a finite number > 0", self.c1)
-        s(self, "c1", c1)
-        try:
-            band = float(self.integral_band)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(
-                f"{cls}.integral_band", "a finite number >= 0 m", self.integral_band
-            ) from exc
-        if not (math.isfinite(band) and band >= 0):
-            raise ConfigError(f"{cls}.integral_band", "a finite number >= 0 m", self.integral_band)
-        s(self, "integral_band", band)
-        try:
-            tol = float(self.tol)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(f"{cls}.tol", "a number in (0, 1e-3]", self.tol) from exc
-        if not (math.isfinite(tol) and 0 < tol <= 1e-3):
-            raise ConfigError(f"{cls}.tol", "a number in (0, 1e-3]", self.tol)
-        s(self, "tol", tol)
-        mi = self.max_iter
-        if isinstance(mi, bool) or not isinstance(mi, (int, np.integer)) or not 1 <= mi <= 10000:
-            raise ConfigError(f"{cls}.max_iter", "an integer in [1, 10000]", mi)
-        s(self, "max_iter", int(mi))
+        s(self, "c1", validate.number(f"{cls}.c1", self.c1, 0.0, lo_open=True))
+        s(
+            self,
+            "integral_band",
+            validate.number(f"{cls}.integral_band", self.integral_band, 0.0, unit="m"),
+        )
+        s(
+            self,
+            "integral_max",
+            validate.number(
+                f"{cls}.integral_max", self.integral_max, 0.0, 1e6, lo_open=True, unit="m"
+            ),
+        )
+        s(self, "tol", validate.number(f"{cls}.tol", self.tol, 0.0, 1e-3, lo_open=True))
+        s(self, "max_iter", validate.integer(f"{cls}.max_iter", self.max_iter, 1, 10000))
 
     @property
     def nx(self) -> int:
@@ -846,8 +817,19 @@ class SE23MPC:
     MAX_ITER when Clarabel hit its cap (u from its last iterate, clipped to the
     box); otherwise SOLVER_FAILED (or INFEASIBLE) with a safe fallback u: the
     previous solution shifted by the elapsed time, else du = 0 (u = (f_r, dR
-    w_r)).  A non-finite or malformed state/window gives INVALID_INPUT and
-    u = (f_r, w_r) (or hover).  u is always finite and within the limits.
+    w_r)).  A non-finite, malformed or implausible state/window
+    (:class:`~se23gen.controllers.base.InputLimits`: |v|, |p|, f_r within the
+    thrust limits, R_r a rotation, the window's thrust flyable by the
+    controller's mass) gives INVALID_INPUT and u = (f_r, w_r) clamped (or
+    hover), and changes nothing in the controller.  u is always finite and
+    within the limits.
+
+    Integral and recovery: the integral advances only after an OK / MAX_ITER
+    step and is clamped to ``|xi_int_i| <= config.integral_max``; after
+    :data:`~se23gen.controllers.base.RESET_AFTER_FAILS` failed steps in a row
+    (SOLVER_FAILED / INFEASIBLE) the controller resets itself (integral 0, no
+    previous solution; ``auto_resets`` counts it), so it recovers by itself
+    once the inputs are sane again.
     ``StepInfo.solve_time_s`` is the whole step (model, condensing, QP).
 
     Attributes after a step: ``saturated`` (a bound on du_0 is active, i.e.
@@ -862,6 +844,7 @@ class SE23MPC:
         dt: float = 0.002,
         *,
         name: str = "mpc",
+        limits: InputLimits | None = None,
     ) -> None:
         self.config = default_config() if config is None else config
         if not isinstance(self.config, MPCConfig):
@@ -869,13 +852,10 @@ class SE23MPC:
         self.params = QuadrotorParams() if params is None else params
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("SE23MPC.params", "a QuadrotorParams", params)
-        try:
-            dt = float(dt)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError("SE23MPC.dt", "a finite number > 0 s", dt) from exc
-        if not (math.isfinite(dt) and dt > 0):
-            raise ConfigError("SE23MPC.dt", "a finite number > 0 s", dt)
-        self.dt = dt
+        self.dt = validate.number("SE23MPC.dt", dt, 0.0, lo_open=True, unit="s")
+        self.limits = InputLimits() if limits is None else limits
+        if not isinstance(self.limits, InputLimits):
+            raise ConfigError("SE23MPC.limits", "an InputLimits", limits)
         self.name = name
         c = self.config
         self.N = c.horizon
@@ -898,6 +878,8 @@ class SE23MPC:
         self.saturated = False
         self._prev_U = None
         self._prev_t = None
+        self.failures = 0  # consecutive SOLVER_FAILED / INFEASIBLE steps
+        self.auto_resets = 0  # times the failure rule reset the controller
 
     # -- pieces, public for tests and the C comparison --------------------------------
 
@@ -950,7 +932,9 @@ class SE23MPC:
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
-        checked = check_step(t, state, window, self.n_stages)
+        checked = check_step(
+            t, state, window, self.n_stages, self.params, self.limits, self.window_step
+        )
         if checked is None:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
@@ -970,6 +954,7 @@ class SE23MPC:
             lb, ub = qp_bounds(W, dR, self.params, horizon=self.N)
         except (Se23genError, np.linalg.LinAlgError, ValueError):
             u = self._fallback(t, stage, dR)
+            self._failed()
             return u, StepInfo(Status.SOLVER_FAILED, time.perf_counter() - t_start, 0)
         self.last_qp = {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0, "dR": dR}
         c = self.config
@@ -993,6 +978,21 @@ class SE23MPC:
             self._prev_t = t
         else:
             u = self._fallback(t, stage, dR)
-        if c.integral and not self.freeze_integral and self._integrating(xi):
-            self.xi_int = self.xi_int + self.dt * (c.c1 * xi[6:9] + xi[3:6])
+        if status in (Status.OK, Status.MAX_ITER):
+            self.failures = 0
+            if c.integral and not self.freeze_integral and self._integrating(xi):
+                lim = c.integral_max
+                self.xi_int = np.clip(self.xi_int + self.dt * (c.c1 * xi[6:9] + xi[3:6]), -lim, lim)
+        else:
+            self._failed()  # a failed step never advances the integral
         return u, StepInfo(status, time.perf_counter() - t_start, res.iterations)
+
+    def _failed(self) -> None:
+        """Count a failed step; after RESET_AFTER_FAILS in a row, reset (the C's rule)."""
+        self.failures += 1
+        if self.failures >= RESET_AFTER_FAILS:
+            n = self.auto_resets + 1
+            frozen = self.freeze_integral
+            self.reset()
+            self.freeze_integral = frozen
+            self.auto_resets = n

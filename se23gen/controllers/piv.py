@@ -62,7 +62,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from se23gen.controllers.base import Status, StepInfo
+from se23gen import validate
+from se23gen.controllers.base import InputLimits, Status, StepInfo
 from se23gen.controllers.lqr import check_inputs, fallback_input, model_drag_matrix, saturate
 from se23gen.errors import ConfigError
 from se23gen.lie import so3_vee
@@ -84,24 +85,14 @@ class PIVGains:
 
     def __post_init__(self) -> None:
         for name in ("kp", "kv", "ki", "k_att"):
-            v = getattr(self, name)
-            try:
-                x = float(v)
-            except (TypeError, ValueError) as exc:
-                raise ConfigError(f"PIVGains.{name}", "a finite number >= 0", v) from exc
-            if not (math.isfinite(x) and x >= 0):
-                raise ConfigError(f"PIVGains.{name}", "a finite number >= 0", v)
+            x = validate.number(f"PIVGains.{name}", getattr(self, name), 0.0)
             object.__setattr__(self, name, x)
 
     @classmethod
     def from_rate_time_constant(cls, tau: float = 0.03, zeta: float = 1.0) -> PIVGains:
         """The module's bandwidth-separation rule for rate-loop time constant tau."""
-        try:
-            tau = float(tau)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError("PIVGains.tau", "a finite number in (0, 1] s", tau) from exc
-        if not (math.isfinite(tau) and 0 < tau <= 1.0):
-            raise ConfigError("PIVGains.tau", "a finite number in (0, 1] s", tau)
+        tau = validate.number("PIVGains.tau", tau, 0.0, 1.0, lo_open=True, unit="s")
+        zeta = validate.number("PIVGains.zeta", zeta, 0.0, 10.0, lo_open=True)
         w_att = (1.0 / tau) / 4.0
         w_n = w_att / 4.0
         kp = w_n**2
@@ -135,32 +126,35 @@ class PIVController:
         tilt_max_deg: float = 35.0,
         integral_limit: float = 2.0,
         model_drag: bool = False,
+        limits: InputLimits | None = None,
     ) -> None:
         self.params = QuadrotorParams() if params is None else params
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("PIVController.params", "a QuadrotorParams", params)
-        try:
-            dt = float(dt)
-        except (TypeError, ValueError) as exc:
-            raise ConfigError("PIVController.dt", "a finite number > 0 s", dt) from exc
-        if not (math.isfinite(dt) and dt > 0):
-            raise ConfigError("PIVController.dt", "a finite number > 0 s", dt)
-        self.dt = dt
+        self.dt = dt = validate.number("PIVController.dt", dt, 0.0, lo_open=True, unit="s")
         self.window_step = dt
         self.gains = PIVGains.from_rate_time_constant(tau) if gains is None else gains
         if not isinstance(self.gains, PIVGains):
             raise ConfigError("PIVController.gains", "a PIVGains", gains)
-        tilt = float(tilt_max_deg)
-        if not (math.isfinite(tilt) and 0 < tilt < 90):
-            raise ConfigError("PIVController.tilt_max_deg", "a number in (0, 90) deg", tilt_max_deg)
+        tilt = validate.number(
+            "PIVController.tilt_max_deg",
+            tilt_max_deg,
+            0.0,
+            90.0,
+            lo_open=True,
+            hi_open=True,
+            unit="deg",
+        )
         self.tilt_max = math.radians(tilt)
-        il = float(integral_limit)
-        if not (math.isfinite(il) and il >= 0):
-            raise ConfigError(
-                "PIVController.integral_limit", "a finite number >= 0 m/s^2", integral_limit
-            )
-        self.integral_limit = il
-        self.D = model_drag_matrix(self.params, bool(model_drag))
+        self.integral_limit = validate.number(
+            "PIVController.integral_limit", integral_limit, 0.0, unit="m/s^2"
+        )
+        self.limits = InputLimits() if limits is None else limits
+        if not isinstance(self.limits, InputLimits):
+            raise ConfigError("PIVController.limits", "an InputLimits", limits)
+        self.D = model_drag_matrix(
+            self.params, validate.boolean("PIVController.model_drag", model_drag)
+        )
         self.freeze_integral = False
         self.reset()
 
@@ -170,7 +164,7 @@ class PIVController:
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
-        checked = check_inputs(state, window, 1)
+        checked = check_inputs(state, window, 1, self.params, self.limits)
         if checked is None:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
