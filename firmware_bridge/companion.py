@@ -75,6 +75,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -166,7 +167,7 @@ class FlyConfig:
     backend: str = "auto"  # auto | c | python
     signing_key: str | None = None
     json_path: str | None = None
-    log_path: str | None = "se23gen-fly.npz"
+    log_path: str | None = None  # no log unless asked (``--log FILE``)
     scenario: str = "realistic"  # whose controller params the companion believes
     params_path: str | None = None
     own_ids: tuple = (mio.COMPANION_SYSID, mio.COMPANION_COMPID)
@@ -199,6 +200,31 @@ class FlyConfig:
     realtime: bool = True  # ask for SCHED_FIFO (or a negative nice) for the loop
     spin: bool = False  # busy-wait between cycles (at nice -10, not SCHED_FIFO): see run()
     quiet: bool = False
+
+
+def _check_limits(cfg: FlyConfig) -> None:
+    """The safety limits and rates of a flight, before anything opens (FlyError naming them)."""
+    from se23gen import validate
+    from se23gen.errors import ConfigError
+
+    try:
+        validate.number(
+            "--tilt-max", cfg.tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
+        )
+        validate.number("--pose-rate", cfg.pose_rate_hz, 0.0, 1000.0, lo_open=True, unit="Hz")
+        ids = tuple(cfg.target_ids)
+        if len(ids) != 2:
+            raise ConfigError("target_ids", "(system, component)", cfg.target_ids)
+        validate.integer("--target-system", ids[0], 1, 255)
+        validate.integer("--target-component", ids[1], 0, 255)
+        if cfg.fence is not None:
+            f = validate.vector("--fence", list(cfg.fence), 6, unit="m")
+            if not (f[0] < f[1] and f[2] < f[3] and f[4] < f[5]):
+                raise ConfigError("--fence", "XMIN < XMAX, YMIN < YMAX, ZMIN < ZMAX", cfg.fence)
+        if cfg.thrust_poly is not None:
+            validate.vector("--thrust-poly", list(cfg.thrust_poly))
+    except ConfigError as exc:
+        raise FlyError(str(exc)) from None
 
 
 # --------------------------------------------------------------------------------------
@@ -458,6 +484,7 @@ class Companion:
             raise FlyError(f"--rate = {cfg.rate_hz!r}: allowed [20, 2000] Hz")
         if not (math.isfinite(cfg.duration) and 0 < cfg.duration <= 3600):
             raise FlyError(f"--duration = {cfg.duration!r}: allowed (0, 3600] s")
+        _check_limits(cfg)
         if cfg.pose_source not in ("odometry", "local", "mocap"):
             raise FlyError(f"pose source {cfg.pose_source!r}: allowed odometry | local | mocap")
         if cfg.controller not in simulate.CONTROLLERS:
@@ -1531,16 +1558,42 @@ def _finite_or_null(x):
 
 
 def report_flight(comp: Companion, summary: dict, cfg: FlyConfig) -> None:
-    """Print the exit summary, write it as JSON and write the log (as configured)."""
+    """Print the exit summary, write it as JSON and write the log (as configured).
+
+    A path that cannot be written after the flight (it was checked before) never
+    loses the results: the JSON and the log then go to rescue files in the
+    temporary directory, named on standard error.
+    """
+    import tempfile
+
     print_summary(summary)
+    text = json.dumps(_finite_or_null(summary), indent=2, default=float, allow_nan=False) + "\n"
     if cfg.json_path:
-        Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.json_path).write_text(
-            json.dumps(_finite_or_null(summary), indent=2, default=float, allow_nan=False) + "\n"
-        )
+        try:
+            Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(cfg.json_path).write_text(text)
+        except OSError as exc:
+            fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix="-fly.json")
+            with open(fd, "w") as fh:
+                fh.write(text)
+            print(
+                f"se23gen fly: --json {cfg.json_path}: cannot write ({exc.strerror or exc}); "
+                f"the summary was saved to {rescued}",
+                file=sys.stderr,
+            )
     if cfg.log_path:
-        comp.write_log(cfg.log_path)
-        print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)
+        try:
+            comp.write_log(cfg.log_path)
+            print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)
+        except OSError as exc:
+            fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix="-fly.npz")
+            os.close(fd)
+            comp.write_log(rescued)
+            print(
+                f"se23gen fly: --log {cfg.log_path}: cannot write ({exc.strerror or exc}); "
+                f"the log was saved to {rescued}",
+                file=sys.stderr,
+            )
 
 
 def run_fly(cfg: FlyConfig) -> int:

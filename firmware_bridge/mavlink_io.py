@@ -56,6 +56,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import resource
 import select
 import stat
@@ -99,6 +100,8 @@ __all__ = [
     "T_BODY",
     "T_WORLD",
     "ThrustMap",
+    "LinkError",
+    "check_url",
     "install_signing",
     "load_signing_key",
     "mavlink",
@@ -1185,6 +1188,56 @@ class Link:
         self.transport.close()
 
 
+#: URL schemes :func:`check_url` accepts (pymavlink's network forms).
+URL_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
+_HOSTNAME = re.compile(r"[A-Za-z0-9]([A-Za-z0-9-]{0,62})(\.[A-Za-z0-9]([A-Za-z0-9-]{0,62}))*")
+
+
+class LinkError(ValueError):
+    """A link URL that is malformed or cannot be opened (one line, no traceback)."""
+
+
+def check_url(url) -> str:
+    """``url`` if it is a link this module can open, else :class:`LinkError` saying why.
+
+    Network: ``udpin:HOST:PORT``, ``udpout:``, ``udp:``, ``tcp:``, ``tcpin:`` with
+    HOST an IPv4 address (each octet <= 255), ``localhost`` or a host name, and
+    PORT an integer in [1, 65535] (a listener, udpin / udp / tcpin, may take 0:
+    any free port).  Serial: a device path ``/dev/...`` with an
+    optional ``,BAUD`` (integer in [1, 10000000]).
+    """
+    import ipaddress
+
+    allowed = (
+        "udpin:|udpout:|udp:|tcp:|tcpin:HOST:PORT (PORT in [1, 65535]) or a serial "
+        "device /dev/NAME[,BAUD]"
+    )
+    if not isinstance(url, str) or not url or url != url.strip():
+        raise LinkError(f"link URL {url!r}: expected {allowed}")
+    if url.startswith("/"):
+        dev, sep, baud = url.partition(",")
+        if sep and not (baud.isdigit() and 1 <= int(baud) <= 10_000_000):
+            raise LinkError(f"link URL {url!r}: baud {baud!r} is not an integer in [1, 1e7]")
+        if not Path(dev).exists():
+            raise LinkError(f"link URL {url!r}: no such device {dev}")
+        return url
+    scheme, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if scheme not in URL_SCHEMES or not host or not port:
+        raise LinkError(f"link URL {url!r}: expected {allowed}")
+    lo = 0 if scheme in ("udpin", "udp", "tcpin") else 1  # a listener may take port 0
+    if not (port.isdigit() and lo <= int(port) <= 65535):
+        raise LinkError(f"link URL {url!r}: port {port!r} is not an integer in [{lo}, 65535]")
+    if re.fullmatch(r"[0-9.]+", host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            raise LinkError(f"link URL {url!r}: {host!r} is not an IPv4 address") from None
+    elif not _HOSTNAME.fullmatch(host):
+        raise LinkError(f"link URL {url!r}: {host!r} is not a host name or IPv4 address")
+    return url
+
+
 def open_link(
     url: str,
     source_system: int,
@@ -1196,24 +1249,38 @@ def open_link(
 ) -> Link:
     """A :class:`Link` for a pymavlink URL (``udpin:``/``udpout:``/``tcp:``/serial).
 
+    The URL is checked first (:func:`check_url`); a URL that is malformed or
+    cannot be opened (a refused TCP connection, a missing device) raises
+    :class:`LinkError` with one line saying why.
+
     pymavlink opens the transport (``robust_parsing=True``); the link parses
     with :class:`FrameParser`.  Serial URLs: ``/dev/ttyACM0`` or
     ``/dev/ttyACM0,57600``.
     """
+    check_url(url)
     clock = MonotonicClock() if clock is None else clock
     dev = url
     if "," in url and not url.startswith(("udp", "tcp")):
         dev, b = url.rsplit(",", 1)
         baud = int(b)
-    conn = mavutil.mavlink_connection(
-        dev,
-        baud=baud,
-        source_system=source_system,
-        source_component=source_component,
-        robust_parsing=True,
-        dialect=DIALECT,
-        autoreconnect=False,
-    )
+    import contextlib
+    import io
+
+    try:
+        # pymavlink prints its own connection errors; the LinkError below says it once
+        with contextlib.redirect_stdout(io.StringIO()):
+            conn = mavutil.mavlink_connection(
+                dev,
+                baud=baud,
+                source_system=source_system,
+                source_component=source_component,
+                robust_parsing=True,
+                dialect=DIALECT,
+                autoreconnect=False,
+            )
+    except Exception as exc:  # noqa: BLE001 - socket / serial errors of every kind
+        reason = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+        raise LinkError(f"link {url}: cannot open ({reason})") from None
     conn.robust_parsing = True
     conn.mav.robust_parsing = True
     if isinstance(conn, mavutil.mavudp):

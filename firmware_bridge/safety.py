@@ -247,8 +247,13 @@ class SetpointLimiter:
     def __init__(
         self, params, tilt_max_deg: float = 35.0, lookahead_s: float = 0.1, k_level: float = 6.0
     ) -> None:
+        from se23gen import validate
+
         self.params = params
-        self.tilt_max = math.radians(float(tilt_max_deg))
+        tilt = validate.number(
+            "tilt_max_deg", tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
+        )
+        self.tilt_max = math.radians(tilt)
         self.cos_tilt_max = math.cos(self.tilt_max)
         self.lookahead = float(lookahead_s)
         self.k_level = float(k_level)

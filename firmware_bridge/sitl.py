@@ -350,13 +350,24 @@ class Sitl:
         self.signing = None
         if links is None:
             links = []
-            for i, url in enumerate(cfg.urls):
-                signing = None
-                if cfg.signing_key:
-                    signing = mio.SigningConfig.from_file(cfg.signing_key, link_id=i)
-                links.append(
-                    mio.open_link(url, cfg.sysid, cfg.compid, clock=self.clock, signing=signing)
-                )
+            try:
+                for i, url in enumerate(cfg.urls):
+                    signing = None
+                    if cfg.signing_key:
+                        # one timestamps file per link: each link's streams and our own
+                        # timestamp on it are saved apart (no last-save-wins)
+                        signing = mio.SigningConfig.from_file(
+                            cfg.signing_key,
+                            link_id=i,
+                            state_path=f"{cfg.signing_key}.link{i}.timestamps",
+                        )
+                    links.append(
+                        mio.open_link(url, cfg.sysid, cfg.compid, clock=self.clock, signing=signing)
+                    )
+            except (mio.LinkError, mio.SigningError) as exc:
+                for link in links:
+                    link.transport.close()
+                raise ValueError(str(exc)) from None
         self.links = list(links)
         rates = dict(DEFAULT_RATES)
         rates.update(cfg.rates)
@@ -1349,7 +1360,11 @@ class SitlActor:
 
 
 def main_sitl(cfg: SitlConfig, duration: float | None = None, realtime: bool = True) -> int:
-    """``se23gen sitl``: run until SIGTERM / SIGINT (or ``duration``)."""
+    """``se23gen sitl``: run until SIGTERM / SIGINT (or ``duration`` s, > 0)."""
+    if duration is not None and not (
+        isinstance(duration, int | float) and math.isfinite(duration) and 0 < duration <= 1e7
+    ):
+        raise ValueError(f"--duration = {duration!r} is invalid: allowed (0, 1e7] s or none")
     sitl = Sitl(cfg)
     if realtime:
         from firmware_bridge.safety import realtime_priority

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
-from se23gen import __version__
-from se23gen.errors import Se23genError
+from se23gen import __version__, validate
+from se23gen.errors import ConfigError, Se23genError
 
 
 def _load_params(path: str | None):
@@ -21,10 +22,9 @@ def _load_params(path: str | None):
 
     if path is None:
         return QuadrotorParams()
+    text = validate.read_text(f"--params {path}", path)
     try:
-        data = json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise Se23genError(f"--params {path}: cannot read ({exc.strerror})") from exc
+        data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise Se23genError(f"--params {path}: not valid JSON ({exc})") from exc
     if not isinstance(data, dict):
@@ -51,6 +51,8 @@ def _cmd_verify(args) -> int:
     from se23gen import verify
 
     params = _load_params(args.params)
+    validate.integer("--samples", args.samples, 1, 100000)
+    _out(args, "json")
     results = verify.run(params, n_random=args.samples, seed=args.seed)
     header = (
         f"{'source':<18} {'stages':>6} {'|A-jac|':>10} {'|B-jac|':>10} "
@@ -66,11 +68,7 @@ def _cmd_verify(args) -> int:
             f"{r.max_abs_B_vs_fd:>10.2e} {r.max_abs_F_at_zero:>10.2e}  "
             f"{'yes' if r.ok() else 'NO'}"
         )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(
-            json.dumps({"params": params.to_dict(), "results": verify.as_dicts(results)}, indent=2)
-        )
+    _write_json(args.json, {"params": params.to_dict(), "results": verify.as_dicts(results)})
     return 0 if all(r.ok() for r in results) else 1
 
 
@@ -80,13 +78,15 @@ def _cmd_reference(args) -> int:
     from se23gen import reference
 
     params = _load_params(args.params)
+    if args.out not in (None, "-"):
+        _out(args, "out")
     factory = reference.TRAJECTORIES[args.trajectory]
     ref = factory(params=params, drag_aware=args.drag_aware)
     duration = ref.duration if args.duration is None else args.duration
-    if not (np.isfinite(duration) and duration > 0):
-        raise Se23genError(f"--duration = {duration!r} is invalid: allowed > 0 s")
-    if not (np.isfinite(args.dt) and 0 < args.dt <= duration):
-        raise Se23genError(f"--dt = {args.dt!r} is invalid: allowed (0, duration] s")
+    validate.number("--duration", duration, 0.0, 1e5, lo_open=True, unit="s")
+    validate.number("--dt", args.dt, 0.0, duration, lo_open=True, unit="s")
+    if duration / args.dt > 1e7:
+        raise ConfigError("--dt", f"at least --duration / 1e7 = {duration / 1e7:g} s", args.dt)
     times = np.arange(0.0, duration + 0.5 * args.dt, args.dt)
     stages = ref.stages(times)
     cols = (
@@ -101,16 +101,37 @@ def _cmd_reference(args) -> int:
     if out is not None:
         out.write(text)
     else:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
+        validate.write_text("--out", args.out, text)
         print(f"wrote {len(times)} stages of {ref.name} to {args.out}")
     return 0
 
 
-def _write_json(path: str | None, data) -> None:
+def _write_json(path: str | None, data, flag: str = "--json") -> None:
+    """Write a run's results; if the path fails after all, they go to a named rescue file."""
     if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2, allow_nan=True) + "\n")
+        validate.write_text(flag, path, json.dumps(data, indent=2, allow_nan=True) + "\n")
+
+
+def _out(args, attr: str, *, directory: bool = False) -> None:
+    """Check (and create the directory of) an output option before any work starts."""
+    value = getattr(args, attr, None)
+    if value:
+        flag = "--" + attr.replace("_", "-")
+        validate.output_path(flag, value, directory=directory)
+
+
+def _plots(args, runs, traces, title: str, command: str, results) -> None:
+    """Figures + report.md; the results are rescued to a named file if the writing fails."""
+    if not args.plots:
+        return
+    from se23gen.report import write_report
+
+    try:
+        path = write_report(runs, traces, Path(args.plots), title, command)
+    except OSError as exc:
+        text = json.dumps(results, indent=2, allow_nan=True) + "\n"
+        validate.rescue(f"--plots {args.plots}", exc.strerror or str(exc), text, "results.json")
+    print(f"wrote {path}")
 
 
 def _print_table(runs: list[dict]) -> None:
@@ -127,35 +148,30 @@ def _print_table(runs: list[dict]) -> None:
         )
 
 
-def _positive(name: str, value: float) -> float:
-    import math
-
-    if not (math.isfinite(value) and value > 0):
-        raise Se23genError(f"{name} = {value!r} is invalid: allowed > 0")
-    return value
+def _positive(name: str, value: float, hi: float = 1e5, unit: str = "s") -> float:
+    return validate.number(name, value, 0.0, hi, lo_open=True, unit=unit)
 
 
 def _cmd_sim(args) -> int:
     from se23gen import simulate
 
     _positive("--duration", args.duration)
+    _out(args, "json")
+    _out(args, "plots", directory=True)
     result = simulate.run_named(
         args.controller, args.trajectory, args.scenario, args.duration, args.seed, args.backend
     )
     metrics = result.metrics()
     _print_table([metrics])
     _write_json(args.json, metrics)
-    if args.plots:
-        from se23gen.report import write_report
-
-        path = write_report(
-            [metrics],
-            [simulate.trace_of(result)],
-            Path(args.plots),
-            f"se23gen sim: {args.controller} on {args.trajectory} ({args.scenario})",
-            " ".join(["se23gen", *sys.argv[1:]]) if sys.argv else "se23gen sim",
-        )
-        print(f"wrote {path}")
+    _plots(
+        args,
+        [metrics],
+        [simulate.trace_of(result)],
+        f"se23gen sim: {args.controller} on {args.trajectory} ({args.scenario})",
+        " ".join(["se23gen", *sys.argv[1:]]) if sys.argv else "se23gen sim",
+        metrics,
+    )
     return 0
 
 
@@ -163,6 +179,9 @@ def _cmd_compare(args) -> int:
     from se23gen import simulate
 
     _positive("--duration", args.duration)
+    _workers(args.workers)
+    _out(args, "json")
+    _out(args, "plots", directory=True)
     runs, traces = simulate.compare(
         args.scenario,
         args.trajectory,
@@ -172,26 +191,32 @@ def _cmd_compare(args) -> int:
         workers=args.workers,
     )
     _print_table(runs)
-    _write_json(args.json, {"scenario": args.scenario, "runs": runs})
-    if args.plots:
-        from se23gen.report import write_report
-
-        path = write_report(
-            runs,
-            traces,
-            Path(args.plots),
-            f"se23gen compare: {args.trajectory}, scenario {args.scenario}",
-            f"se23gen compare --scenario {args.scenario} --trajectory {args.trajectory} "
-            f"--duration {args.duration:g} --seed {args.seed} --backend {args.backend}",
-        )
-        print(f"wrote {path}")
+    results = {"scenario": args.scenario, "runs": runs}
+    _write_json(args.json, results)
+    _plots(
+        args,
+        runs,
+        traces,
+        f"se23gen compare: {args.trajectory}, scenario {args.scenario}",
+        f"se23gen compare --scenario {args.scenario} --trajectory {args.trajectory} "
+        f"--duration {args.duration:g} --seed {args.seed} --backend {args.backend}",
+        results,
+    )
     return 0
+
+
+def _workers(workers) -> None:
+    if workers is not None:
+        validate.integer("--workers", workers, 1, 1024)
 
 
 def _cmd_montecarlo(args) -> int:
     from se23gen import montecarlo
 
     _positive("--duration", args.duration)
+    validate.integer("--runs", args.runs, 1, 10**6)
+    _workers(args.workers)
+    _out(args, "json")
     out = montecarlo.campaign(
         args.controller,
         args.runs,
@@ -228,6 +253,8 @@ def _cmd_codegen(args) -> int:
         cfg = codegen.load_config(args.config)
         out = Path(args.out) if args.out is not None else build.generated_root() / cfg.name
         targets = [(cfg, out)]
+    for _, out in targets:  # every output directory checked before generating any
+        validate.output_path("--out" if args.out else "--root", out, directory=True)
     for cfg, out in targets:
         manifest = codegen.generate(cfg, out, compile=not args.no_compile)
         built = "" if args.no_compile else f"; built {build.library_path(out)}"
@@ -275,53 +302,143 @@ def _cmd_bench(args) -> int:
     return bench.main(opts, args.json)
 
 
+# Defaults of fly / sitl come from their config dataclasses (FlyConfig, SitlConfig): the
+# parser keeps None ("not given") and the help text reads the dataclass when it is shown.
+_FLY = ("firmware_bridge.companion", "FlyConfig")
+_SITL = ("firmware_bridge.sitl", "SitlConfig")
+
+
+def _config_default(module: str, cls: str, field: str):
+    import dataclasses
+    import importlib
+
+    f = {f.name: f for f in dataclasses.fields(getattr(importlib.import_module(module), cls))}
+    f = f[field]
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory()  # type: ignore[misc]
+
+
+class _Formatter(argparse.HelpFormatter):
+    """Appends "(default: X)" read from the config dataclass of options that have one."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        src = getattr(action, "config_default", None)
+        if src is not None:
+            value = _config_default(*src)
+            if isinstance(value, tuple) and src[2] == "target_ids":
+                value = value[getattr(action, "config_index", 0)]
+            if value is not None and value is not False:
+                h += f" (default: {value})"
+        return h
+
+
+def _opt(sp, *flags, cfg: tuple, field: str, index: int | None = None, **kw):
+    """An option whose default is ``cfg``'s dataclass field (None in the parser)."""
+    action = sp.add_argument(*flags, default=None, **kw)
+    action.config_default = (*cfg, field)
+    if index is not None:
+        action.config_index = index
+    return action
+
+
+def _given(args, mapping: dict) -> dict:
+    """{config field: value} of the options the user gave (the dataclass has the rest)."""
+    return {
+        field: getattr(args, dest)
+        for dest, field in mapping.items()
+        if getattr(args, dest) is not None
+    }
+
+
+def _fence(text: str) -> tuple:
+    try:
+        vals = tuple(float(c) for c in text.split(","))
+    except ValueError:
+        vals = ()
+    allowed = "XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX: 6 finite numbers (m), each MIN < MAX"
+    if len(vals) != 6 or not all(math.isfinite(v) for v in vals):
+        raise ConfigError("--fence", allowed, text)
+    for axis, (lo, hi) in zip("xyz", (vals[0:2], vals[2:4], vals[4:6])):
+        if not lo < hi:
+            raise ConfigError("--fence", allowed, text, f"{axis}: {lo:g} >= {hi:g} (inverted box)")
+    return vals
+
+
+def _thrust_poly(text: str) -> tuple:
+    try:
+        vals = tuple(float(c) for c in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) < 2 or not all(math.isfinite(v) for v in vals):
+        raise ConfigError("--thrust-poly", "C0,C1[,C2...]: at least 2 finite numbers", text)
+    return vals
+
+
+_FLY_OPTIONS = {
+    "connect": "connect",
+    "controller": "controller",
+    "trajectory": "trajectory",
+    "duration": "duration",
+    "rate": "rate_hz",
+    "backend": "backend",
+    "signing_key": "signing_key",
+    "json": "json_path",
+    "log": "log_path",
+    "pose": "pose_source",
+    "pose_rate": "pose_rate_hz",
+    "params": "params_path",
+    "tilt_max": "tilt_max_deg",
+    "scenario": "scenario",
+}
+
+
 def _cmd_fly(args) -> int:
+    from firmware_bridge import mavlink_io as mio
     from firmware_bridge.companion import FlyConfig, run_fly
 
-    _positive("--duration", args.duration)
-    _positive("--rate", args.rate)
-    poly = None
-    if args.thrust_poly:
+    if args.duration is not None:
+        _positive("--duration", args.duration, 3600.0)
+    if args.rate is not None:
+        validate.number("--rate", args.rate, 20.0, 2000.0, unit="Hz")
+    if args.pose_rate is not None:
+        validate.number("--pose-rate", args.pose_rate, 0.0, 1000.0, lo_open=True, unit="Hz")
+    if args.tilt_max is not None:
+        validate.number(
+            "--tilt-max", args.tilt_max, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
+        )
+    if args.connect is not None and not args.lockstep:
         try:
-            poly = tuple(float(c) for c in args.thrust_poly.split(","))
-        except ValueError as exc:
-            raise Se23genError(
-                f"--thrust-poly {args.thrust_poly!r}: expected C0,C1[,C2...]"
-            ) from exc
-    fence = None
-    if args.fence:
-        try:
-            fence = tuple(float(c) for c in args.fence.split(","))
-        except ValueError:
-            fence = ()
-        if len(fence) != 6:
-            raise Se23genError(f"--fence {args.fence!r}: expected XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX m")
+            mio.check_url(args.connect)
+        except mio.LinkError as exc:
+            raise ConfigError("--connect", "a link URL", args.connect, str(exc)) from None
+    ids = _config_default(*_FLY, "target_ids")
+    target = (
+        ids[0]
+        if args.target_system is None
+        else validate.integer("--target-system", args.target_system, 1, 255),
+        ids[1]
+        if args.target_component is None
+        else validate.integer("--target-component", args.target_component, 0, 255),
+    )
+    _out(args, "json")
+    _out(args, "log")
+    _out(args, "sitl_log")
+    kw = _given(args, _FLY_OPTIONS)
     cfg = FlyConfig(
-        connect=args.connect,
-        controller=args.controller,
-        trajectory=args.trajectory,
-        duration=args.duration,
-        rate_hz=args.rate,
-        backend=args.backend,
-        signing_key=args.signing_key,
-        json_path=args.json,
-        log_path=args.log,
-        pose_source=args.pose,
-        pose_rate_hz=args.pose_rate,
-        params_path=args.params,
-        thrust_poly=poly,
-        tilt_max_deg=args.tilt_max,
-        fence=fence,
-        target_ids=(args.target_system, args.target_component),
+        **kw,
+        thrust_poly=_thrust_poly(args.thrust_poly) if args.thrust_poly else None,
+        fence=_fence(args.fence) if args.fence else None,
+        target_ids=target,
         realtime=not args.no_realtime,
         spin=args.spin,
-        scenario=args.scenario,
     )
     lockstep_only = {
         "--sitl-log": args.sitl_log,
         "--sitl-param": args.sitl_param,
-        "--seed": args.seed or None,
-        "--autopilot": None if args.autopilot == "px4" else args.autopilot,
+        "--seed": args.seed,
+        "--autopilot": args.autopilot,
     }
     if not args.lockstep:
         given = [k for k, v in lockstep_only.items() if v is not None]
@@ -330,15 +447,16 @@ def _cmd_fly(args) -> int:
         return run_fly(cfg)
     from firmware_bridge.harness import run_lockstep_fly
 
+    autopilot = args.autopilot or _config_default(*_SITL, "autopilot")
     sitl = {
-        "scenario": args.scenario,
-        "autopilot": args.autopilot,
-        "trajectory": args.trajectory,
-        "seed": args.seed,
+        "scenario": cfg.scenario,
+        "autopilot": autopilot,
+        "trajectory": cfg.trajectory,
+        "seed": 0 if args.seed is None else validate.integer("--seed", args.seed, 0, 2**32 - 1),
         "log": args.sitl_log,
         "params": _param_overrides(args.sitl_param, "--sitl-param"),
     }
-    if args.autopilot == "ardupilot" and "GUID_OPTIONS" not in sitl["params"]:
+    if autopilot == "ardupilot" and "GUID_OPTIONS" not in sitl["params"]:
         sitl["params"]["GUID_OPTIONS"] = 8.0  # thrust as thrust: what the companion requires
     return run_lockstep_fly(cfg, sitl)
 
@@ -349,29 +467,47 @@ def _param_overrides(items, flag: str) -> dict:
     for item in items or []:
         name, sep, value = item.partition("=")
         try:
-            overrides[name.strip()] = float(value)
+            x = float(value)
         except ValueError:
             sep = ""
-        if not sep:
-            raise Se23genError(f"{flag} {item!r}: expected NAME=NUMBER")
+        if not sep or not name.strip() or not math.isfinite(x):
+            raise ConfigError(flag, "NAME=NUMBER (a finite number)", item)
+        overrides[name.strip()] = x
     return overrides
 
 
+_SITL_OPTIONS = {
+    "scenario": "scenario",
+    "autopilot": "autopilot",
+    "trajectory": "trajectory",
+    "seed": "seed",
+    "log": "log",
+    "signing_key": "signing_key",
+    "gust_after_arm": "gust_after_arm_s",
+}
+
+
 def _cmd_sitl(args) -> int:
-    from firmware_bridge.sitl import DEFAULT_URLS, SitlConfig, main_sitl
+    from firmware_bridge import mavlink_io as mio
+    from firmware_bridge.sitl import SitlConfig, main_sitl
 
     overrides = _param_overrides(args.param, "--param")
-    cfg = SitlConfig(
-        urls=tuple(args.mavlink) if args.mavlink else DEFAULT_URLS,
-        scenario=args.scenario,
-        autopilot=args.autopilot,
-        trajectory=args.trajectory,
-        seed=args.seed,
-        log=args.log,
-        signing_key=args.signing_key,
-        params=overrides,
-        gust_after_arm_s=args.gust_after_arm,
-    )
+    for url in args.mavlink or ():
+        try:
+            mio.check_url(url)
+        except mio.LinkError as exc:
+            raise ConfigError("--mavlink", "a link URL", url, str(exc)) from None
+    if args.duration is not None:
+        _positive("--duration", args.duration, 1e7)
+    if args.gust_after_arm is not None:
+        validate.number("--gust-after-arm", args.gust_after_arm, 0.0, 1e6, unit="s")
+    if args.seed is not None:
+        validate.integer("--seed", args.seed, 0, 2**32 - 1)
+    _out(args, "log")
+    kw = _given(args, _SITL_OPTIONS)
+    if args.mavlink:
+        kw["urls"] = tuple(args.mavlink)
+    cfg = SitlConfig(**kw, params=overrides)
     try:
         return main_sitl(cfg, duration=args.duration, realtime=not args.no_realtime)
     except ValueError as exc:
@@ -415,6 +551,7 @@ def _cmd_plot_log(args) -> int:
         att_err_deg=attitude_error_deg(R, R_ref),
     )
     out = Path(args.out) if args.out else Path(args.log).with_suffix("")
+    validate.output_path("--out", out, directory=True)
     paths = plot_run(trace, out)
     iv = data["intervals_ms"] if "intervals_ms" in data else np.zeros(0)
     if iv.size:
@@ -654,58 +791,94 @@ def _add_bridge_commands(sub) -> None:
     """``fly``, ``sitl`` and ``plot-log`` (handlers import firmware_bridge lazily)."""
     from se23gen.simulate import CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
 
-    sp = sub.add_parser("fly", help="fly a controller over MAVLink (companion loop)")
-    sp.add_argument(
-        "--connect",
-        metavar="URL",
-        default="udpin:0.0.0.0:14540",
-        help="pymavlink URL (default udpin:0.0.0.0:14540, PX4 SITL's offboard link)",
+    sp = sub.add_parser(
+        "fly", help="fly a controller over MAVLink (companion loop)", formatter_class=_Formatter
     )
-    sp.add_argument("--controller", choices=CONTROLLERS, default="mpc")
-    sp.add_argument("--trajectory", choices=TRAJECTORY_NAMES, default="circle")
-    sp.add_argument("--duration", type=float, default=30.0, help="tracked s (default 30)")
-    sp.add_argument("--rate", type=float, default=500.0, help="loop rate in Hz (default 500)")
-    sp.add_argument(
+    F = {"cfg": _FLY}
+    _opt(
+        sp,
+        "--connect",
+        **F,
+        field="connect",
+        metavar="URL",
+        help="pymavlink URL (PX4 SITL's offboard link)",
+    )
+    _opt(sp, "--controller", **F, field="controller", choices=CONTROLLERS, help="under test")
+    _opt(sp, "--trajectory", **F, field="trajectory", choices=TRAJECTORY_NAMES, help="to track")
+    _opt(sp, "--duration", **F, field="duration", type=float, help="tracked s, (0, 3600]")
+    _opt(sp, "--rate", **F, field="rate_hz", type=float, help="loop rate in Hz, [20, 2000]")
+    _opt(
+        sp,
         "--backend",
+        **F,
+        field="backend",
         choices=("auto", "c", "python"),
-        default="auto",
         help="auto: the generated C library when built, else Python",
     )
-    sp.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (mode 600)")
-    sp.add_argument("--json", metavar="FILE", help="write the exit summary as JSON")
-    sp.add_argument(
-        "--log",
+    _opt(
+        sp,
+        "--signing-key",
+        **F,
+        field="signing_key",
         metavar="FILE",
-        default="se23gen-fly.npz",
-        help="flight log for plot-log (default se23gen-fly.npz)",
+        help="MAVLink 2 signing key (mode 600)",
     )
-    sp.add_argument(
+    _opt(
+        sp, "--json", **F, field="json_path", metavar="FILE", help="write the exit summary as JSON"
+    )
+    _opt(
+        sp,
+        "--log",
+        **F,
+        field="log_path",
+        metavar="FILE",
+        help="write the flight log (.npz, for plot-log) here (default: no log)",
+    )
+    _opt(
+        sp,
         "--pose",
+        **F,
+        field="pose_source",
         choices=("odometry", "local", "mocap"),
-        default="odometry",
         help="pose input: ODOMETRY, LOCAL_POSITION_NED+ATTITUDE_QUATERNION, ATT_POS_MOCAP",
     )
-    sp.add_argument("--pose-rate", type=float, default=100.0, help="nominal pose rate, Hz")
-    sp.add_argument(
+    _opt(
+        sp,
+        "--pose-rate",
+        **F,
+        field="pose_rate_hz",
+        type=float,
+        help="nominal pose rate, (0, 1000] Hz",
+    )
+    _opt(
+        sp,
         "--scenario",
+        **F,
+        field="scenario",
         choices=SCENARIOS,
-        default="realistic",
         help="the controller's model parameters (with --lockstep also the SITL's plant)",
     )
-    sp.add_argument("--params", metavar="FILE", help="JSON object of QuadrotorParams fields")
+    _opt(
+        sp,
+        "--params",
+        **F,
+        field="params_path",
+        metavar="FILE",
+        help="JSON object of QuadrotorParams fields",
+    )
     sp.add_argument(
         "--thrust-poly",
         metavar="C0,C1,..",
         help="thrust calibration u = C0 + C1 f + ... instead of the hover map",
     )
-    sp.add_argument("--tilt-max", type=float, default=35.0, help="tilt limit, deg")
+    _opt(sp, "--tilt-max", **F, field="tilt_max_deg", type=float, help="tilt limit, (0, 90) deg")
     sp.add_argument(
         "--fence",
         metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
-        help="geofence box in m (default: the flight's box + 1 m)",
+        help="geofence box in m, each MIN < MAX (default: the flight's box + 1 m)",
     )
-    sp.add_argument("--target-system", type=int, default=1)
-    sp.add_argument("--target-component", type=int, default=1)
+    _opt(sp, "--target-system", **F, field="target_ids", index=0, type=int, help="[1, 255]")
+    _opt(sp, "--target-component", **F, field="target_ids", index=1, type=int, help="[0, 255]")
     sp.add_argument(
         "--no-realtime",
         action="store_true",
@@ -723,9 +896,10 @@ def _add_bridge_commands(sub) -> None:
         "deterministic, faster than real time, the same summary and log (timing "
         "figures are the manual clock's)",
     )
+    S = {"cfg": _SITL}
     lk.add_argument("--lockstep", action="store_true", help="fly the in-process SITL")
-    lk.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    lk.add_argument("--seed", type=int, default=0, help="the SITL's sensor noise seed")
+    _opt(lk, "--autopilot", **S, field="autopilot", choices=("px4", "ardupilot"), help="profile")
+    _opt(lk, "--seed", **S, field="seed", type=int, help="the SITL's sensor noise seed")
     lk.add_argument("--sitl-log", metavar="FILE", help="the SITL's ground truth CSV")
     lk.add_argument(
         "--sitl-param",
@@ -735,7 +909,9 @@ def _add_bridge_commands(sub) -> None:
     )
     sp.set_defaults(func=_cmd_fly)
 
-    sp = sub.add_parser("sitl", help="a MAVLink SITL vehicle backed by the simulator")
+    sp = sub.add_parser(
+        "sitl", help="a MAVLink SITL vehicle backed by the simulator", formatter_class=_Formatter
+    )
     sp.add_argument(
         "--mavlink",
         metavar="URL",
@@ -743,27 +919,45 @@ def _add_bridge_commands(sub) -> None:
         help="a link (repeatable; replaces the defaults udpout:127.0.0.1:14540 "
         "and udpout:127.0.0.1:14550)",
     )
-    sp.add_argument("--scenario", choices=SCENARIOS, default="realistic")
-    sp.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4")
-    sp.add_argument(
+    _opt(sp, "--scenario", **S, field="scenario", choices=SCENARIOS, help="the plant")
+    _opt(sp, "--autopilot", **S, field="autopilot", choices=("px4", "ardupilot"), help="profile")
+    _opt(
+        sp,
         "--trajectory",
+        **S,
+        field="trajectory",
         choices=TRAJECTORY_NAMES,
-        default="circle",
-        help="start landed under this trajectory's start (default circle)",
+        help="start landed under this trajectory's start",
     )
-    sp.add_argument("--log", metavar="FILE", help="ground truth CSV (+ FILE.events.jsonl)")
-    sp.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
-    sp.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key (mode 600)")
+    _opt(
+        sp,
+        "--log",
+        **S,
+        field="log",
+        metavar="FILE",
+        help="ground truth CSV (+ FILE.events.jsonl) (default: none)",
+    )
+    _opt(sp, "--seed", **S, field="seed", type=int, help="sensor noise seed")
+    _opt(
+        sp,
+        "--signing-key",
+        **S,
+        field="signing_key",
+        metavar="FILE",
+        help="MAVLink 2 signing key (mode 600)",
+    )
     sp.add_argument(
         "--param",
         metavar="NAME=VALUE",
         action="append",
         help="override an autopilot parameter (repeatable)",
     )
-    sp.add_argument(
+    _opt(
+        sp,
         "--gust-after-arm",
+        **S,
+        field="gust_after_arm_s",
         type=float,
-        default=None,
         metavar="S",
         help="the scenario's gust S seconds after arming (default: none)",
     )

@@ -41,7 +41,9 @@ __all__ = [
     "number",
     "output_path",
     "read_text",
+    "rescue",
     "vector",
+    "write_text",
 ]
 
 
@@ -275,23 +277,27 @@ def write_text(field: str, path, text: str, *, rescue_name: str | None = None) -
     """Write ``text`` to ``path``; if that fails, to a rescue file, and say where.
 
     The results of a finished run are never lost to an unwritable path: on any
-    OSError the text goes to ``$TMPDIR/se23gen-rescued-*-NAME`` (a new file,
-    mode 0600) and a :class:`~se23gen.errors.Se23genError` names both paths.
-    Returns the path written (``path`` on success).
+    OSError the text goes to :func:`rescue`, which raises a
+    :class:`~se23gen.errors.Se23genError` naming both paths.  Returns the path
+    written (``path`` on success).
     """
-    import tempfile
-
-    from se23gen.errors import Se23genError
-
     p = Path(path)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(text, encoding="utf-8")
         return p
     except OSError as exc:
-        reason = exc.strerror or str(exc)
-    name = rescue_name or (p.name or "output")
-    fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix=f"-{name}")
+        rescue(f"{field} {p}", exc.strerror or str(exc), text, rescue_name or p.name or "output")
+
+
+def rescue(what: str, reason: str, text: str, name: str = "output"):
+    """Save ``text`` to a new file ``$TMPDIR/se23gen-rescued-*-NAME`` (mode 0600) and raise
+    a Se23genError naming it: "WHAT: cannot write (REASON); the results were saved to ..."."""
+    import tempfile
+
+    from se23gen.errors import Se23genError
+
+    fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix=f"-{Path(name).name}")
     with os.fdopen(fd, "w", encoding="utf-8") as fh:
         fh.write(text)
-    raise Se23genError(f"{field} {p}: cannot write ({reason}); the results were saved to {rescued}")
+    raise Se23genError(f"{what}: cannot write ({reason}); the results were saved to {rescued}")

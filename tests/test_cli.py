@@ -161,7 +161,7 @@ def test_montecarlo_summary_fields(tmp_path):
         (["sim", "--duration", "0"], "--duration"),
         (["sim", "--duration", "nan"], "--duration"),
         (["compare", "--duration", "-2"], "--duration"),
-        (["montecarlo", "--runs", "0"], "montecarlo.runs"),
+        (["montecarlo", "--runs", "0"], "--runs"),
         (["montecarlo", "--duration", "-1"], "--duration"),
     ],
 )
