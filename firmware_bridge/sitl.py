@@ -33,7 +33,13 @@ Autopilot semantics (PX4 profile):
   NAV_RETURN_TO_LAUNCH (20), SET_MESSAGE_INTERVAL (511), REQUEST_MESSAGE (512),
   GET_HOME_POSITION (410), REQUEST_AUTOPILOT_CAPABILITIES (520), each answered
   by COMMAND_ACK; others
-  UNSUPPORTED.  SET_MODE is also understood.
+  UNSUPPORTED.  SET_MODE is also understood.  A NaN in a float parameter the
+  command lets a sender omit means "default / unused", as in PX4 and
+  ArduPilot (MAVSDK sends NaN for them): arm's force flag (param2), DO_SET_MODE's
+  custom sub mode (param3), and every parameter a command ignores (NAV_LAND's,
+  the reserved ones); a NaN where the spec requires a value (arm's param1, the
+  mode, take-off's altitude, a message id or interval), or an infinity, is
+  DENIED.
 * Parameter protocol with PX4's bytewise INT32 encoding: the full list on
   PARAM_REQUEST_LIST, PARAM_REQUEST_READ by name or index, PARAM_SET (echoed
   on every link).  Missions: an empty list (MISSION_COUNT 0).  MAVFTP: every
@@ -521,13 +527,23 @@ class Sitl:
             self._ack(link, msg, int(msg.command), mavlink.MAV_RESULT_DENIED)
 
     def _dispatch_command(self, msg, link, now) -> None:
+        """One COMMAND_LONG / COMMAND_INT.  A NaN in a float parameter that MAVLink lets
+        a sender leave out means "default / unused" (what MAVSDK sends, what PX4 and
+        ArduPilot accept); a NaN where a value is required, or an infinity, is DENIED."""
         cmd = int(msg.command)
         A = mavlink
         res = A.MAV_RESULT_UNSUPPORTED
         if cmd == A.MAV_CMD_COMPONENT_ARM_DISARM:
-            res = self._arm_disarm(msg.param1 > 0.5, int(round(msg.param2)) == FORCE_DISARM_MAGIC)
+            force = round(_param(msg.param2, 0.0)) == FORCE_DISARM_MAGIC  # param2: optional
+            res = self._arm_disarm(_required(msg.param1) > 0.5, force)
         elif cmd == A.MAV_CMD_DO_SET_MODE:
-            res = self._request_mode(int(msg.param1), msg.param2, msg.param3, now, "command")
+            res = self._request_mode(
+                int(_required(msg.param1)),
+                _required(msg.param2),
+                _param(msg.param3, 0.0),  # custom sub mode, optional
+                now,
+                "command",
+            )
         elif cmd == A.MAV_CMD_NAV_LAND:
             res = self._request_land()
         elif cmd == A.MAV_CMD_NAV_RETURN_TO_LAUNCH:
@@ -550,6 +566,7 @@ class Sitl:
             elif self.armed and self.custom_mode == mio.APM_GUIDED and self.landed:
                 # ArduCopter: take off in GUIDED to param7 m (and stay in GUIDED); the
                 # autopilot's controller flies it until the next guided setpoint
+                # param7: altitude, required (the spec gives NaN no meaning here)
                 alt = float(msg.param7)
                 if not math.isfinite(alt) or alt <= 0.0 or alt > 100.0:
                     raise ValueError(f"takeoff altitude {alt}: allowed (0, 100] m")
@@ -560,11 +577,11 @@ class Sitl:
             else:
                 res = A.MAV_RESULT_DENIED
         elif cmd == A.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = _IDS_TO_NAME.get(int(msg.param1))
+            name = _IDS_TO_NAME.get(int(_required(msg.param1)))
             if name is None or name == "AUTOPILOT_VERSION":
                 res = A.MAV_RESULT_DENIED
             else:
-                us = float(msg.param2)
+                us = _required(msg.param2)  # -1 off, 0 default; NaN has no meaning here
                 if us < 0:
                     self.periods[name] = None
                 elif us == 0:
@@ -575,7 +592,7 @@ class Sitl:
                 self.next_due[name] = self.t_sim
                 res = A.MAV_RESULT_ACCEPTED
         elif cmd == A.MAV_CMD_REQUEST_MESSAGE:
-            m = self._message_by_id(int(msg.param1))
+            m = self._message_by_id(int(_required(msg.param1)))
             if m is None:
                 res = A.MAV_RESULT_DENIED
             else:
@@ -1301,6 +1318,25 @@ class Sitl:
 # size u8, req_opcode u8, burst_complete u8, padding u8, offset u32, data[239]
 _FTP_NAK = 129
 _FTP_ERR_UNKNOWN_COMMAND = 7
+
+
+def _param(value, default: float) -> float:
+    """A command's optional float parameter: NaN means "default / unused" (MAVLink);
+    an infinity is refused (ValueError, so the command is DENIED)."""
+    x = float(value)
+    if math.isnan(x):
+        return float(default)
+    if math.isinf(x):
+        raise ValueError(f"parameter {x}: not finite")
+    return x
+
+
+def _required(value) -> float:
+    """A command's required float parameter: finite (else ValueError: DENIED)."""
+    x = float(value)
+    if not math.isfinite(x):
+        raise ValueError(f"parameter {x}: required")
+    return x
 
 
 def _rz(yaw: float) -> np.ndarray:

@@ -400,3 +400,30 @@ def test_every_link_numbers_its_messages_without_gaps():
     for got in (got_a, got_b):
         steps = {(b.get_seq() - a.get_seq()) % 256 for a, b in zip(got, got[1:])}
         assert steps == {1}, steps
+
+
+def test_nan_in_an_optional_command_parameter_means_default():
+    """MAVLink: NaN in a float parameter a sender may omit is "default / unused" (issue 11:
+    MAVSDK's arm, param2 = NaN, was DENIED); NaN where a value is required is DENIED."""
+    nan = float("nan")
+    r = Rig()
+    r.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, nan, nan, nan, nan, nan, nan)  # MAVSDK's arm
+    r.run(0.05)
+    assert r.acks(M.MAV_CMD_COMPONENT_ARM_DISARM) == [M.MAV_RESULT_ACCEPTED] and r.sitl.armed
+    r.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, nan)  # arm or disarm: required
+    r.run(0.05)
+    assert r.acks(M.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == M.MAV_RESULT_DENIED and r.sitl.armed
+    r.cmd(M.MAV_CMD_DO_SET_MODE, 1, mio.PX4_MAIN_ALTCTL, nan)  # sub mode omitted -> 0
+    r.cmd(M.MAV_CMD_DO_SET_MODE, 1, nan, 0)  # the mode itself: required
+    r.cmd(M.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan)  # every parameter unused
+    r.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, float("inf"))  # an infinity is never a default
+    r.run(0.05)
+    assert r.acks(M.MAV_CMD_DO_SET_MODE) == [M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_DENIED]
+    assert any(e.get("new") == "ALTCTL" for e in r.sitl.events)
+    assert r.acks(M.MAV_CMD_NAV_LAND) == [M.MAV_RESULT_ACCEPTED]
+    assert r.acks(M.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == M.MAV_RESULT_DENIED
+    r.cmd(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, nan)  # interval required
+    r.cmd(M.MAV_CMD_REQUEST_MESSAGE, nan)
+    r.run(0.05)
+    assert r.acks(M.MAV_CMD_SET_MESSAGE_INTERVAL) == [M.MAV_RESULT_DENIED]
+    assert r.acks(M.MAV_CMD_REQUEST_MESSAGE) == [M.MAV_RESULT_DENIED]
