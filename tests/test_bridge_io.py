@@ -463,3 +463,114 @@ def test_fuzz_valid_frames_decoded_at_link_level():
         if r.msg.get_type() == "HEARTBEAT" and r.msg.custom_mode == 777:
             seen += 1
     assert seen >= marks
+
+
+# --------------------------------------------------------------------------------------
+# signing state files (issue 11, case 6)
+# --------------------------------------------------------------------------------------
+
+
+def _key(d, data=KEY, mode=0o600):
+    d.mkdir(exist_ok=True)
+    p = d / "key"
+    p.write_bytes(data)
+    os.chmod(p, mode)
+    return p
+
+
+def test_a_private_key_in_a_directory_others_may_write_is_refused(tmp_path):
+    d = tmp_path / "shared"
+    p = _key(d)
+    os.chmod(d, 0o777)
+    with pytest.raises(mio.SigningError, match="0777"):
+        mio.load_signing_key(p)
+    with pytest.raises(mio.SigningError, match="0777"):
+        mio.SigningTimestampStore(d / "key.timestamps")
+    os.chmod(d, 0o1777)  # sticky does not help: others may still plant the state file
+    with pytest.raises(mio.SigningError):
+        mio.load_signing_key(p)
+    os.chmod(d, 0o755)
+    assert mio.load_signing_key(p) == KEY
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        KEY.hex()[:62],  # a truncated hex key
+        KEY.hex()[:63],
+        KEY.hex() + "0",
+        KEY.hex()[:63] + "g",  # 64 characters, one mistyped
+        "deadbeef",  # hex digits only, but not a key
+    ],
+)
+def test_a_key_that_is_almost_hex_is_refused_not_hashed(tmp_path, text):
+    p = _key(tmp_path / "k", (text + "\n").encode())
+    with pytest.raises(mio.SigningError, match="64 hex digits") as exc:
+        mio.load_signing_key(p)
+    assert text not in str(exc.value)  # the key never appears
+
+
+def test_a_symlinked_key_is_refused(tmp_path):
+    real = _key(tmp_path / "k")
+    link = tmp_path / "k" / "link"
+    link.symlink_to(real)
+    with pytest.raises(mio.SigningError, match="regular file"):
+        mio.load_signing_key(link)
+
+
+@pytest.mark.parametrize("content", ["", "{}", '{"timestamp": 0, "streams": {}}', "[1]", "{x"])
+def test_an_emptied_or_damaged_timestamps_file_is_refused(tmp_path, content):
+    ts = tmp_path / "key.timestamps"
+    ts.write_text(content)
+    os.chmod(ts, 0o600)
+    with pytest.raises(mio.SigningError, match="replay protection"):
+        mio.SigningTimestampStore(ts)
+
+
+def test_a_loose_or_linked_timestamps_file_is_refused(tmp_path):
+    store = mio.SigningTimestampStore(tmp_path / "ts")
+    assert store.save(mio.signing_timestamp_now(), {(1, 1, 1): 5})
+    os.chmod(tmp_path / "ts", 0o666)
+    with pytest.raises(mio.SigningError, match="0666"):
+        mio.SigningTimestampStore(tmp_path / "ts")
+    os.chmod(tmp_path / "ts", 0o600)
+    (tmp_path / "ts2").symlink_to(tmp_path / "ts")
+    with pytest.raises(mio.SigningError, match="regular file"):
+        mio.SigningTimestampStore(tmp_path / "ts2")
+
+
+def test_saving_never_follows_a_planted_tmp_nor_inherits_its_mode(tmp_path):
+    ts = tmp_path / "key.timestamps"
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    (tmp_path / "key.timestamps.tmp").symlink_to(victim)  # the old fixed temp name
+    store = mio.SigningTimestampStore(ts)
+    assert store.save(mio.signing_timestamp_now(), {})
+    assert victim.read_text() == "precious"
+    (tmp_path / "key.timestamps.tmp").unlink()
+    loose = tmp_path / "key.timestamps.tmp"
+    loose.write_text("{}")
+    os.chmod(loose, 0o644)  # a leftover temp file of another mode
+    assert store.save(mio.signing_timestamp_now(), {(1, 2, 3): 7})
+    assert (os.stat(ts).st_mode & 0o777) == 0o600
+    assert mio.SigningTimestampStore(ts).streams == {(1, 2, 3): 7}
+    ts.unlink()
+    ts.symlink_to(victim)  # a planted symlink at the file itself is replaced, not followed
+    with pytest.raises(mio.SigningError):
+        mio.SigningTimestampStore(ts)
+    assert store.save(mio.signing_timestamp_now(), {})
+    assert victim.read_text() == "precious" and not ts.is_symlink()
+
+
+def test_every_sitl_link_keeps_its_own_timestamps_file(tmp_path):
+    from firmware_bridge.sitl import Sitl, SitlConfig
+
+    key = _key(tmp_path / "k")
+    urls = ("udpout:127.0.0.1:9", "udpout:127.0.0.1:10")
+    sitl = Sitl(SitlConfig(urls=urls, signing_key=str(key)), clock=mio.ManualClock())
+    try:
+        paths = [link.signing.store.path for link in sitl.links]
+        assert len(set(paths)) == 2 and all(p.parent == key.parent for p in paths)
+    finally:
+        sitl.close()
+    assert all(p.is_file() and (os.stat(p).st_mode & 0o777) == 0o600 for p in paths)
