@@ -114,10 +114,10 @@ def campaign(
     progress: bool | None = None,
 ) -> dict:
     """Run ``runs`` seeded runs (seeds seed .. seed + runs - 1) and summarise them."""
-    if not isinstance(runs, int) or runs < 1:
-        raise ConfigError("montecarlo.runs", "an integer >= 1", runs)
-    if not (np.isfinite(duration) and duration > 0):
-        raise ConfigError("montecarlo.duration", "> 0 s", duration)
+    from se23gen import validate
+
+    validate.integer("montecarlo.runs", runs, 1)
+    validate.number("montecarlo.duration", duration, 0.0, lo_open=True, unit="s")
     specs = [RunSpec(controller, seed + i, duration, trajectory, backend) for i in range(runs)]
     bar = _Progress(runs, f"montecarlo {controller}", enabled=progress)
     records: list[dict] = []

@@ -60,8 +60,9 @@ def run_named(
         raise ConfigError("controller", f"one of {', '.join(CONTROLLERS)}", controller)
     if backend not in BACKENDS:
         raise ConfigError("backend", f"one of {', '.join(BACKENDS)}", backend)
-    if not (isinstance(duration, (int, float)) and duration > 0 and duration < 1e5):
-        raise ConfigError("duration", "(0, 1e5) s", duration)
+    from se23gen import validate
+
+    validate.number("duration", duration, 0.0, 1e5, lo_open=True, hi_open=True, unit="s")
     sc = make_scenario(scenario) if isinstance(scenario, str) else scenario
     params = sc.controller_params
     ref = make_reference(trajectory, params, duration)

@@ -119,17 +119,59 @@ def fallback_input(window, params: QuadrotorParams) -> np.ndarray:
     return saturate(np.array([params.hover_thrust, 0.0, 0.0, 0.0]), params)
 
 
+def _is_rotation9(r) -> bool:
+    """The 9 floats (row-major R) of a rotation: max |R^T R - I| <= ORTHONORMALITY_TOL and
+    det R > 0, in plain float arithmetic (a 3x3 through numpy costs ten times more)."""
+    a, b, c, d, e, f, g, h, i = r
+    tol = ORTHONORMALITY_TOL
+    return (
+        abs(a * a + d * d + g * g - 1.0) <= tol
+        and abs(b * b + e * e + h * h - 1.0) <= tol
+        and abs(c * c + f * f + i * i - 1.0) <= tol
+        and abs(a * b + d * e + g * h) <= tol
+        and abs(a * c + d * f + g * i) <= tol
+        and abs(b * c + e * f + h * i) <= tol
+        and a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0
+    )
+
+
 def _is_rotation(R: np.ndarray) -> bool:
-    return bool(np.max(np.abs(R.T @ R - np.eye(3))) <= ORTHONORMALITY_TOL and np.linalg.det(R) > 0)
+    return _is_rotation9(np.asarray(R, dtype=float).reshape(9).tolist())
+
+
+def _all_rotations(Rs: np.ndarray) -> bool:
+    """Every row of Rs (n, 9, row-major) a rotation (vectorised over the stages)."""
+    if Rs.shape[0] == 1:
+        return _is_rotation9(Rs[0].tolist())
+    M = Rs.reshape(-1, 3, 3)
+    G = np.einsum("nki,nkj->nij", M, M)
+    G[:, [0, 1, 2], [0, 1, 2]] -= 1.0
+    return bool(np.max(np.abs(G)) <= ORTHONORMALITY_TOL) and bool(np.all(np.linalg.det(M) > 0))
 
 
 def plausible(x: np.ndarray, w: np.ndarray, params: QuadrotorParams, limits: InputLimits) -> bool:
     """The plausibility tests of :class:`~se23gen.controllers.base.InputLimits` on a
     finite state (15+,) and window (n, 19); the generated C makes the same ones."""
     pm, vm = limits.position_max, limits.speed_max
-    v = x[3:6]
-    if np.max(np.abs(x[0:3])) > pm or np.max(np.abs(v)) > vm or float(v @ v) > vm * vm:
+    px, py, pz, vx, vy, vz = x[0:6].tolist()
+    if not (abs(px) <= pm and abs(py) <= pm and abs(pz) <= pm):
         return False
+    if (
+        not (abs(vx) <= vm and abs(vy) <= vm and abs(vz) <= vm)
+        or vx * vx + vy * vy + vz * vz > vm * vm
+    ):
+        return False
+    if w.shape[0] == 1:
+        s = w[0].tolist()
+        if not (abs(s[0]) <= pm and abs(s[1]) <= pm and abs(s[2]) <= pm):
+            return False
+        if not (abs(s[3]) <= vm and abs(s[4]) <= vm and abs(s[5]) <= vm):
+            return False
+        if s[3] * s[3] + s[4] * s[4] + s[5] * s[5] > vm * vm:
+            return False
+        if not (params.thrust_min <= s[15] <= params.thrust_max):
+            return False
+        return _is_rotation9(s[6:15])
     if (
         np.max(np.abs(w[:, 0:3])) > pm
         or np.max(np.abs(w[:, 3:6])) > vm
@@ -137,12 +179,9 @@ def plausible(x: np.ndarray, w: np.ndarray, params: QuadrotorParams, limits: Inp
     ):
         return False
     f = w[:, 15]
-    if np.any(f < params.thrust_min) or np.any(f > params.thrust_max):
+    if np.min(f) < params.thrust_min or np.max(f) > params.thrust_max:
         return False
-    for k in range(w.shape[0]):
-        if not _is_rotation(w[k, 6:15].reshape(3, 3)):
-            return False
-    return True
+    return _all_rotations(w[:, 6:15])
 
 
 def window_mass_plausible(
@@ -196,7 +235,7 @@ def check_inputs(
     w = w[:n_stages]
     if not np.all(np.isfinite(w)):
         return None
-    if not _is_rotation(x[6:15].reshape(3, 3)):
+    if not _is_rotation9(x[6:15].tolist()):
         return None
     if params is not None and limits is not None:
         if not plausible(x, w, params, limits):

@@ -64,7 +64,7 @@ import numpy as np
 
 from se23gen import validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
-from se23gen.controllers.lqr import check_inputs, fallback_input, model_drag_matrix, saturate
+from se23gen.controllers.lqr import check_step, fallback_input, model_drag_matrix, saturate
 from se23gen.errors import ConfigError
 from se23gen.lie import so3_vee
 from se23gen.model import QuadrotorParams
@@ -164,11 +164,11 @@ class PIVController:
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
-        checked = check_inputs(state, window, 1, self.params, self.limits)
-        if checked is None:
+        checked = check_step(t, state, window, 1, self.params, self.limits)
+        if checked is None:  # a non-finite t too, as every controller
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
-        x, W = checked
+        _, x, W = checked
         s = W[0]
         pr = self.params
         m, g = pr.mass, pr.g
