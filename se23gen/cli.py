@@ -682,15 +682,26 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="FILE", help="CSV file (default: standard output)")
     sp.set_defaults(func=_cmd_reference)
 
+    import inspect
+
+    from se23gen import montecarlo, simulate
     from se23gen.simulate import BACKENDS, CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
+
+    # the run commands' defaults are those of the functions they call
+    named = {k: v.default for k, v in inspect.signature(simulate.run_named).parameters.items()}
+    mc = {k: v.default for k, v in inspect.signature(montecarlo.campaign).parameters.items()}
 
     def run_options(sp, controller: bool = True):
         if controller:
             sp.add_argument("--controller", choices=CONTROLLERS, default="mpc")
-        sp.add_argument("--trajectory", choices=TRAJECTORY_NAMES, default="circle")
-        sp.add_argument("--duration", type=float, default=30.0, help="s (default 30)")
-        sp.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-        sp.add_argument("--backend", choices=BACKENDS, default="python")
+        sp.add_argument("--trajectory", choices=TRAJECTORY_NAMES, default=named["trajectory"])
+        sp.add_argument(
+            "--duration", type=float, default=named["duration"], help="s (default %(default)g)"
+        )
+        sp.add_argument(
+            "--seed", type=int, default=named["seed"], help="noise seed (default %(default)s)"
+        )
+        sp.add_argument("--backend", choices=BACKENDS, default=named["backend"])
         sp.add_argument("--json", metavar="FILE", help="write the results as JSON")
 
     sp = sub.add_parser("sim", help="fly one controller in the simulator")
@@ -708,7 +719,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("montecarlo", help="seeded robustness campaign (Cohen et al. style)")
     run_options(sp)
-    sp.set_defaults(duration=15.0)
+    sp.set_defaults(duration=mc["duration"])
     sp.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
     sp.add_argument("--workers", type=int, default=None, help="processes (default: every core)")
     sp.add_argument(
