@@ -682,26 +682,29 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="FILE", help="CSV file (default: standard output)")
     sp.set_defaults(func=_cmd_reference)
 
-    import inspect
-
     from se23gen import montecarlo, simulate
     from se23gen.simulate import BACKENDS, CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
 
-    # the run commands' defaults are those of the functions they call
-    named = {k: v.default for k, v in inspect.signature(simulate.run_named).parameters.items()}
-    mc = {k: v.default for k, v in inspect.signature(montecarlo.campaign).parameters.items()}
-
+    # the run commands' defaults are the constants the functions they call use
     def run_options(sp, controller: bool = True):
         if controller:
             sp.add_argument("--controller", choices=CONTROLLERS, default="mpc")
-        sp.add_argument("--trajectory", choices=TRAJECTORY_NAMES, default=named["trajectory"])
         sp.add_argument(
-            "--duration", type=float, default=named["duration"], help="s (default %(default)g)"
+            "--trajectory", choices=TRAJECTORY_NAMES, default=simulate.DEFAULT_TRAJECTORY
         )
         sp.add_argument(
-            "--seed", type=int, default=named["seed"], help="noise seed (default %(default)s)"
+            "--duration",
+            type=float,
+            default=simulate.DEFAULT_DURATION,
+            help="s (default %(default)g)",
         )
-        sp.add_argument("--backend", choices=BACKENDS, default=named["backend"])
+        sp.add_argument(
+            "--seed",
+            type=int,
+            default=simulate.DEFAULT_SEED,
+            help="noise seed (default %(default)s)",
+        )
+        sp.add_argument("--backend", choices=BACKENDS, default=simulate.DEFAULT_BACKEND)
         sp.add_argument("--json", metavar="FILE", help="write the results as JSON")
 
     sp = sub.add_parser("sim", help="fly one controller in the simulator")
@@ -719,7 +722,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("montecarlo", help="seeded robustness campaign (Cohen et al. style)")
     run_options(sp)
-    sp.set_defaults(duration=mc["duration"])
+    sp.set_defaults(duration=montecarlo.DEFAULT_DURATION)
     sp.add_argument("--runs", type=int, default=100, help="number of runs (default 100)")
     sp.add_argument("--workers", type=int, default=None, help="processes (default: every core)")
     sp.add_argument(

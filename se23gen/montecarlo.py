@@ -101,12 +101,16 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+#: Length of one Monte-Carlo run (s): ``campaign`` and the CLI's montecarlo default.
+DEFAULT_DURATION = 15.0
+
+
 def campaign(
     controller: str,
     runs: int,
     *,
     seed: int = 0,
-    duration: float = 15.0,
+    duration: float = DEFAULT_DURATION,
     trajectory: str = "circle",
     backend: str = "python",
     workers: int | None = None,

@@ -20,9 +20,14 @@ and their pointers cached (reading ``ndarray.ctypes`` per call costs
 microseconds); arrays are checked for size and dtype before each call; a C
 status is never asserted, it becomes the :class:`~se23gen.controllers.base.StepInfo`
 status.  ``step`` never raises on bad data: like the Python controllers, a
-malformed state or window gives ``Status.INVALID_INPUT`` and a safe finite u.
+malformed, complex, non-finite or implausible state or window, or a time that
+is not a finite number, gives ``Status.INVALID_INPUT`` and a safe finite u.
 ``step_raw`` is the direct call (explicit rates and elapsed time) and raises
-:class:`InputError` for arrays of the wrong size or dtype.
+:class:`InputError` for arrays of the wrong size or dtype (complex included).
+After ``close()`` every call raises :class:`ClosedError`: a freed workspace
+never answers with a stale or made-up input (the choice over returning
+INVALID_INPUT: a caller that steps a closed controller has a bug that a
+status code in a loop would hide).
 """
 
 from __future__ import annotations

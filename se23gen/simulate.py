@@ -19,6 +19,11 @@ BACKENDS = ("python", "c")
 #: Controllers with a generated-C backend; ``pid`` (the QDrone-style baseline) runs in
 #: Python under ``compare --backend c``, and its metrics say ``backend: python``.
 C_CONTROLLERS = ("lqr", "mpc", "mpc-paper")
+#: Defaults of a named run (``run_named``, ``compare``; the CLI's sim / compare defaults).
+DEFAULT_TRAJECTORY = "circle"
+DEFAULT_DURATION = 30.0
+DEFAULT_SEED = 0
+DEFAULT_BACKEND = "python"
 
 
 def make_scenario(name: str):
@@ -46,11 +51,11 @@ def make_reference(trajectory: str, params, duration: float):
 
 def run_named(
     controller: str,
-    trajectory: str = "circle",
+    trajectory: str = DEFAULT_TRAJECTORY,
     scenario="paper",
-    duration: float = 30.0,
-    seed: int = 0,
-    backend: str = "python",
+    duration: float = DEFAULT_DURATION,
+    seed: int = DEFAULT_SEED,
+    backend: str = DEFAULT_BACKEND,
 ):
     """One closed-loop run; returns the simulator's ``SimResult``."""
     from se23gen.controllers import make_controller
