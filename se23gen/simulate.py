@@ -19,6 +19,11 @@ BACKENDS = ("python", "c")
 #: Controllers with a generated-C backend; ``pid`` (the QDrone-style baseline) runs in
 #: Python under ``compare --backend c``, and its metrics say ``backend: python``.
 C_CONTROLLERS = ("lqr", "mpc", "mpc-paper")
+#: Defaults of a named run (``run_named``, ``compare``; the CLI's sim / compare defaults).
+DEFAULT_TRAJECTORY = "circle"
+DEFAULT_DURATION = 30.0
+DEFAULT_SEED = 0
+DEFAULT_BACKEND = "python"
 
 
 def make_scenario(name: str):
@@ -46,11 +51,11 @@ def make_reference(trajectory: str, params, duration: float):
 
 def run_named(
     controller: str,
-    trajectory: str = "circle",
+    trajectory: str = DEFAULT_TRAJECTORY,
     scenario="paper",
-    duration: float = 30.0,
-    seed: int = 0,
-    backend: str = "python",
+    duration: float = DEFAULT_DURATION,
+    seed: int = DEFAULT_SEED,
+    backend: str = DEFAULT_BACKEND,
 ):
     """One closed-loop run; returns the simulator's ``SimResult``."""
     from se23gen.controllers import make_controller
@@ -60,8 +65,9 @@ def run_named(
         raise ConfigError("controller", f"one of {', '.join(CONTROLLERS)}", controller)
     if backend not in BACKENDS:
         raise ConfigError("backend", f"one of {', '.join(BACKENDS)}", backend)
-    if not (isinstance(duration, (int, float)) and duration > 0 and duration < 1e5):
-        raise ConfigError("duration", "(0, 1e5) s", duration)
+    from se23gen import validate
+
+    validate.number("duration", duration, 0.0, 1e5, lo_open=True, hi_open=True, unit="s")
     sc = make_scenario(scenario) if isinstance(scenario, str) else scenario
     params = sc.controller_params
     ref = make_reference(trajectory, params, duration)
