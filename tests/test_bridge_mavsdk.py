@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import pytest
-from bridge_procs import ROOT, free_port, spawn_se23gen, stop
+from conftest import ROOT, free_port, spawn_se23gen, stop
 
 pytestmark = pytest.mark.integration
 

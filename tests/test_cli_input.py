@@ -309,7 +309,7 @@ def test_nonsense_on_the_command_line_is_one_line(capsys, no_run, argv, needle):
 
 
 def test_sitl_with_a_link_that_cannot_open_is_one_line(capsys):
-    from bridge_procs import free_port
+    from conftest import free_port
 
     port = free_port(__import__("socket").SOCK_STREAM)  # nobody listens there
     _one_line_error(
