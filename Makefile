@@ -19,8 +19,10 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 	$(PY) -m se23gen build --all
 
+# Every test, spread over PYTEST_WORKERS processes (pytest-xdist; the CI machine has 2 cores).
+PYTEST_WORKERS ?= 2
 test: install
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(PYTEST_WORKERS)
 
 # The main job: regenerate the C, verify the error dynamics, reproduce the
 # paper's comparison on both scenarios (tables, figures, report.md) and run the
