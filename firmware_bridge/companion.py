@@ -60,8 +60,14 @@ time too (seen on the 2-core VM this was measured on), so there it cannot
 separate a stall from slow code.  The garbage
 collector is frozen and disabled during the flight (a young-generation
 collection runs once a second).  A :class:`~firmware_bridge.safety.Watchdog`
-thread blocks the link's sends when the loop stalls past ``watchdog_s``, so
-a resumed loop cannot send a stale stream either.
+thread blocks the link's sends when the loop hangs past ``watchdog_s`` of
+watched time, so a resumed loop cannot send a stale stream either; a stall of
+the whole machine or process (the watcher was stopped too, or hypervisor
+steal explains the gap) is counted in the summary (``stalls``) and the stream
+goes on.  The timeouts that wait on the autopilot (heartbeat, parameters,
+pose, mode and arming confirmation) count only the time in which the loop ran
+(:class:`~firmware_bridge.safety.LiveClock`), so "no valid pose within 5 s"
+means the pose source or the link failed, not that the machine stalled.
 
 At exit: a summary (cycles, send-interval p50/p99/p99.9/max, missed deadlines,
 solve time p50/p99/max of the controller under test (the track phase; the
@@ -75,6 +81,7 @@ from __future__ import annotations
 import gc
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -151,6 +158,11 @@ _NCOL = len(LOG_COLUMNS)
 _COL = {c: i for i, c in enumerate(LOG_COLUMNS)}
 #: Pre-flight: the controller's step (p90 of 50 timed steps) must fit in this share of a period.
 PREFLIGHT_STEP_FRAC = 0.5
+#: A cycle-to-cycle gap counts towards the peer-wait timeouts up to this many periods
+#: (at least 20 ms); a longer gap is the companion's own stall (sf.LiveClock).
+LIVE_GAP_CAP_PERIODS = 4
+#: The estimator's prediction takes at most this many steps per call.
+PREDICT_MAX_STEPS = 64
 _E3 = np.array([0.0, 0.0, 1.0])
 
 
@@ -166,7 +178,7 @@ class FlyConfig:
     backend: str = "auto"  # auto | c | python
     signing_key: str | None = None
     json_path: str | None = None
-    log_path: str | None = "se23gen-fly.npz"
+    log_path: str | None = None  # no log unless asked (``--log FILE``)
     scenario: str = "realistic"  # whose controller params the companion believes
     params_path: str | None = None
     own_ids: tuple = (mio.COMPANION_SYSID, mio.COMPANION_COMPID)
@@ -199,6 +211,31 @@ class FlyConfig:
     realtime: bool = True  # ask for SCHED_FIFO (or a negative nice) for the loop
     spin: bool = False  # busy-wait between cycles (at nice -10, not SCHED_FIFO): see run()
     quiet: bool = False
+
+
+def _check_limits(cfg: FlyConfig) -> None:
+    """The safety limits and rates of a flight, before anything opens (FlyError naming them)."""
+    from se23gen import validate
+    from se23gen.errors import ConfigError
+
+    try:
+        validate.number(
+            "--tilt-max", cfg.tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
+        )
+        validate.number("--pose-rate", cfg.pose_rate_hz, 0.0, 1000.0, lo_open=True, unit="Hz")
+        ids = tuple(cfg.target_ids)
+        if len(ids) != 2:
+            raise ConfigError("target_ids", "(system, component)", cfg.target_ids)
+        validate.integer("--target-system", ids[0], 1, 255)
+        validate.integer("--target-component", ids[1], 0, 255)
+        if cfg.fence is not None:
+            f = validate.vector("--fence", list(cfg.fence), 6, unit="m")
+            if not (f[0] < f[1] and f[2] < f[3] and f[4] < f[5]):
+                raise ConfigError("--fence", "XMIN < XMAX, YMIN < YMAX, ZMIN < ZMAX", cfg.fence)
+        if cfg.thrust_poly is not None:
+            validate.vector("--thrust-poly", list(cfg.thrust_poly))
+    except ConfigError as exc:
+        raise FlyError(str(exc)) from None
 
 
 # --------------------------------------------------------------------------------------
@@ -415,8 +452,11 @@ class StateEstimator:
         w = self._rates(now)
         full = (now - self.t_sample) <= 0.5
         m, g, D = self.m, self.g, self.D
+        # steps of at most one period, and at most PREDICT_MAX_STEPS of them per call (a
+        # late sample costs a bounded time; steps lengthen only past that span)
+        max_step = max(self.max_step, (now - self.t) / PREDICT_MAX_STEPS)
         while now - self.t > 1e-9:
-            h = min(self.max_step, now - self.t)
+            h = min(max_step, now - self.t)
             R = self.R
             if full:
                 a = (self.f_cmd / m) * R[:, 2] - (R @ (D @ (R.T @ self.v))) / m
@@ -458,6 +498,7 @@ class Companion:
             raise FlyError(f"--rate = {cfg.rate_hz!r}: allowed [20, 2000] Hz")
         if not (math.isfinite(cfg.duration) and 0 < cfg.duration <= 3600):
             raise FlyError(f"--duration = {cfg.duration!r}: allowed (0, 3600] s")
+        _check_limits(cfg)
         if cfg.pose_source not in ("odometry", "local", "mocap"):
             raise FlyError(f"pose source {cfg.pose_source!r}: allowed odometry | local | mocap")
         if cfg.controller not in simulate.CONTROLLERS:
@@ -510,7 +551,18 @@ class Companion:
         self.failsafes = sf.FailsafeCounter()
         shift = max(3 * self.period, (self.ctrl.n_stages - 1) * self.ctrl.window_step)
         self.ladder = sf.FallbackLadder(shift_s=shift, hover_s=1.0)
-        self.watchdog = sf.Watchdog(cfg.watchdog_s, self._on_watchdog, clock=self.clock.now)
+        # hypervisor steal only on the real clock (a manual clock's flight stays deterministic)
+        steal = sf.machine_steal_s if getattr(self.clock, "kind", "") == "monotonic" else None
+        self.watchdog = sf.Watchdog(
+            cfg.watchdog_s,
+            self._on_watchdog,
+            clock=self.clock.now,
+            steal=steal,
+            on_stall=self._on_stall,
+        )
+        # the peer-wait timeouts count only time in which this loop ran (sf.LiveClock)
+        self.live = sf.LiveClock(cap_s=max(LIVE_GAP_CAP_PERIODS * self.period, 0.02), steal=steal)
+        self.live_at_state = 0.0
         self.thrust_map = None
         self.mission: Mission | None = None
         self.fence: sf.Geofence | None = None
@@ -608,6 +660,7 @@ class Companion:
         if s != self.state:
             self.state = s
             self.t_state = now
+            self.live_at_state = self.live.t
             if why:
                 self._say(f"{STATE_NAMES[s]}: {why}")
 
@@ -622,6 +675,21 @@ class Companion:
     def _on_watchdog(self, gap: float) -> None:
         # called from the watchdog thread or the loop: only flags and blocks sends
         self.link.block_sends()
+
+    def _on_stall(self, gap: float) -> None:
+        # called from the loop (Watchdog.kick): the machine or this process stopped
+        self._say(
+            f"stall: the loop did not run for {gap * 1e3:.0f} ms (the machine or this "
+            "process was stopped, not the loop hung); counted, stream kept"
+        )
+
+    def _waited(self) -> float:
+        """Time in the current state during which the loop ran (s): see sf.LiveClock."""
+        return self.live.t - self.live_at_state
+
+    def _stall_note(self) -> str:
+        x = self.live.excluded_s
+        return f"; {x:.1f} s of machine stall not counted" if x >= 0.05 else ""
 
     # ---- handlers (receive path: never raise, validate everything) --------------------
 
@@ -913,10 +981,12 @@ class Companion:
                     )
             self._set_state(WAIT_POSE, now)
             return
-        if now - self.t_state > self.cfg.param_timeout_s:
+        if self._waited() > self.cfg.param_timeout_s:
             self._abort(
                 now,
-                f"parameters not read within {self.cfg.param_timeout_s:g} s: " + ", ".join(missing),
+                f"parameters not read within {self.cfg.param_timeout_s:g} s: "
+                + ", ".join(missing)
+                + self._stall_note(),
             )
             return
         if now >= self.t_next_param:
@@ -1013,11 +1083,17 @@ class Companion:
         if self.t_boot is None:
             self.t_boot = now
             self.t_state = now
-        # stalled loop: the watchdog's verdict (armed only while streaming)
+        self.live.advance(now)
+        # hung loop: the watchdog's verdict (armed only while streaming)
         if self.state in STREAMING and not self.watchdog.armed:
             self.watchdog.arm()
         if self.watchdog.check(now) and self.state not in (STOPPED, DONE, ABORTED):
-            self.exit_reason = f"watchdog: loop stalled {self.watchdog.trip_gap * 1e3:.0f} ms"
+            self.exit_reason = (
+                f"watchdog: loop hung {self.watchdog.trip_gap * 1e3:.0f} ms "
+                "(watched time, less steal)"
+            )
+            if self.watchdog.trip_where:
+                self._say(f"watchdog: the loop was at {self.watchdog.trip_where}")
             self.exit_code = 4
             self._set_state(STOPPED, now, self.exit_reason + "; stream stopped")
         self.watchdog.kick()
@@ -1041,11 +1117,11 @@ class Companion:
             if self.autopilot is not None:
                 self._say(f"autopilot {self.autopilot} at {self.target[0]}/{self.target[1]}")
                 self._set_state(PARAMS, now)
-            elif now - self.t_state > cfg.heartbeat_timeout_s:
+            elif self._waited() > cfg.heartbeat_timeout_s:
                 self._abort(
                     now,
                     f"no HEARTBEAT from {self.target[0]}/{self.target[1]} within "
-                    f"{cfg.heartbeat_timeout_s:g} s",
+                    f"{cfg.heartbeat_timeout_s:g} s{self._stall_note()}",
                 )
         elif st == PARAMS:
             self._params_step(now)
@@ -1055,11 +1131,11 @@ class Companion:
                     self._set_state(PRESTREAM, self.clock.now(), "streaming idle setpoints")
                     now = self.clock.now()
                     self._reanchor = True  # the set-up took long: restart the schedule
-            elif now - self.t_state > cfg.pose_timeout_s:
+            elif self._waited() > cfg.pose_timeout_s:
                 self._abort(
                     now,
                     f"no valid pose within {cfg.pose_timeout_s:g} s "
-                    f"(rejected: {self.validator.rejected})",
+                    f"(rejected: {self.validator.rejected}{self._stall_note()})",
                 )
         elif st in (PRESTREAM, CONFIRM_MODE, ARMING):
             u = self._idle()
@@ -1076,9 +1152,11 @@ class Companion:
                     self.arm_requests += 1
                     self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
                     self._set_state(ARMING, now, "mode confirmed; arming")
-                elif now - self.t_state > cfg.mode_confirm_s:
+                elif self._waited() > cfg.mode_confirm_s:
                     self._abort(
-                        now, f"mode not confirmed by HEARTBEAT within {cfg.mode_confirm_s:g} s"
+                        now,
+                        f"mode not confirmed by HEARTBEAT within {cfg.mode_confirm_s:g} s"
+                        + self._stall_note(),
                     )
                     u = None
             elif st == ARMING:
@@ -1088,10 +1166,12 @@ class Companion:
                 elif self.ap_armed:
                     self.t_mission0 = now
                     self._set_state(FLYING, now, "armed; taking off")
-                elif now - self.t_state > cfg.arm_confirm_s:
-                    self._abort(now, f"not armed within {cfg.arm_confirm_s:g} s")
+                elif self._waited() > cfg.arm_confirm_s:
+                    self._abort(
+                        now, f"not armed within {cfg.arm_confirm_s:g} s{self._stall_note()}"
+                    )
                     u = None
-                elif now - self.t_state > 0.5 * self.arm_requests and self.arm_requests < 3:
+                elif self._waited() > 0.5 * self.arm_requests and self.arm_requests < 3:
                     self.arm_requests += 1
                     self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         if self.state in (FLYING, FAILSAFE_LAND, TOUCHDOWN, DISARMING) and self.state == st:
@@ -1113,10 +1193,10 @@ class Companion:
                     self.exit_reason = self.exit_reason or "flight complete"
                     self._set_state(DONE, now, "disarmed")
                     u = None
-                elif now - self.t_state > cfg.disarm_confirm_s:
-                    self._abort(now, "not disarmed after landing")
+                elif self._waited() > cfg.disarm_confirm_s:
+                    self._abort(now, "not disarmed after landing" + self._stall_note())
                     u = None
-                elif now - self.t_state > 0.5 * self.disarm_requests and self.disarm_requests < 5:
+                elif self._waited() > 0.5 * self.disarm_requests and self.disarm_requests < 5:
                     self.disarm_requests += 1
                     self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
         elif self.state in (OVERRIDE, STOPPED):
@@ -1377,6 +1457,10 @@ class Companion:
             "compute_max_ms": self.compute_max * 1e3,
             "compute_cpu_max_ms": self.compute_cpu_max * 1e3,
             "machine_steal_ms": self.machine_steal_s * 1e3,
+            "stalls": int(self.watchdog.stalls),
+            "stall_max_ms": self.watchdog.stall_max_s * 1e3,
+            "stall_total_ms": self.watchdog.stall_total_s * 1e3,
+            "live_excluded_ms": self.live.excluded_s * 1e3,
             "solve_us_p50": pct(sv, 50),
             "solve_us_p99": pct(sv, 99),
             "solve_us_max": float(sv.max()) if sv.size else math.nan,
@@ -1457,7 +1541,13 @@ class Companion:
         period = self.period
         if self.cfg.realtime:
             self._say(f"scheduling: {sf.realtime_priority(fifo=not self.cfg.spin)}")
+        runq = None
         if self.cfg.watchdog_thread:
+            if self.watchdog.steal is not None:
+                # the loop thread's run-queue wait counts as taken away, like steal
+                runq = sf.RunQueueWait()
+                steal = self.watchdog.steal
+                self.watchdog.steal = lambda: steal() + runq()
             self.watchdog.start()
         gc.collect()
         gc.freeze()
@@ -1480,6 +1570,8 @@ class Companion:
         finally:
             gc.enable()
             self.watchdog.stop()
+            if runq is not None:
+                runq.close()
             self.machine_steal_s = sf.machine_steal_s() - steal0
         return self.summary()
 
@@ -1510,6 +1602,11 @@ def print_summary(s: dict, file=None) -> None:
         f"{s['backend']}); failsafe events {s['failsafe_events']}; position error RMS "
         f"{s['pos_err_rms_m']:.4f} m"
         + (
+            f"; stalls {s['stalls']} (max {s['stall_max_ms']:.0f} ms, counted, stream kept)"
+            if s.get("stalls")
+            else ""
+        )
+        + (
             f"; hypervisor steal during the flight {s['machine_steal_ms']:.0f} ms"
             if math.isfinite(s.get("machine_steal_ms", math.nan))
             else ""
@@ -1531,16 +1628,42 @@ def _finite_or_null(x):
 
 
 def report_flight(comp: Companion, summary: dict, cfg: FlyConfig) -> None:
-    """Print the exit summary, write it as JSON and write the log (as configured)."""
+    """Print the exit summary, write it as JSON and write the log (as configured).
+
+    A path that cannot be written after the flight (it was checked before) never
+    loses the results: the JSON and the log then go to rescue files in the
+    temporary directory, named on standard error.
+    """
+    import tempfile
+
     print_summary(summary)
+    text = json.dumps(_finite_or_null(summary), indent=2, default=float, allow_nan=False) + "\n"
     if cfg.json_path:
-        Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.json_path).write_text(
-            json.dumps(_finite_or_null(summary), indent=2, default=float, allow_nan=False) + "\n"
-        )
+        try:
+            Path(cfg.json_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(cfg.json_path).write_text(text)
+        except OSError as exc:
+            fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix="-fly.json")
+            with open(fd, "w") as fh:
+                fh.write(text)
+            print(
+                f"se23gen fly: --json {cfg.json_path}: cannot write ({exc.strerror or exc}); "
+                f"the summary was saved to {rescued}",
+                file=sys.stderr,
+            )
     if cfg.log_path:
-        comp.write_log(cfg.log_path)
-        print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)
+        try:
+            comp.write_log(cfg.log_path)
+            print(f"se23gen fly: log written to {cfg.log_path}", file=sys.stderr)
+        except OSError as exc:
+            fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix="-fly.npz")
+            os.close(fd)
+            comp.write_log(rescued)
+            print(
+                f"se23gen fly: --log {cfg.log_path}: cannot write ({exc.strerror or exc}); "
+                f"the log was saved to {rescued}",
+                file=sys.stderr,
+            )
 
 
 def run_fly(cfg: FlyConfig) -> int:

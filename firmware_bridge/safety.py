@@ -30,9 +30,14 @@ is finite.
   land from staleness, geofence breaches and every rung entered on the
   fallback ladder.
 * :class:`Watchdog` -- a thread that watches the loop's kicks; when the loop
-  stalls past the timeout it blocks the link's sends (the stream stops and
+  hangs past the timeout it blocks the link's sends (the stream stops and
   stays stopped, so the autopilot's own offboard-loss failsafe takes over).
-  It never sends anything itself.
+  It never sends anything itself.  A stall of the whole machine or process
+  (the watcher did not run either, or hypervisor steal explains the gap) is
+  counted, not tripped on.
+* :class:`LiveClock` -- the time the loop demonstrably ran, for the timeouts
+  that wait on the peer (heartbeat, parameters, pose, mode and arming
+  confirmation), so a machine stall is not read as a failed link.
 * :func:`check_autopilot_params` -- the pre-arm check of the parameters that
   decide what the autopilot does when the companion goes quiet.
 """
@@ -41,9 +46,13 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import threading
 import time
+import traceback
+from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -52,6 +61,8 @@ __all__ = [
     "FRESH",
     "HOVER",
     "LAND",
+    "LiveClock",
+    "RunQueueWait",
     "FailsafeCounter",
     "FallbackLadder",
     "Geofence",
@@ -120,7 +131,17 @@ class PoseValidator:
     accepted: int = 0
     rejected: dict = field(default_factory=dict)
     last: PoseSample | None = None
-    _offset: float = math.inf  # min over samples of (t_rx - t_src)
+    #: The latency reference is the fastest sample of the last ``offset_window_s``
+    #: of receipts (a slow drift of the sender's clock is followed), and it starts
+    #: afresh when the sender's clock stood still while ours ran: a gap between
+    #: two samples longer on our clock than on the sender's by more than
+    #: ``clock_pause_s`` (a simulator that stalled and resumed its own time, as
+    #: ``se23gen sitl`` and PX4's lockstep SITL do).  Without that, every later
+    #: sample would look that much older, for good.  A transport delay that
+    #: grows by less than that is dated as a delay.
+    offset_window_s: float = 10.0
+    clock_pause_s: float = 0.3
+    _lat: deque = field(default_factory=deque)  # (t_rx, t_rx - t_src), latencies increasing
 
     def _reject(self, reason: str) -> tuple[bool, str]:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -157,9 +178,14 @@ class PoseValidator:
                 return self._reject("out_of_order")
             if np.array_equal(s.p, last.p) and np.array_equal(s.R, last.R):
                 return self._reject("stuck")
-        # latency relative to the fastest sample seen: the validity time on our clock
+        # latency relative to the fastest recent sample: the validity time on our clock
         lat = s.t_rx - s.t_src
-        offset = min(self._offset, lat)
+        window = self._lat
+        if last is not None and (s.t_rx - last.t_rx) - (s.t_src - last.t_src) > self.clock_pause_s:
+            window.clear()  # the sender's clock paused: its samples are not late
+        while window and window[0][0] < s.t_rx - self.offset_window_s:
+            window.popleft()
+        offset = min(window[0][1], lat) if window else lat
         t_valid = s.t_rx - (lat - offset)
         if predicted is not None:
             p_pred, v_pred, R_pred, t_pred = predicted
@@ -170,7 +196,9 @@ class PoseValidator:
             c = 0.5 * (float(np.trace(R_pred.T @ s.R)) - 1.0)
             if math.degrees(math.acos(max(-1.0, min(1.0, c)))) > self.jump_deg:
                 return self._reject("attitude_jump")
-        self._offset = offset
+        while window and window[-1][1] >= lat:  # a sliding-window minimum (monotonic deque)
+            window.pop()
+        window.append((s.t_rx, lat))
         s.t_valid = t_valid
         self.last = s
         self.accepted += 1
@@ -247,8 +275,13 @@ class SetpointLimiter:
     def __init__(
         self, params, tilt_max_deg: float = 35.0, lookahead_s: float = 0.1, k_level: float = 6.0
     ) -> None:
+        from se23gen import validate
+
         self.params = params
-        self.tilt_max = math.radians(float(tilt_max_deg))
+        tilt = validate.number(
+            "tilt_max_deg", tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
+        )
+        self.tilt_max = math.radians(tilt)
         self.cos_tilt_max = math.cos(self.tilt_max)
         self.lookahead = float(lookahead_s)
         self.k_level = float(k_level)
@@ -313,53 +346,153 @@ class FailsafeCounter:
 
 
 class Watchdog:
-    """Detects a stalled loop; on a stall calls ``on_trip`` once (which stops the stream).
+    """Detects a hung loop; on a hang calls ``on_trip`` once (which stops the stream).
 
     ``kick()`` from every loop cycle; a daemon thread checks every
     ``timeout_s / 4`` on a monotonic clock.  It sends nothing.
+
+    A hung loop is told from a stalled machine.  The loop has hung when it
+    has not kicked for ``timeout_s`` of *watched* time: time during which this
+    watcher demonstrably ran on schedule (consecutive checks at most
+    ``2 * check period`` apart), less the time the CPU was taken away from the
+    loop over it (``steal``: cumulative seconds, the hypervisor's steal
+    (:func:`machine_steal_s`) plus the loop thread's run-queue wait
+    (:class:`RunQueueWait`): the machine was overloaded, the code did not hang).  A gap that the
+    watcher did not see either (the whole process, or the whole guest, was
+    not running: a long gap on every clock), or that taken time explains, is a
+    *stall*: the loop resumes, and the stall is counted (``stalls``,
+    ``stall_max_s``, ``stall_total_s``; ``on_stall(gap)`` is called from the
+    loop's ``kick``).  That is what a vehicle needs: the companion froze, the
+    autopilot flew on its last setpoint and, past its own offboard-loss
+    timeout, took over; the resumed loop reads fresh pose data before it
+    computes (a stale pose still drives the staleness levels and the
+    fallback ladder).  A loop that is stuck while the rest of the process
+    runs (a blocking call, a deadlock, an endless solve) trips.
+
+    Without the thread (``start()`` not called: the lockstep harness) nothing
+    watches, so every gap counts as watched, as before.
     """
 
-    def __init__(self, timeout_s: float, on_trip, clock=time.monotonic) -> None:
+    def __init__(
+        self, timeout_s: float, on_trip, clock=time.monotonic, steal=None, on_stall=None
+    ) -> None:
         self.timeout_s = float(timeout_s)
         self.on_trip = on_trip
+        self.on_stall = on_stall
         self.clock = clock
+        self.steal = steal  # () -> cumulative steal in s, or None (no steal accounting)
+        self.check_period_s = max(0.005, self.timeout_s / 4.0)
         self.last_kick = clock()
         self.armed = False
         self.tripped = False
         self.trip_gap = 0.0
+        self.trip_where = ""  # the loop thread's stack when the watcher tripped
+        self._loop_ident: int | None = None
+        self.stalls = 0
+        self.stall_max_s = 0.0
+        self.stall_total_s = 0.0
+        self._watching = False  # the thread runs
+        self._last_watch: float | None = None  # the thread's last check (monotonic)
+        self._watched = 0.0  # watched time since the last kick, up to the thread's last check
+        self._steal_at_kick: float | None = None  # sampled by the thread after each kick
+        self._steal_now = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def kick(self) -> None:
-        self.last_kick = self.clock()
+        now = self.clock()
+        gap = now - self.last_kick
+        if self.armed and not self.tripped and gap > self.timeout_s:
+            # a gap past the timeout that did not trip: the machine (or process) stalled
+            self.stalls += 1
+            self.stall_total_s += gap
+            self.stall_max_s = max(self.stall_max_s, gap)
+            if self.on_stall is not None:
+                try:
+                    self.on_stall(gap)
+                except Exception:  # noqa: BLE001 - reporting must not break the loop
+                    pass
+        self.last_kick = now
+        self._watched = 0.0
+        self._steal_at_kick = None
+
+    def _loop_stack(self) -> str:
+        """Where the loop thread is (innermost frames), seen from the watcher thread."""
+        if self._loop_ident is None or self._loop_ident == threading.get_ident():
+            return ""
+        frame = sys._current_frames().get(self._loop_ident)
+        if frame is None:
+            return ""
+        return " <- ".join(
+            f"{Path(fs.filename).name}:{fs.lineno} {fs.name}"
+            for fs in reversed(traceback.extract_stack(frame, limit=8))
+        )
 
     def arm(self) -> None:
-        """Start watching (from now); before this, stalls are not stalls (set-up work)."""
+        """Start watching (from now); before this, stalls are not stalls (set-up work).
+        Called from the loop's thread (whose stack a trip records)."""
+        self._loop_ident = threading.get_ident()
         self.last_kick = self.clock()
+        self._watched = 0.0
+        self._steal_at_kick = None
         self.armed = True
 
+    def watched_gap(self, now: float) -> float:
+        """Watched time since the last kick, less the steal measured over it (s)."""
+        if not self._watching:
+            return now - self.last_kick
+        tail = 0.0
+        if self._last_watch is not None and now - self._last_watch <= 2.0 * self.check_period_s:
+            tail = max(0.0, now - max(self._last_watch, self.last_kick))
+        stolen = 0.0
+        if self._steal_at_kick is not None:
+            stolen = max(0.0, self._steal_now - self._steal_at_kick)
+        return self._watched + tail - stolen
+
     def check(self, now: float | None = None) -> bool:
-        """Trip if the last kick is older than the timeout; True when tripped."""
+        """Trip if the loop has hung past the timeout; True when tripped."""
         if self.tripped:
             return True
         if not self.armed:
             return False
         now = self.clock() if now is None else now
-        gap = now - self.last_kick
+        gap = self.watched_gap(now)
         if gap > self.timeout_s:
             self.tripped = True
             self.trip_gap = gap
+            self.trip_where = self._loop_stack()
             try:
                 self.on_trip(gap)
             except Exception:  # noqa: BLE001 - the watchdog must not die
                 pass
         return self.tripped
 
-    def start(self) -> None:
+    def watch(self, now: float | None = None) -> bool:
+        """One check of the watcher (the thread's body; tests call it on a manual clock)."""
+        now = self.clock() if now is None else now
+        last = self._last_watch
+        if last is not None and now - last <= 2.0 * self.check_period_s:
+            self._watched += max(0.0, now - max(last, self.last_kick))
+        self._last_watch = now
+        if self.steal is not None:
+            s = self.steal()
+            if math.isfinite(s):
+                self._steal_now = s
+                if self._steal_at_kick is None:
+                    self._steal_at_kick = s
+        return self.check(now)
+
+    def start(self, thread: bool = True) -> None:
+        """Start the watcher thread; ``thread=False``: the caller calls :meth:`watch`
+        on schedule itself (a lockstep actor on a manual clock)."""
+        self._watching = True
+        self._last_watch = self.clock()
+        if not thread:
+            return
+
         def watch():
-            period = max(0.005, self.timeout_s / 4.0)
-            while not self._stop.wait(period):
-                if self.check():
+            while not self._stop.wait(self.check_period_s):
+                if self.watch():
                     return
 
         self._thread = threading.Thread(target=watch, name="se23-watchdog", daemon=True)
@@ -369,6 +502,55 @@ class Watchdog:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
+
+
+class LiveClock:
+    """Time this process demonstrably ran, for the timeouts that wait on the peer.
+
+    ``advance(now)`` every loop cycle: each cycle-to-cycle gap counts up to
+    ``cap_s`` (a longer gap is the loop's own stall: the machine, or this
+    process, was not running), and every ``steal_every_s`` the hypervisor
+    steal measured since (``steal``, cumulative s) is taken off what the
+    capped gaps did not already exclude -- the peer on the same machine (the
+    SITL) may have been the one stopped.  A timeout such as "no valid pose
+    within 5 s" then means five seconds in which the companion ran and the
+    pose did not come: the link or the pose source failed, not the machine.
+    ``excluded_s`` is the time not counted.
+    """
+
+    def __init__(self, cap_s: float, steal=None, steal_every_s: float = 0.25) -> None:
+        self.cap_s = float(cap_s)
+        self.steal = steal
+        self.steal_every_s = float(steal_every_s)
+        self.t = 0.0  # live time
+        self.excluded_s = 0.0
+        self._prev: float | None = None
+        self._since_steal = 0.0  # wall time since the last steal sample
+        self._capped_since_steal = 0.0  # of it, excluded by the cap
+        self._steal0 = steal() if steal is not None else math.nan
+
+    def advance(self, now: float) -> float:
+        if self._prev is None:
+            self._prev = now
+            return self.t
+        gap = max(0.0, now - self._prev)
+        self._prev = now
+        counted = min(gap, self.cap_s)
+        self.t += counted
+        self.excluded_s += gap - counted
+        self._since_steal += gap
+        self._capped_since_steal += gap - counted
+        if self.steal is not None and self._since_steal >= self.steal_every_s:
+            s = self.steal()
+            if math.isfinite(s) and math.isfinite(self._steal0):
+                extra = max(0.0, (s - self._steal0) - self._capped_since_steal)
+                extra = min(extra, self._since_steal - self._capped_since_steal)
+                self.t -= extra
+                self.excluded_s += extra
+            self._steal0 = s
+            self._since_steal = 0.0
+            self._capped_since_steal = 0.0
+        return self.t
 
 
 #: PX4 COM_OBL_RC_ACT values accepted before arming (hold, altitude, return, land, hold).
@@ -469,14 +651,52 @@ def machine_steal_s() -> float:
     flight's difference says how much of the machine was taken away underneath
     it: time no scheduling priority can win back.
     """
+    global _PROC_STAT_FD
     try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-        if fields[0] != "cpu" or len(fields) < 9:
+        if _PROC_STAT_FD is None:
+            _PROC_STAT_FD = os.open("/proc/stat", os.O_RDONLY)  # kept open: pread is cheap
+        fields = os.pread(_PROC_STAT_FD, 256, 0).split(b"\n", 1)[0].split()
+        if fields[0] != b"cpu" or len(fields) < 9:
             return math.nan
         return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return math.nan
+
+
+_PROC_STAT_FD: int | None = None
+
+
+class RunQueueWait:
+    """Time a thread has spent runnable but not running, cumulative (s), or NaN.
+
+    The second field of Linux's ``/proc/self/task/TID/schedstat`` (ns): the
+    time the guest kernel kept the thread waiting for a CPU that other work
+    held.  Together with :func:`machine_steal_s` (the host taking the CPU) it
+    is the time a loop lost to the machine rather than to its own code; a
+    thread blocked in a call, or waiting for the GIL, is not on the run queue
+    and is not counted.  ``tid``: a native thread id (default: the caller's).
+    Reads by ``pread`` on a descriptor kept open (about a microsecond).
+    """
+
+    def __init__(self, tid: int | None = None) -> None:
+        tid = threading.get_native_id() if tid is None else int(tid)
+        try:
+            self._fd: int | None = os.open(f"/proc/self/task/{tid}/schedstat", os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def __call__(self) -> float:
+        if self._fd is None:
+            return math.nan
+        try:
+            return int(os.pread(self._fd, 128, 0).split()[1]) * 1e-9
+        except (OSError, ValueError, IndexError):
+            return math.nan
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 def _lock_memory() -> str:

@@ -101,12 +101,16 @@ def summarise(records: list[dict]) -> dict:
     }
 
 
+#: Length of one Monte-Carlo run (s): ``campaign`` and the CLI's montecarlo default.
+DEFAULT_DURATION = 15.0
+
+
 def campaign(
     controller: str,
     runs: int,
     *,
     seed: int = 0,
-    duration: float = 15.0,
+    duration: float = DEFAULT_DURATION,
     trajectory: str = "circle",
     backend: str = "python",
     workers: int | None = None,
@@ -114,10 +118,10 @@ def campaign(
     progress: bool | None = None,
 ) -> dict:
     """Run ``runs`` seeded runs (seeds seed .. seed + runs - 1) and summarise them."""
-    if not isinstance(runs, int) or runs < 1:
-        raise ConfigError("montecarlo.runs", "an integer >= 1", runs)
-    if not (np.isfinite(duration) and duration > 0):
-        raise ConfigError("montecarlo.duration", "> 0 s", duration)
+    from se23gen import validate
+
+    validate.integer("montecarlo.runs", runs, 1)
+    validate.number("montecarlo.duration", duration, 0.0, lo_open=True, unit="s")
     specs = [RunSpec(controller, seed + i, duration, trajectory, backend) for i in range(runs)]
     bar = _Progress(runs, f"montecarlo {controller}", enabled=progress)
     records: list[dict] = []

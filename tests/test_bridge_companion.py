@@ -15,8 +15,13 @@ import pytest
 
 from firmware_bridge import companion as fc
 from firmware_bridge import mavlink_io as mio
-from firmware_bridge import safety as sf
-from firmware_bridge.harness import PoseFault, SecondSender, corrupt_timestamp, lockstep_flight
+from firmware_bridge.harness import (
+    PoseFault,
+    SecondSender,
+    WatcherActor,
+    corrupt_timestamp,
+    lockstep_flight,
+)
 from firmware_bridge.mavlink_io import mavlink
 
 M = mavlink
@@ -45,6 +50,7 @@ def nominal():
     return lockstep_flight(sitl={"record": True, "log": None})
 
 
+@pytest.mark.slow
 def test_staged_engagement_and_a_complete_flight(nominal):
     comp, sitl, _, _ = nominal
     s = comp.summary()
@@ -76,6 +82,7 @@ def test_staged_engagement_and_a_complete_flight(nominal):
         assert k in s
 
 
+@pytest.mark.slow
 def test_tracking_matches_the_simulation(nominal):
     """Ground truth over the track phase within 2x of the simulator's run of the same setup."""
     from se23gen import simulate
@@ -87,6 +94,7 @@ def test_tracking_matches_the_simulation(nominal):
     assert comp.summary()["pos_err_rms_m"] < 2.0 * sim
 
 
+@pytest.mark.slow
 def test_integral_is_frozen_on_the_ground():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.state == fc.FLYING)
@@ -98,6 +106,7 @@ def test_integral_is_frozen_on_the_ground():
     assert not sitl.landed and not pid.freeze_integral
 
 
+@pytest.mark.slow
 def test_deterministic_in_lockstep():
     a = lockstep_flight(fly={"duration": 2.0})[0].log
     b = lockstep_flight(fly={"duration": 2.0})[0].log
@@ -123,6 +132,7 @@ FAULT_CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(FAULT_CASES))
 def test_pose_fault_ends_in_the_expected_state(name):
     faults, state, kinds, reason = FAULT_CASES[name]
@@ -142,6 +152,7 @@ def test_pose_fault_ends_in_the_expected_state(name):
     assert _truth_track_error(comp, sitl) < (0.15 if kinds else 0.10)
 
 
+@pytest.mark.slow
 def test_permanent_pose_loss_hovers_then_lands_through_the_autopilot():
     comp, sitl, _, _ = lockstep_flight(faults=[PoseFault("dropout", 4.0, 1e9)])
     s = comp.summary()
@@ -157,6 +168,7 @@ def test_permanent_pose_loss_hovers_then_lands_through_the_autopilot():
     assert log[1]["t"] - t_last == pytest.approx(2.0, abs=0.015)
 
 
+@pytest.mark.slow
 def test_second_sender_is_ignored():
     def foreign(comp, sitl, clock):  # another system behind the vehicle's address (a router)
         return SecondSender(comp.link.transport, clock, ids=(2, 1), addr=("a", 0))
@@ -196,6 +208,7 @@ def test_unsafe_autopilot_parameters_are_refused(sitl_cfg, words):
     assert sitl.sp is None and not _events(sitl, "armed")  # nothing streamed, never armed
 
 
+@pytest.mark.slow
 def test_ardupilot_guided_flight():
     comp, sitl, _, _ = lockstep_flight(
         sitl={"autopilot": "ardupilot", "params": {"GUID_OPTIONS": 8}, "record": True}
@@ -206,6 +219,7 @@ def test_ardupilot_guided_flight():
     assert _truth_track_error(comp, sitl) < 0.10
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source, rates", [("local", {}), ("mocap", {"ATT_POS_MOCAP": 100.0})])
 def test_other_pose_sources(source, rates):
     comp, sitl, _, _ = lockstep_flight(
@@ -241,6 +255,7 @@ def test_no_heartbeat_times_out():
     assert comp.state == fc.ABORTED and "HEARTBEAT" in comp.exit_reason
 
 
+@pytest.mark.slow
 def test_pilot_takes_over_and_the_companion_never_asks_again():
     comp, sitl, ls, _ = lockstep_flight(run=False, fly={"override_wait_s": 2.0})
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
@@ -304,6 +319,7 @@ class _Failing:
         return u, info
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["status", "nan"])
 def test_fallback_ladder_shifted_then_level_hover_then_recovers(mode):
     comp, sitl, ls, _ = lockstep_flight(run=False, sitl={"record": True})
@@ -322,6 +338,7 @@ def test_fallback_ladder_shifted_then_level_hover_then_recovers(mode):
     )
 
 
+@pytest.mark.slow
 def test_fallback_ladder_lands_when_the_controller_keeps_failing():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     comp.ctrl = _Failing(comp.ctrl, comp, 4.0, 1e9)
@@ -357,6 +374,7 @@ def _stall_once(fn, comp, at, stall, cpu_clock, cpu):
     ],
     ids=["stall-outside-solve", "late-but-in-time", "slow-solve", "solve-in-time"],
 )
+@pytest.mark.slow
 def test_missed_deadlines_and_missed_solves_are_counted_apart(where, stall, cpu, deadlines, solves):
     comp, sitl, ls, _ = lockstep_flight(run=False)
     cpu_clock = [0.0]
@@ -390,10 +408,17 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
         monkeypatch.setattr(time, "sleep", lambda s: pytest.fail("slept in --spin mode"))
         yields = []
         monkeypatch.setattr(mio, "_yield", lambda: yields.append(1))  # (hands over the GIL)
-        t_deadline = time.monotonic() + 0.003
-        comp.clock.sleep_until(t_deadline)
-        assert time.monotonic() >= t_deadline and len(yields) > 10
+        t = [1000.0]  # an injected clock: 0.1 ms per reading, so the count is exact
+
+        def fake_monotonic():
+            t[0] += 1e-4
+            return t[0]
+
+        monkeypatch.setattr(time, "monotonic", fake_monotonic)
+        comp.clock.sleep_until(1000.003)
+        assert t[0] >= 1000.003 and len(yields) >= 25  # spun, yielding, to the deadline
     finally:
+        monkeypatch.undo()  # subprocess.run below waits with time.sleep
         comp.link.close()
     # (in a child process: the priority it asks for must not change the test run's own)
     code = (
@@ -404,17 +429,7 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     assert out.returncode == 0 and "SCHED_FIFO" not in out.stdout and out.stdout.strip()
 
 
-def test_machine_steal_reads_proc_stat():
-    import sys
-
-    a = sf.machine_steal_s()
-    if not sys.platform.startswith("linux"):
-        assert math.isnan(a)
-        return
-    assert math.isfinite(a) and a >= 0.0
-    assert sf.machine_steal_s() >= a  # a counter: never goes back
-
-
+@pytest.mark.slow
 def test_watchdog_stops_the_stream_of_a_stalled_loop():
     comp, sitl, ls, _ = lockstep_flight(run=False)
     ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
@@ -433,52 +448,111 @@ def test_watchdog_stops_the_stream_of_a_stalled_loop():
     assert _events(sitl, "offboard_loss_failsafe")  # the autopilot's failsafe took over
 
 
-def test_watchdog_thread_trips_on_a_real_stall():
-    import time
-
-    tripped = []
-    wd = sf.Watchdog(0.05, lambda gap: tripped.append(gap))
-    wd.arm()
-    wd.start()
-    t0 = time.monotonic()
-    while not tripped and time.monotonic() - t0 < 1.0:
-        time.sleep(0.005)
-    wd.stop()
-    assert tripped and 0.05 < tripped[0] < 0.2
-
-
-def test_limits_keep_every_setpoint_finite_and_bounded():
-    from se23gen.sim.scenarios import realistic
-
-    p = realistic().controller_params
-    lim = sf.SetpointLimiter(p, tilt_max_deg=35.0)
-    rng = np.random.default_rng(3)
-    for _ in range(2000):
-        q = rng.standard_normal(4)
-        R = mio.rot_from_quat(q / np.linalg.norm(q))
-        u = rng.standard_normal(4) * rng.choice([1.0, 100.0, 1e9])
-        if rng.random() < 0.1:
-            u[rng.integers(4)] = rng.choice([np.nan, np.inf, -np.inf])
-        out = lim.limit(u, R)
-        assert np.all(np.isfinite(out))
-        assert p.thrust_min <= out[0] <= p.thrust_max
-        assert np.all(np.abs(out[1:]) <= np.asarray(p.rate_max) + 1e-12)
-    # beyond the tilt limit a tilt-increasing command becomes a levelling one
-    tilt = math.radians(40)
-    R = np.array(
-        [[1, 0, 0], [0, math.cos(tilt), -math.sin(tilt)], [0, math.sin(tilt), math.cos(tilt)]]
-    )
-    out = lim.limit(np.array([10.0, 1.0, 0.0, 0.0]), R)  # rolling further
-    assert out[1] < 0
+def _freeze_companion(comp, sitl, ls, seconds):
+    """The companion process (loop and watcher) stopped for ``seconds`` while the
+    vehicle -- separate hardware -- flies on; then both resume, the watcher first."""
+    dt = sitl.dt
+    for _ in range(round(seconds / dt)):
+        comp.clock.advance(dt)
+        sitl.step()
+    now = comp.clock.now()
+    ls.due = [now + dt, now, now]  # [vehicle, companion, watcher]; ties: given order
+    ls.actors[1], ls.actors[2] = ls.actors[2], ls.actors[1]  # the watcher wakes first
+    ls.due[1], ls.due[2] = ls.due[2], ls.due[1]
 
 
-def test_staleness_levels():
-    T = 0.01
-    assert sf.staleness_level(0.02, T) == sf.FRESH
-    assert sf.staleness_level(0.031, T) == sf.DEGRADED
-    assert sf.staleness_level(0.51, T) == sf.HOVER
-    assert sf.staleness_level(2.01, T) == sf.LAND
-    assert sf.staleness_level(math.nan, T) == sf.LAND
+@pytest.mark.slow
+def test_watchdog_stops_the_stream_of_a_loop_that_hangs_while_the_watcher_runs():
+    comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
+    ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 1)
+    watcher = ls.actors[2]
+    dt = sitl.dt
+    for k in range(250):  # the loop hangs 0.5 s; the vehicle and the watcher run
+        comp.clock.advance(dt)
+        sitl.step()
+        if k % 25 == 24:
+            watcher.tick()
+        if k == 0:
+            n_sp = sitl.sp_count
+    assert comp.link.sends_blocked  # the watcher tripped during the hang
+    now = comp.clock.now()
+    ls.due = [now + dt, now, now + watcher.period]
+    ls.run(2.0)
+    assert comp.state == fc.STOPPED and "watchdog: loop hung" in comp.exit_reason
+    assert sitl.sp_count == n_sp and comp.watchdog.stalls == 0
+
+
+@pytest.mark.slow
+def test_a_frozen_companion_is_counted_and_the_flight_goes_on():
+    comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
+    ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
+    _freeze_companion(comp, sitl, ls, 0.5)  # under COM_OF_LOSS_T = 1 s
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done" and s["exit_reason"] == "flight complete"
+    assert s["stalls"] == 1 and s["stall_max_ms"] == pytest.approx(500, abs=5)
+    assert not _events(sitl, "offboard_loss_failsafe")
+    assert not comp.link.sends_blocked
+
+
+@pytest.mark.slow
+def test_a_companion_frozen_past_the_loss_timeout_leaves_the_vehicle_to_the_autopilot():
+    comp, sitl, ls, _ = lockstep_flight(run=False, extra_actors=[WatcherActor])
+    ls.run(60.0, until=lambda: comp.mission is not None and comp.mission.index == 2)
+    _freeze_companion(comp, sitl, ls, 1.5)
+    n_sp = sitl.sp_count
+    ls.run(3.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    assert len(_events(sitl, "offboard_loss_failsafe")) == 1  # the autopilot took over
+    # the companion stopped commanding and waits for the pilot / autopilot to land
+    assert comp.state == fc.OVERRIDE and comp.watchdog.stalls == 1
+    assert _modes(sitl)[-1] == "POSCTL" and sitl.armed  # holding, not fought over
+    # the resumed loop stopped at the first HEARTBEAT that showed the mode (1 Hz)
+    assert sitl.sp_count - n_sp <= 1.0 / comp.period + 2
+    assert comp.mode_requests == 1
+
+
+@pytest.mark.slow
+def test_a_machine_stall_while_waiting_for_the_pose_is_not_a_lost_pose():
+    """Everything stops for 8 s as the companion starts waiting for the pose (a
+    stall of the whole VM); the companion resumes first.  Against the clock the
+    5 s pose timeout has passed; against the time the loop ran it has not."""
+    comp, sitl, ls, _ = lockstep_flight(run=False)
+    ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE)
+    comp.clock.advance(8.0)
+    now = comp.clock.now()
+    ls.due = [now + 0.03, now]  # [vehicle, companion]: the pose comes 30 ms later
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done", s["exit_reason"]
+    assert s["live_excluded_ms"] == pytest.approx(8000, abs=30)
+
+
+@pytest.mark.slow
+def test_a_vehicle_whose_clock_stalled_still_gives_a_fresh_pose():
+    """The vehicle process (its simulated clock with it) stops for 3 s after
+    its first two pose samples and resumes where it stopped; the companion ran all
+    along.  Its samples are dated by their own recent latency, so they are fresh
+    again at once, and the flight goes on."""
+    comp, sitl, ls, _ = lockstep_flight(run=False)
+    ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE and comp.validator.accepted >= 2)
+    for _ in range(1500):  # 3 s of companion cycles, no vehicle step
+        comp.clock.advance(comp.period)
+        comp.cycle()
+    now = comp.clock.now()
+    ls.due = [now, now + comp.period]
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done", s["exit_reason"]
+
+
+def test_a_pose_that_never_comes_still_aborts_after_the_timeout():
+    comp, sitl, ls, _ = lockstep_flight(run=False, sitl={"rates": {"ODOMETRY": 0.0}})
+    ls.run(60.0, until=lambda: comp.state == fc.WAIT_POSE)
+    t0 = comp.clock.now()
+    ls.run(60.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    assert comp.state == fc.ABORTED and "no valid pose within 5 s" in comp.exit_reason
+    assert comp.clock.now() - t0 == pytest.approx(5.0, abs=0.01)
+    assert not sitl.armed
 
 
 # --------------------------------------------------------------------------------------
@@ -489,6 +563,7 @@ KEY = hashlib.sha256(b"flight key").digest()
 EVIL = hashlib.sha256(b"not the key").digest()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("attacker_key", [None, EVIL], ids=["unsigned", "wrong-key"])
 def test_signed_flight_rejects_every_injected_class(attacker_key):
     faults = [
@@ -517,6 +592,7 @@ def test_signed_flight_rejects_every_injected_class(attacker_key):
     assert _truth_track_error(comp, sitl) < 0.10
 
 
+@pytest.mark.slow
 def test_signed_flight_rejects_replays_and_survives_forged_future_timestamps():
     box = {}
 

@@ -30,6 +30,7 @@ def test_console_entry_point_runs_as_module():
     assert out.stdout.startswith("se23gen ")
 
 
+@pytest.mark.slow
 def test_verify_passes_and_writes_json(tmp_path, capsys):
     path = tmp_path / "verify.json"
     assert main(["verify", "--samples", "20", "--json", str(path)]) == 0
@@ -100,6 +101,7 @@ def test_unknown_trajectory_is_an_argparse_error(capsys):
 # ---------------------------------------------------------------- sim / compare / montecarlo
 
 
+@pytest.mark.slow
 def test_sim_writes_the_per_run_json_and_plots(tmp_path, capsys):
     path = tmp_path / "run.json"
     plots = tmp_path / "plots"
@@ -161,7 +163,7 @@ def test_montecarlo_summary_fields(tmp_path):
         (["sim", "--duration", "0"], "--duration"),
         (["sim", "--duration", "nan"], "--duration"),
         (["compare", "--duration", "-2"], "--duration"),
-        (["montecarlo", "--runs", "0"], "montecarlo.runs"),
+        (["montecarlo", "--runs", "0"], "--runs"),
         (["montecarlo", "--duration", "-1"], "--duration"),
     ],
 )

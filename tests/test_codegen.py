@@ -14,6 +14,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import ARM_FLAGS, STRICT_FLAGS, need_compiler
 
 from se23gen import build, codegen
 from se23gen.cli import main
@@ -27,19 +28,9 @@ from se23gen.sim import scenarios
 REPO = Path(__file__).resolve().parent.parent
 GENERATED = REPO / "generated"
 PACKAGED = ("mpc", "mpc-paper")
-STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
-ARM = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
+STRICT = STRICT_FLAGS
+ARM = ARM_FLAGS
 SOURCES = ["se23_model.c", "se23_qp.c", "se23_mpc.c", "se23_lqr.c"]
-
-
-def need_compiler(cc: str) -> str:
-    """The compiler's path; a missing one skips locally and fails in CI."""
-    path = shutil.which(cc)
-    if path is None:
-        if os.environ.get("CI"):
-            pytest.fail(f"{cc} is required in CI (the compile tests need it)")
-        pytest.skip(f"{cc} is not installed (CI installs it)")
-    return path
 
 
 def base_config(name="t", **mpc_changes) -> codegen.CodegenConfig:
@@ -105,7 +96,7 @@ def test_canonical_json_is_sorted_compact_and_hashed():
     cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
     js = cfg.to_json()
     data = json.loads(js)
-    assert set(data) == {"name", "mpc", "params", "qp"} and " " not in js
+    assert set(data) == {"name", "mpc", "params", "qp", "limits"} and " " not in js
     assert js == json.dumps(data, sort_keys=True, separators=(",", ":"))
     assert cfg.sha256() == codegen.load_config(codegen.CONFIG_DIR / "mpc.toml").sha256()
     other = codegen.CodegenConfig(name="mpc", mpc=cfg.mpc.replace(c1=2.0), params=cfg.params)
@@ -159,6 +150,7 @@ def test_hover_terminal_cost_is_the_dare_of_the_hover_model():
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(variants):
     cfg, d, _ = variants["mpc"]
     names = sorted(p.name for p in d.iterdir() if p.is_file())
@@ -180,6 +172,7 @@ def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(varian
     assert build.is_current(d)
 
 
+@pytest.mark.slow
 def test_every_exported_symbol_starts_with_se23(variants):
     nm = need_compiler("nm")
     _, d, _ = variants["mpc"]
@@ -393,6 +386,7 @@ def _variant_dirs(variants, *keys):
     return [GENERATED / n for n in PACKAGED] + [variants[k][1] for k in keys]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
@@ -406,10 +400,13 @@ def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
     _compile_all(path, jobs, [*MINE, "se23_timer_posix.c"], tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real):
-    """templates/se23_qp.c.j2 (the QP solver's owner) under the same flags, n = 40, 24, 4."""
+    """templates/se23_qp.c.j2 (the QP solver's owner) under the same flags, n = 40, 24, 4.
+
+    (The one compile-hygiene test of the QP solver: test_qp.py tests its numbers.)"""
     path = need_compiler(cc)
     jobs = []
     for d in _variant_dirs(variants, "zoh", "paper-n1"):
@@ -418,6 +415,7 @@ def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real)
     _compile_all(path, jobs, ["se23_qp.c"], tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", PACKAGED)
 @pytest.mark.parametrize("files", ["mine", "qp"])
 def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
@@ -425,7 +423,7 @@ def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
     work = _sources_in(tmp_path, GENERATED / name)
     flags = [*STRICT, *ARM, "-DSE23_REAL=float", "-DSE23_STATIC_WORKSPACE", "-DSE23_NO_TIMER"]
     sources = MINE if files == "mine" else ["se23_qp.c"]
-    for opt in ("-O0", "-O2"):
+    for opt in ("-O0", "-O2", "-Os"):
         _compile(path, work, [*flags, opt], sources, tmp_path)
 
 
@@ -458,6 +456,7 @@ int main(void) {
 """
 
 
+@pytest.mark.slow
 def test_static_workspace_build_runs(tmp_path):
     """-DSE23_STATIC_WORKSPACE: create hands out the one static instance; NO_TIMER reads 0."""
     cc = need_compiler("gcc")
@@ -564,6 +563,7 @@ def test_dense_zoh_condensing_equals_the_dense_formula(variants):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_codegen_and_build_commands(tmp_path, capsys):
     out = tmp_path / "one"
     assert (

@@ -87,6 +87,7 @@ def _assert_kkt(H, g, lb, ub, U, tol=KKT_TOL):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_1000_random_problems_c_equals_twin_and_matches_the_reference(build):
     """Random SPD H with cond up to ~1e10 (badly scaled and intrinsically
     ill-conditioned), 10-60 % active bounds, cold starts."""
@@ -121,6 +122,7 @@ def test_1000_random_problems_c_equals_twin_and_matches_the_reference(build):
     assert worst_true <= ACC
 
 
+@pytest.mark.slow
 def test_degenerate_problems_do_not_cycle(build):
     """Bounds through the unconstrained minimiser (zero multipliers): decisions at
     round-off level, where a naive rule cycles (drop, zero step back, drop...)."""
@@ -180,6 +182,7 @@ def test_a_round_off_multiplier_does_not_cycle(build):
     _assert_kkt(H, g, lb, ub, U)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper", "default"])
 @pytest.mark.parametrize("N", [10, 20, 40])
 def test_closed_loop_qps_warm_and_cold(build, closed_loop, name, N):
@@ -217,6 +220,7 @@ def test_closed_loop_qps_warm_and_cold(build, closed_loop, name, N):
     assert it_warm < it_cold
 
 
+@pytest.mark.slow
 def test_paper_mpc_saturates_and_warm_start_needs_few_steps(build, closed_loop):
     qps = closed_loop[("paper", 10)]
     c = build(40)
@@ -254,6 +258,7 @@ def test_float_variant_on_closed_loop_qps(build, closed_loop):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_max_iter_returns_the_best_feasible_iterate(build):
     """Each step lowers the objective: capped solves return the iterates in order."""
     rng = np.random.default_rng(SEED + 1)
@@ -512,33 +517,6 @@ def test_object_exports_only_se23_symbols_and_needs_no_allocator(tmp_path):
     assert names <= {"sqrt", "sqrtf", "memcpy", "memset", "memmove"}, names
 
 
-@pytest.mark.parametrize("cc", ["gcc", "clang"])
-@pytest.mark.parametrize("real", ["double", "float"])
-def test_compiles_without_warnings(tmp_path, cc, real):
-    if not hz.have(cc):
-        if hz.in_ci():
-            pytest.fail(f"{cc} is missing in CI")
-        pytest.skip(f"{cc} not installed")
-    for n in (1, 4, 40):
-        src = hz.render(tmp_path / f"n{n}", n)
-        for opt in ("-O0", "-O2"):
-            res = hz.compile_check(src, real, cc, opt=opt)
-            assert res.returncode == 0 and not res.stderr.strip(), (n, opt, res.stderr)
-
-
-@pytest.mark.parametrize("real", ["float", "double"])
-def test_cross_compiles_for_cortex_m4(tmp_path, real):
-    cc = "arm-none-eabi-gcc"
-    if not hz.have(cc):
-        if hz.in_ci():
-            pytest.fail(f"{cc} is missing in CI")
-        pytest.skip(f"{cc} not installed")
-    src = hz.render(tmp_path, 40)
-    for opt in ("-O0", "-O2", "-Os"):
-        res = hz.compile_check(src, real, cc, extra=hz.ARM_FLAGS, opt=opt)
-        assert res.returncode == 0 and not res.stderr.strip(), (opt, res.stderr)
-
-
 def test_header_and_source_of_different_n_do_not_compile(tmp_path):
     hz.render(tmp_path, 8)
     env = jinja2.Environment(
@@ -548,6 +526,7 @@ def test_header_and_source_of_different_n_do_not_compile(tmp_path):
     assert hz.compile_check(tmp_path, "double", "gcc").returncode != 0
 
 
+@pytest.mark.slow
 def test_float_and_clang_builds_solve(build):
     """The float library (and the clang one when available) on a random problem."""
     rng = np.random.default_rng(SEED + 7)
