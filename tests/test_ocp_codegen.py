@@ -92,6 +92,7 @@ def _compare(c, qp, ws=None, *, warm_c=False, label=""):
 @pytest.mark.parametrize(
     "dims", [(4, 3, 2, 2, 1), (6, 4, 2, 1, 2), (3, 2, 1, 0, 0), (5, 5, 3, 2, 0), (1, 3, 2, 2, 2)]
 )
+@pytest.mark.slow
 def test_random_problems_c_equals_twin(build, dims):
     """120 random problems per dimension set (dense structure), 10 % infeasible by
     construction: the same statuses, iteration counts, working sets and answers."""
@@ -109,6 +110,7 @@ def test_random_problems_c_equals_twin(build, dims):
         assert n_inf >= 5
 
 
+@pytest.mark.slow
 def test_shared_cost_and_prefix(build):
     """tv_cost=False (one Q, one R) and another prefix: same answers as the twin."""
     rng = np.random.default_rng(SEED + 1)
@@ -135,6 +137,7 @@ def closed_loop():
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["default", "paper"])
 @pytest.mark.parametrize(("comps", "soft"), [(None, False), ((0, 1, 2), False), ((6, 7, 8), True)])
 def test_closed_loop_euler_structure_c_equals_twin_warm(build, closed_loop, name, comps, soft):
@@ -222,6 +225,7 @@ def test_float_build_on_closed_loop(build, closed_loop):
         assert np.max(np.abs(u - r.u) / (qp.ubu - qp.lbu)) <= 1e-4
 
 
+@pytest.mark.slow
 def test_clang_build_equals_gcc(build):
     if not ch.have("clang"):
         pytest.skip("clang not installed")
@@ -311,6 +315,7 @@ SURFACE = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_compiles_without_warnings(tmp_path, cc, real):
@@ -323,6 +328,7 @@ def test_compiles_without_warnings(tmp_path, cc, real):
             assert res.returncode == 0 and not res.stderr.strip(), (name, opt, res.stderr)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("real", ["float", "double"])
 def test_cross_compiles_for_cortex_m4(tmp_path, real):
     cc = "arm-none-eabi-gcc"

@@ -57,6 +57,7 @@ def _assert_kkt(qp, res, tol=KKT):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_500_random_problems_match_the_tight_reference_and_certify():
     """Random stage-wise problems (time-varying A, B, affine b, PSD Q with zero
     eigenvalues, linear terms, box, stage and terminal rows hard and soft, one-
@@ -105,6 +106,7 @@ def _box_kkt_ok(H, g, lb, ub, U, tol=1e-9) -> bool:
     )
 
 
+@pytest.mark.slow
 def test_300_box_only_problems_equal_the_condensed_box_qp_solver():
     """Without general rows the OCP QP condenses to the box QP of se23gen.qp: the
     Riccati twin and the condensed active-set solver give the same U.
@@ -175,6 +177,7 @@ def test_unconstrained_first_is_one_riccati_pass():
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_infeasible_hard_rows_are_reported_and_soft_rows_absorb_them():
     rng = np.random.default_rng(SEED + 3)
     n_inf = 0
@@ -218,6 +221,7 @@ def _fields(qp):
     return {n: getattr(qp, n) for n in names}
 
 
+@pytest.mark.slow
 def test_exact_penalty_soft_rows_are_met_exactly_when_they_can_be():
     """Soft rows with z above the hard problem's multipliers give the hard
     solution with zero slack; with z below, the slack opens and the cost drops."""
@@ -272,6 +276,7 @@ def closed_loop():
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("key", [("default", 10), ("default", 20), ("paper", 10)])
 def test_closed_loop_box_only_equals_the_mpc_qp_and_warm_starts_pay(closed_loop, key):
     """The MPC's own QP (the controller's condensed H, g, lb, ub) solved by the
@@ -309,6 +314,7 @@ def test_closed_loop_box_only_equals_the_mpc_qp_and_warm_starts_pay(closed_loop,
         (("paper", 10), (6, 7, 8), True),
     ],
 )
+@pytest.mark.slow
 def test_closed_loop_with_active_state_rows(closed_loop, key, comps, soft):
     """State rows on xi at stages 1..N (and terminal) placed between the du = 0
     trajectory (feasible) and the box-only optimum (so they bind), each step: the
