@@ -542,3 +542,27 @@ def test_float_and_clang_builds_solve(build):
         U, status, it = cc.solve(H, g, lb, ub)
         assert status == qp.OK and _rel_err(U, U_true, lb, ub) <= ACC
         assert it == qp.solve(H, g, lb, ub)[2]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known bug (found by the OCP solver's comparison): from a cold start whose "
+    "clip(0) lies on bounds, bounds held by a zero-length step skip the final multiplier "
+    "test and OK is returned with a wrong-signed multiplier; to be fixed in the twin and "
+    "templates/se23_qp.c.j2 together",
+)
+def test_cold_start_on_bounds_is_certified_by_the_kkt_conditions():
+    H = np.array(
+        [
+            [4.9282834, 4.23765658, -0.9618873],
+            [4.23765658, 4.98113736, -0.84955289],
+            [-0.9618873, -0.84955289, 0.48583651],
+        ]
+    )
+    g = np.array([0.33768565, 0.41346189, 0.2440454])
+    lb = np.array([-1.12976224, 0.3021595, -1.46772791])
+    ub = np.array([-0.42846287, 2.48632188, -1.18370262])
+    U, status, _ = qp.solve(H, g, lb, ub)
+    assert status == qp.OK
+    kkt = hz.kkt_check(H, g, lb, ub, U)
+    assert kkt["wrong_sign"] <= 1e-9 and kkt["stationarity"] <= 1e-9, kkt
