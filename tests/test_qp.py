@@ -562,7 +562,7 @@ def test_cold_start_on_bounds_is_certified_by_the_kkt_conditions():
     g = np.array([0.33768565, 0.41346189, 0.2440454])
     lb = np.array([-1.12976224, 0.3021595, -1.46772791])
     ub = np.array([-0.42846287, 2.48632188, -1.18370262])
-    U, status, _ = qp.solve(H, g, lb, ub)
+    U, status, _, _ = qp.solve(H, g, lb, ub)
     assert status == qp.OK
     kkt = hz.kkt_check(H, g, lb, ub, U)
     assert kkt["wrong_sign"] <= 1e-9 and kkt["stationarity"] <= 1e-9, kkt
