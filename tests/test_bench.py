@@ -92,6 +92,7 @@ def test_generated_rows_agree_with_the_tight_reference(tiny):
     assert doc["runs"][0]["reference"]["unresolved_steps"] == 0
 
 
+@pytest.mark.slow
 def test_table_prints_every_row(tiny, capsys):
     doc, _ = tiny
     bench.print_table(doc)

@@ -61,6 +61,7 @@ def _events(path: Path, timeout: float) -> list[dict]:
         time.sleep(0.1)
 
 
+@pytest.mark.slow
 def test_mavsdk_arms_flies_offboard_rates_lands_and_is_disarmed(tmp_path):
     port = free_port()
     truth = tmp_path / "truth.csv"

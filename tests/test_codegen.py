@@ -240,6 +240,7 @@ def _state_at(stage, theta_axis, dv=(0, 0, 0), dp=(0, 0, 0)):
     return x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("key", ["mpc", "paper", "zoh", "drag"])
 def test_generated_functions_equal_the_casadi_functions(variants, key):
     cfg, _, lib = variants[key]

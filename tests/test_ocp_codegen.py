@@ -163,6 +163,7 @@ def test_closed_loop_euler_structure_c_equals_twin_warm(build, closed_loop, name
     assert max(iters) > 0
 
 
+@pytest.mark.slow
 def test_max_iter_and_null_outputs(build):
     rng = np.random.default_rng(SEED + 3)
     N, nx, nu, nc, ncN = 5, 4, 2, 2, 1
@@ -209,6 +210,7 @@ def test_schur_capacity(build):
 # --------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_float_build_on_closed_loop(build, closed_loop):
     cfg, probs = closed_loop["default"]
     st = _euler(cfg.replace(horizon=10))
@@ -342,6 +344,7 @@ def test_cross_compiles_for_cortex_m4(tmp_path, real):
             assert res.returncode == 0 and not res.stderr.strip(), (name, opt, res.stderr)
 
 
+@pytest.mark.slow
 def test_exports_only_prefixed_symbols_and_allocates_only_in_create(tmp_path):
     st = ocg.dense_structure(3, 2)
     src = ch.render(tmp_path, st, 4, 2, 1, prefix="quad1")

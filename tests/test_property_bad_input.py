@@ -206,6 +206,7 @@ def _run(kind: str, steps: int, good_fraction: float, seed: int) -> dict:
     return count
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind, seed", [("c-mpc", 1), ("c-mpc-paper", 2), ("c-lqr", 3)])
 def test_random_good_and_bad_inputs_c(kind, seed):
     count = _run(kind, STEPS, good_fraction=0.5, seed=seed)
