@@ -485,40 +485,17 @@ def kkt_ok(k: dict, tol: float = 1e-9) -> bool:
 def closed_loop_ocps(config, steps: int, *, offset=0.05, rotvec=0.1, velocity=0.0, period=5.0):
     """The MPC problems of an SE23MPC flying a circle from a perturbed state, as OCP QPs.
 
-    The flight is qp_harness.closed_loop_qps's (RK4 of the control model, 2 ms);
+    The flight is qp_harness.closed_loop_flight (RK4 of the control model, 2 ms);
     each step's QP is rewritten in the stage-wise form: x_{k+1} = A_k x_k + B_k du_k,
     Q_k = 2 Q (k >= 1), R_k = 2 R, P = 2 Q_N, box = the MPC's (lb, ub); the
     condensed (H, g, lb, ub) of the controller rides along for comparison.
     Returns [(OCPQP, (H, g, lb, ub))]."""
-    from se23gen import lie, reference
-    from se23gen.controllers.mpc import SE23MPC
-    from se23gen.model import QuadrotorParams, control_model_function
-
-    params = QuadrotorParams()
-    ref = reference.circle(radius=1.0, period=period, params=params)
-    f = control_model_function()
-    D0 = np.zeros((3, 3))
-    c = SE23MPC(config, params)
-    s0 = ref.stages(np.array([0.0]))[0]
-    R0 = lie.so3_exp(rotvec * np.array([0.5, -0.3, 1.0])) @ s0[6:15].reshape(3, 3)
-    x = np.concatenate(
-        [
-            s0[:3] + offset * np.array([0.6, 0.64, 0.48]),
-            s0[3:6] + velocity * np.array([1.0, -1.0, 0.5]),
-            R0.reshape(9),
-        ]
-    )
-    dt = 0.002
-    N = c.N
-
-    def rhs(x, u):
-        return np.asarray(f(x, u, params.mass, D0, params.g)).reshape(15)
+    from qp_harness import closed_loop_flight
 
     out = []
-    for k in range(steps):
-        t = k * dt
-        W = ref.window(t, c.n_stages, c.window_step)
-        u, _ = c.step(t, x, W)
+    flight = {"offset": offset, "rotvec": rotvec, "velocity": velocity, "period": period}
+    for c, W in closed_loop_flight(config, steps, **flight):
+        N = c.N
         q = c.last_qp
         As, Bs = c.models(W)
         P = c.terminal_cost(As[N] if len(As) > N else None, Bs[N] if len(Bs) > N else None)
@@ -534,11 +511,6 @@ def closed_loop_ocps(config, steps: int, *, offset=0.05, rotvec=0.1, velocity=0.
             ubu=q["ub"].reshape(N, 4),
         )
         out.append((qp, (q["H"].copy(), q["g"].copy(), q["lb"].copy(), q["ub"].copy())))
-        k1 = rhs(x, u)
-        k2 = rhs(x + 0.5 * dt * k1, u)
-        k3 = rhs(x + 0.5 * dt * k2, u)
-        k4 = rhs(x + dt * k3, u)
-        x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     return out
 
 

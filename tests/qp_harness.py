@@ -240,13 +240,14 @@ def random_qp(
     return H, g, lb, ub, U
 
 
-def closed_loop_qps(config, steps: int, *, offset=0.05, rotvec=0.1, velocity=0.0, period=5.0):
-    """The QPs (H, g, lb, ub) of an SE23MPC flying a circle from a perturbed state.
+def closed_loop_flight(config, steps: int, *, offset=0.05, rotvec=0.1, velocity=0.0, period=5.0):
+    """An SE23MPC flying a circle from a perturbed state: yields ``(controller, window)``
+    after each of ``steps`` control steps (``controller.last_qp`` is that step's QP).
 
     The control model (no drag) is integrated with RK4 at the 2 ms control
     period; the initial state is the reference's first stage moved by
     ``offset`` m, rotated by ``rotvec`` rad and pushed by ``velocity`` m/s
-    (fixed directions).  ``last_qp`` of every step is collected.
+    (fixed directions).
     """
     from se23gen import lie, reference
     from se23gen.controllers.mpc import SE23MPC
@@ -271,17 +272,24 @@ def closed_loop_qps(config, steps: int, *, offset=0.05, rotvec=0.1, velocity=0.0
     def rhs(x, u):
         return np.asarray(f(x, u, params.mass, D0, params.g)).reshape(15)
 
-    qps = []
     for k in range(steps):
         t = k * dt
-        u, _ = c.step(t, x, ref.window(t, c.n_stages, c.window_step))
-        q = c.last_qp
-        qps.append((q["H"].copy(), q["g"].copy(), q["lb"].copy(), q["ub"].copy()))
+        W = ref.window(t, c.n_stages, c.window_step)
+        u, _ = c.step(t, x, W)
+        yield c, W
         k1 = rhs(x, u)
         k2 = rhs(x + 0.5 * dt * k1, u)
         k3 = rhs(x + 0.5 * dt * k2, u)
         k4 = rhs(x + dt * k3, u)
         x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def closed_loop_qps(config, steps: int, **flight):
+    """The QPs (H, g, lb, ub) of :func:`closed_loop_flight` (``last_qp`` of every step)."""
+    qps = []
+    for c, _ in closed_loop_flight(config, steps, **flight):
+        q = c.last_qp
+        qps.append((q["H"].copy(), q["g"].copy(), q["lb"].copy(), q["ub"].copy()))
     return qps
 
 
