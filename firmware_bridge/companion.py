@@ -216,7 +216,7 @@ class FlyConfig:
 def _check_limits(cfg: FlyConfig) -> None:
     """The safety limits and rates of a flight, before anything opens (FlyError naming them)."""
     from se23gen import validate
-    from se23gen.errors import ConfigError
+    from se23gen.exceptions import ConfigError
 
     try:
         validate.number(
@@ -491,7 +491,7 @@ class Companion:
     """The loop (module docstring).  ``cycle()`` is one period; ``run()`` the real-time loop."""
 
     def __init__(self, cfg: FlyConfig, *, link=None, clock=None, params=None) -> None:
-        from se23gen import simulate
+        from se23gen import runs
 
         self.cfg = cfg
         if not (math.isfinite(cfg.rate_hz) and 20.0 <= cfg.rate_hz <= 2000.0):
@@ -501,13 +501,13 @@ class Companion:
         _check_limits(cfg)
         if cfg.pose_source not in ("odometry", "local", "mocap"):
             raise FlyError(f"pose source {cfg.pose_source!r}: allowed odometry | local | mocap")
-        if cfg.controller not in simulate.CONTROLLERS:
+        if cfg.controller not in runs.CONTROLLERS:
             raise FlyError(
-                f"--controller {cfg.controller!r}: allowed {', '.join(simulate.CONTROLLERS)}"
+                f"--controller {cfg.controller!r}: allowed {', '.join(runs.CONTROLLERS)}"
             )
-        if cfg.trajectory not in simulate.TRAJECTORY_NAMES:
+        if cfg.trajectory not in runs.TRAJECTORY_NAMES:
             raise FlyError(
-                f"--trajectory {cfg.trajectory!r}: allowed {', '.join(simulate.TRAJECTORY_NAMES)}"
+                f"--trajectory {cfg.trajectory!r}: allowed {', '.join(runs.TRAJECTORY_NAMES)}"
             )
         # --spin: never sleep (spin_s = inf): the vCPU of a VM that halts between cycles
         # resumes with cold caches, and each cycle then costs about twice as much
@@ -522,9 +522,9 @@ class Companion:
             except (OSError, ValueError, TypeError) as exc:
                 raise FlyError(f"--params {cfg.params_path}: {exc}") from exc
         if params is None:
-            params = simulate.make_scenario(cfg.scenario).controller_params
+            params = runs.make_scenario(cfg.scenario).controller_params
         self.params = params
-        self.ref = simulate.make_reference(cfg.trajectory, params, cfg.duration)
+        self.ref = runs.make_reference(cfg.trajectory, params, cfg.duration)
         self.ctrl, self.backend, self.backend_note = make_flight_controller(
             cfg.controller, self.ref, params, self.period, cfg.duration, cfg.backend
         )

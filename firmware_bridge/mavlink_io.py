@@ -19,7 +19,7 @@ the ``common`` dialect).  It holds:
   on its own (a truncated frame at the end of one datagram never joins the next).
 * **Ids.**  Autopilot 1/1, companion 1/191 (``MAV_COMP_ID_ONBOARD_COMPUTER``),
   ground station 255/190.
-* **Frames** (CONVENTIONS.md, at this boundary only): world W is ENU-like
+* **Frames** (docs/CONVENTIONS.md, at this boundary only): world W is ENU-like
   (x, y horizontal, z up), body B is FLU; MAVLink speaks NED / FRD.
   ``p_ned = T p``, ``v_ned = T v``, ``R_ned_frd = T R T_b``, ``w_frd = T_b w``
   with ``T = [[0,1,0],[1,0,0],[0,0,-1]]`` and ``T_b = diag(1,-1,-1)``; T and T_b
@@ -209,7 +209,7 @@ class ManualClock:
 # Frames and quaternions
 # --------------------------------------------------------------------------------------
 
-#: World ENU-like <-> NED (CONVENTIONS.md): p_ned = T p.
+#: World ENU-like <-> NED (docs/CONVENTIONS.md): p_ned = T p.
 T_WORLD = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 #: Body FLU <-> FRD: w_frd = T_b w.
 T_BODY = np.diag([1.0, -1.0, -1.0])

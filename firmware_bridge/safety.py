@@ -98,7 +98,7 @@ def staleness_level(age: float, pose_period: float, hover_s: float = 0.5, land_s
 
 @dataclass
 class PoseSample:
-    """One pose measurement in the world frame (CONVENTIONS.md), stamped on receipt.
+    """One pose measurement in the world frame (docs/CONVENTIONS.md), stamped on receipt.
 
     ``t_rx``: monotonic receipt time; ``t_src``: the sender's timestamp (s);
     ``t_valid``: when the pose was true on our clock (t_rx minus the latency

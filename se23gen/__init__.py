@@ -7,6 +7,6 @@ trajectories) -> ``error`` (left-invariant error, its dynamics, A and B).
 
 __version__ = "0.1.0"
 
-from se23gen.errors import ConfigError, Se23genError, TrajectoryError  # noqa: E402
+from se23gen.exceptions import ConfigError, Se23genError, TrajectoryError  # noqa: E402
 
 __all__ = ["ConfigError", "Se23genError", "TrajectoryError", "__version__"]

@@ -74,7 +74,7 @@ order (bit-reversed), so a cut-off run still samples the whole circle.  The
 garbage collector is off inside the timed loops.
 
 **Real time.**  ``realtime_factor``: the 30 s closed-loop ``paper`` circle
-with the C backend (:func:`se23gen.simulate.run_named`, set-up included),
+with the C backend (:func:`se23gen.runs.run_named`, set-up included),
 simulated seconds per wall second; ``sim_subprocess``: the wall time of a
 10 s ``se23gen sim --backend c`` as a subprocess, start-up included.
 
@@ -107,7 +107,7 @@ from pathlib import Path
 import numpy as np
 
 from se23gen import __version__
-from se23gen.errors import Se23genError
+from se23gen.exceptions import Se23genError
 
 __all__ = [
     "BOUND_TOL",
@@ -327,7 +327,7 @@ class _Recorder:
 
 def record_closed_loop(lib_dir: Path, steps: int, seed: int = 0) -> Recording:
     """Fly the circle of the ``paper`` scenario with the C controller of ``lib_dir``."""
-    from se23gen import simulate as simmod
+    from se23gen import runs as simmod
     from se23gen.runtime import CMPC
     from se23gen.sim import simulate
 
@@ -1704,10 +1704,10 @@ def peer_rows(
 
 def realtime_factor(duration: float, seed: int, work: Path) -> dict:
     """The closed-loop `paper` circle with the C backend: simulated s per wall s."""
-    from se23gen import simulate as simmod
+    from se23gen import runs as simmod
 
     t0 = time.perf_counter()
-    source = "se23gen.simulate.run_named('mpc', 'circle', 'paper', backend='c')"
+    source = "se23gen.runs.run_named('mpc', 'circle', 'paper', backend='c')"
     try:
         res = simmod.run_named("mpc", "circle", "paper", duration, seed, "c")
     except Se23genError as exc:

@@ -28,7 +28,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from se23gen.errors import Se23genError
+from se23gen.exceptions import Se23genError
 
 __all__ = [
     "BUILD_DIR",

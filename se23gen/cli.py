@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from se23gen import __version__, validate
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 
 
 def _load_params(path: str | None):
@@ -153,12 +153,12 @@ def _positive(name: str, value: float, hi: float = 1e5, unit: str = "s") -> floa
 
 
 def _cmd_sim(args) -> int:
-    from se23gen import simulate
+    from se23gen import runs
 
     _positive("--duration", args.duration)
     _out(args, "json")
     _out(args, "plots", directory=True)
-    result = simulate.run_named(
+    result = runs.run_named(
         args.controller, args.trajectory, args.scenario, args.duration, args.seed, args.backend
     )
     metrics = result.metrics()
@@ -167,7 +167,7 @@ def _cmd_sim(args) -> int:
     _plots(
         args,
         [metrics],
-        [simulate.trace_of(result)],
+        [runs.trace_of(result)],
         f"se23gen sim: {args.controller} on {args.trajectory} ({args.scenario})",
         " ".join(["se23gen", *sys.argv[1:]]) if sys.argv else "se23gen sim",
         metrics,
@@ -176,13 +176,13 @@ def _cmd_sim(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from se23gen import simulate
+    from se23gen import runs
 
     _positive("--duration", args.duration)
     _workers(args.workers)
     _out(args, "json")
     _out(args, "plots", directory=True)
-    runs, traces = simulate.compare(
+    runs, traces = runs.compare(
         args.scenario,
         args.trajectory,
         args.duration,
@@ -682,29 +682,29 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="FILE", help="CSV file (default: standard output)")
     sp.set_defaults(func=_cmd_reference)
 
-    from se23gen import montecarlo, simulate
-    from se23gen.simulate import BACKENDS, CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
+    from se23gen import montecarlo, runs
+    from se23gen.runs import BACKENDS, CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
 
     # the run commands' defaults are the constants the functions they call use
     def run_options(sp, controller: bool = True):
         if controller:
             sp.add_argument("--controller", choices=CONTROLLERS, default="mpc")
         sp.add_argument(
-            "--trajectory", choices=TRAJECTORY_NAMES, default=simulate.DEFAULT_TRAJECTORY
+            "--trajectory", choices=TRAJECTORY_NAMES, default=runs.DEFAULT_TRAJECTORY
         )
         sp.add_argument(
             "--duration",
             type=float,
-            default=simulate.DEFAULT_DURATION,
+            default=runs.DEFAULT_DURATION,
             help="s (default %(default)g)",
         )
         sp.add_argument(
             "--seed",
             type=int,
-            default=simulate.DEFAULT_SEED,
+            default=runs.DEFAULT_SEED,
             help="noise seed (default %(default)s)",
         )
-        sp.add_argument("--backend", choices=BACKENDS, default=simulate.DEFAULT_BACKEND)
+        sp.add_argument("--backend", choices=BACKENDS, default=runs.DEFAULT_BACKEND)
         sp.add_argument("--json", metavar="FILE", help="write the results as JSON")
 
     sp = sub.add_parser("sim", help="fly one controller in the simulator")
@@ -803,7 +803,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_bridge_commands(sub) -> None:
     """``fly``, ``sitl`` and ``plot-log`` (handlers import firmware_bridge lazily)."""
-    from se23gen.simulate import CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
+    from se23gen.runs import CONTROLLERS, SCENARIOS, TRAJECTORY_NAMES
 
     sp = sub.add_parser(
         "fly", help="fly a controller over MAVLink (companion loop)", formatter_class=_Formatter

@@ -65,7 +65,7 @@ import casadi as ca
 import numpy as np
 
 from se23gen import __version__, build
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
 

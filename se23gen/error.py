@@ -4,12 +4,12 @@ Implements the paper's Section III:
 
 * the left-invariant error ``dX = X^-1 X_r`` (eq. inv-error), i.e.
   ``dR = R^T R_r``, ``dv = R^T (v_r - v)``, ``dp = R^T (p_r - p)``
-  (eqs. error-R/v/p; CONVENTIONS.md: the paper prints dR transposed), and the
+  (eqs. error-R/v/p; docs/CONVENTIONS.md: the paper prints dR transposed), and the
   error state ``xi = log(dX)^vee`` (eq. algebra-error);
 * the input error ``du = (f_r - f, dR w_r - w)`` (eq. inputs-quad);
 * the exact nonlinear error dynamics ``xi' = F(xi, du; ref)``, whose Jacobian
   at ``xi = 0, du = 0`` is the linear model of eq. error-se23;
-* the closed-form ``A(ref)``, ``B(ref)`` with rotor drag (CONVENTIONS.md's form,
+* the closed-form ``A(ref)``, ``B(ref)`` with rotor drag (docs/CONVENTIONS.md's form,
   the paper's eq. low-level-A-elements without its typesetting errors), the
   integral-augmented 12-state form (eq. error-state-aug), and discretisation
   (forward Euler, as in the paper, or exact zero-order hold).
@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 
 from se23gen import lie
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import skew
 
 E3 = np.array([0.0, 0.0, 1.0])
@@ -131,7 +131,7 @@ def linearization_expr(R_r, v_r, f_r, w_r, mass, D):
 def augment(A, B, c1: float):
     """Integral-augmented (12-state) model, eq. error-state-aug.
 
-    xi_int' = c1 xi_p + xi_v (CONVENTIONS.md), appended after (theta, v, p).
+    xi_int' = c1 xi_p + xi_v (docs/CONVENTIONS.md), appended after (theta, v, p).
     Works on numpy or CasADi matrices.
     """
     o = _o(A, B)

@@ -1,7 +1,7 @@
 """SO(3) and SE_2(3) group maps and Jacobians, one implementation for numpy and CasADi.
 
 This is the Lie-group layer of the paper's Section II-A (eqs. SE_2(3),
-se_2(3), se_2(3)wedge).  Conventions are fixed in ``CONVENTIONS.md``:
+se_2(3), se_2(3)wedge).  Conventions are fixed in ``docs/CONVENTIONS.md``:
 
 * ``X = [[R, v, p], [0, 1, 0], [0, 0, 1]]`` (5x5) and the tangent vector
   ``xi = (xi_theta, xi_v, xi_p)`` in R^9, in that order;
@@ -546,7 +546,7 @@ def se23_right_jacobian_inv(xi: Array) -> Array:
 
 
 # --------------------------------------------------------------------------------------
-# Short names of the stable public API (CONVENTIONS.md: hat, vee, exp, log on SE_2(3)).
+# Short names of the stable public API (docs/CONVENTIONS.md: hat, vee, exp, log on SE_2(3)).
 # --------------------------------------------------------------------------------------
 
 hat = se23_hat

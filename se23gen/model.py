@@ -31,12 +31,12 @@ import casadi as ca
 import numpy as np
 
 from se23gen import validate
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import skew
 
 E3 = np.array([0.0, 0.0, 1.0])
 
-#: Control-model state: [p(3), v(3), R(9, row-major)] = 15, CONVENTIONS.md's state layout.
+#: Control-model state: [p(3), v(3), R(9, row-major)] = 15, docs/CONVENTIONS.md's state layout.
 NX_CONTROL = 15
 #: Plant state: the control-model state followed by the body rates w(3).
 NX_PLANT = 18

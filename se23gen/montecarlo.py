@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 CONVERGED_POS_M = 0.05
 CONVERGED_ATT_DEG = 2.0
@@ -41,7 +41,7 @@ class RunSpec:
 def run_one(spec: RunSpec) -> dict:
     """One seeded Monte-Carlo run; a top-level function so that it pickles."""
     from se23gen.sim import scenarios
-    from se23gen.simulate import run_named
+    from se23gen.runs import run_named
 
     rng = np.random.default_rng(spec.seed)
     scenario = scenarios.montecarlo_sample(rng, base=scenarios.paper())

@@ -32,7 +32,7 @@ import numpy as np
 
 from se23gen import __version__
 from se23gen.codegen import c_real, template_dir
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 
 __all__ = [
     "Structure",

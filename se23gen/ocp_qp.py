@@ -146,7 +146,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 __all__ = [
     "DEP_FACTOR",

@@ -1,7 +1,7 @@
 """Flat-output reference trajectories: step I of the paper's controller.
 
 The paper's step I is "compute v_r, R_r, f_r, w_r following Cohen et al.": the
-reference state and inputs of the control model (CONVENTIONS.md)::
+reference state and inputs of the control model (docs/CONVENTIONS.md)::
 
     p' = v,   v' = -g e3 + f R e3 / m - R D R^T v / m,   R' = R skew(w)
 
@@ -38,11 +38,11 @@ trajectory is compiled once into a ``casadi.Function`` of t (see
 :meth:`Reference.function`); sampling evaluates it, and batches of samples use
 ``Function.map``.
 
-Reference stages follow CONVENTIONS.md: [p_r(3), v_r(3), R_r(9, row-major),
+Reference stages follow docs/CONVENTIONS.md: [p_r(3), v_r(3), R_r(9, row-major),
 f_r, w_r(3)] = 19 float64 values, and a window is stage-major.
 
 Feasibility: by default every trajectory is sampled densely over its duration
-and refused (:class:`~se23gen.errors.TrajectoryError`) when a sample is not
+and refused (:class:`~se23gen.exceptions.TrajectoryError`) when a sample is not
 finite, when the thrust needed by an upright vehicle would be negative (f_r <= 0,
 or a vertical thrust component f_r (R_r)_33 <= 0: the flatness map would
 otherwise turn the vehicle upside down, e.g. for a_z < -g), when the body x
@@ -61,7 +61,7 @@ import casadi as ca
 import numpy as np
 
 from se23gen import validate
-from se23gen.errors import TrajectoryError
+from se23gen.exceptions import TrajectoryError
 from se23gen.lie import so3_vee
 from se23gen.model import QuadrotorParams
 
@@ -133,7 +133,7 @@ class RefSample:
     psi: float
 
     def stage(self) -> np.ndarray:
-        """The (19,) reference stage [p, v, R row-major, f, w] of CONVENTIONS.md."""
+        """The (19,) reference stage [p, v, R row-major, f, w] of docs/CONVENTIONS.md."""
         return np.concatenate([self.p, self.v, self.R.reshape(9), [self.f], self.w])
 
     def state(self) -> np.ndarray:

@@ -41,7 +41,7 @@ import numpy as np
 from se23gen import build
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers.base import Status, StepInfo
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
 

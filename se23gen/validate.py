@@ -1,6 +1,6 @@
 """The one rule for a user's numbers, vectors, names and paths: validated where they enter.
 
-Every helper raises :class:`~se23gen.errors.ConfigError` (or the subclass given
+Every helper raises :class:`~se23gen.exceptions.ConfigError` (or the subclass given
 as ``error``) naming the field and the allowed range; none returns a value it
 did not check.  The rules, the same everywhere:
 
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 __all__ = [
     "boolean",
@@ -278,7 +278,7 @@ def write_text(field: str, path, text: str, *, rescue_name: str | None = None) -
 
     The results of a finished run are never lost to an unwritable path: on any
     OSError the text goes to :func:`rescue`, which raises a
-    :class:`~se23gen.errors.Se23genError` naming both paths.  Returns the path
+    :class:`~se23gen.exceptions.Se23genError` naming both paths.  Returns the path
     written (``path`` on success).
     """
     p = Path(path)
@@ -295,7 +295,7 @@ def rescue(what: str, reason: str, text: str, name: str = "output"):
     a Se23genError naming it: "WHAT: cannot write (REASON); the results were saved to ..."."""
     import tempfile
 
-    from se23gen.errors import Se23genError
+    from se23gen.exceptions import Se23genError
 
     fd, rescued = tempfile.mkstemp(prefix="se23gen-rescued-", suffix=f"-{Path(name).name}")
     with os.fdopen(fd, "w", encoding="utf-8") as fh:

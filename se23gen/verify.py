@@ -1,7 +1,7 @@
 """Symbolic verification of the error dynamics, as a rerunnable command.
 
 ``se23gen verify`` checks, for a vehicle's parameters, that the closed-form
-A(ref), B(ref) of eq. error-se23 (CONVENTIONS.md's form, with drag) equal the
+A(ref), B(ref) of eq. error-se23 (docs/CONVENTIONS.md's form, with drag) equal the
 CasADi Jacobian of the exact error dynamics at xi = 0, du = 0 and agree with
 central finite differences, on seeded random model-consistent reference stages
 and on stages of the named trajectories (drag-aware, so they are trajectories

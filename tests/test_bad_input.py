@@ -30,7 +30,7 @@ from se23gen.controllers import mpc as mpc_module
 from se23gen.controllers.base import Status
 from se23gen.controllers.lqr import TVLQR, fallback_input
 from se23gen.controllers.mpc import BoxQPResult
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import QuadrotorParams
 

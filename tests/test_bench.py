@@ -212,7 +212,7 @@ def test_spread_order_is_a_permutation_whose_prefixes_spread():
 
 
 def test_options_are_validated():
-    from se23gen.errors import Se23genError
+    from se23gen.exceptions import Se23genError
 
     with pytest.raises(Se23genError, match="--steps"):
         bench.BenchOptions(steps=3)

@@ -85,10 +85,10 @@ def test_staged_engagement_and_a_complete_flight(nominal):
 @pytest.mark.slow
 def test_tracking_matches_the_simulation(nominal):
     """Ground truth over the track phase within 2x of the simulator's run of the same setup."""
-    from se23gen import simulate
+    from se23gen import runs
 
     comp, sitl, _, _ = nominal
-    sim = simulate.run_named("lqr", "circle", "realistic", 4.0, 0).metrics()["pos_err_rms_m"]
+    sim = runs.run_named("lqr", "circle", "realistic", 4.0, 0).metrics()["pos_err_rms_m"]
     flown = _truth_track_error(comp, sitl)
     assert flown < 2.0 * sim, (flown, sim)
     assert comp.summary()["pos_err_rms_m"] < 2.0 * sim

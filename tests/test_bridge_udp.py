@@ -51,7 +51,7 @@ def _truth(path):
 @pytest.mark.slow
 @pytest.mark.integration
 def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
-    from se23gen import simulate
+    from se23gen import runs
 
     controller, backend = flight_controller(PERIOD)
     duration = 30.0
@@ -160,12 +160,12 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     # ground truth against the simulation-only run of the same scenario
     T = _truth(truth)
     sel = (T["t_mono"] >= t0) & (T["t_mono"] < t1)
-    params = simulate.make_scenario("realistic").controller_params
-    ref = simulate.make_reference("circle", params, duration)
+    params = runs.make_scenario("realistic").controller_params
+    ref = runs.make_reference("circle", params, duration)
     R = ref.stages(T["t_mono"][sel] - t0)
     P = np.column_stack([T["px"][sel], T["py"][sel], T["pz"][sel]])
     flown = float(np.sqrt(np.mean(np.sum((P - R[:, 0:3]) ** 2, axis=1))))
-    sim = simulate.run_named(controller, "circle", "realistic", duration, 0, backend).metrics()[
+    sim = runs.run_named(controller, "circle", "realistic", duration, 0, backend).metrics()[
         "pos_err_rms_m"
     ]
     print(f"ground truth RMS {flown:.4f} m vs simulation {sim:.4f} m ({controller}, {backend})")

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from se23gen import codegen, simulate, validate
+from se23gen import codegen, runs, validate
 from se23gen.cli import main
 from se23gen.controllers.mpc import MPCConfig
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 
 
@@ -49,8 +49,8 @@ def no_run(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("the run started before its output path was checked")
 
-    monkeypatch.setattr(simulate, "run_named", boom)
-    monkeypatch.setattr(simulate, "compare", boom)
+    monkeypatch.setattr(runs, "run_named", boom)
+    monkeypatch.setattr(runs, "compare", boom)
     monkeypatch.setattr(codegen, "generate", boom)
     from se23gen import montecarlo
 
@@ -165,7 +165,7 @@ def test_a_sim_whose_write_fails_after_the_run_leaves_its_results_named(
     capsys, monkeypatch, tmp_path
 ):
     out = tmp_path / "out"
-    real = simulate.run_named
+    real = runs.run_named
 
     def run_then_break_the_path(*a, **k):
         result = real(*a, **k)
@@ -173,7 +173,7 @@ def test_a_sim_whose_write_fails_after_the_run_leaves_its_results_named(
         out.write_text("now a file")  # the directory vanished under the run
         return result
 
-    monkeypatch.setattr(simulate, "run_named", run_then_break_the_path)
+    monkeypatch.setattr(runs, "run_named", run_then_break_the_path)
     argv = ["sim", "--controller", "pid", "--duration", "0.02", "--json", str(out / "m.json")]
     err = _one_line_error(capsys, argv, "cannot write", "saved to")
     rescued = Path(err.strip().rsplit("saved to ", 1)[1])

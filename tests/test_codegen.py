@@ -20,7 +20,7 @@ from se23gen import build, codegen
 from se23gen.cli import main
 from se23gen.controllers import lqr as lqr_mod
 from se23gen.controllers import mpc as mpc_mod
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import QuadrotorParams
 from se23gen.sim import scenarios

@@ -29,7 +29,7 @@ from se23gen.controllers import (
 )
 from se23gen.controllers import lqr as lqr_mod
 from se23gen.controllers import mpc as mpc_mod
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams, control_model_function
 
 SEED = 20240611

@@ -8,7 +8,7 @@ import pytest
 import scipy.linalg as sla
 
 from se23gen import error, lie
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams, control_model, state_vector
 
 SEED = 424242

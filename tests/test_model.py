@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from se23gen import lie
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.model import (
     NX_PLANT,
     QuadrotorParams,

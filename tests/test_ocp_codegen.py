@@ -28,7 +28,7 @@ from se23gen import codegen
 from se23gen import ocp_codegen as ocg
 from se23gen import ocp_qp as oq
 from se23gen.controllers.mpc import default_config, paper_config
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 SEED = 20240613
 TOL = 1e-11  # C vs twin, relative to the bound range / the state size

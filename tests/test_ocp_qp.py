@@ -22,7 +22,7 @@ import pytest
 from se23gen import ocp_qp as oq
 from se23gen import qp as bqp
 from se23gen.controllers.mpc import default_config, paper_config
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 SEED = 20240612
 ACC = 1e-6  # max |u - u*| / (ubu - lbu)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from se23gen import reference as ref_mod
-from se23gen.errors import TrajectoryError
+from se23gen.exceptions import TrajectoryError
 from se23gen.lie import skew, so3_vee
 from se23gen.model import QuadrotorParams, control_model, state_vector
 from se23gen.reference import (

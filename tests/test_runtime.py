@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from se23gen import build, codegen, reference, runtime, simulate
+from se23gen import build, codegen, reference, runs, runtime
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers import make_controller
 from se23gen.controllers.base import Status
 from se23gen.controllers.lqr import TVLQR
 from se23gen.controllers.mpc import SE23MPC
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import QuadrotorParams
 
@@ -164,8 +164,8 @@ def test_step_raw_integrates_over_the_elapsed_time(cmpc):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["mpc-paper", "mpc", "lqr"])
 def test_closed_loop_c_backend_reproduces_the_python_trajectory(name):
-    rc = simulate.run_named(name, "circle", "paper", 3.0, 0, backend="c")
-    rp = simulate.run_named(name, "circle", "paper", 3.0, 0, backend="python")
+    rc = runs.run_named(name, "circle", "paper", 3.0, 0, backend="c")
+    rp = runs.run_named(name, "circle", "paper", 3.0, 0, backend="python")
     assert rc.backend == "c" and not rc.diverged and len(rc) == len(rp)
     assert np.max(np.abs(rc.state[:, 0:3] - rp.state[:, 0:3])) < 1e-6
     assert np.all(rc.status == 0)
@@ -404,7 +404,7 @@ def test_params_dt_and_controller_names_are_checked():
     with pytest.raises(ConfigError, match="pid"):
         runtime.make_c_controller("pid", ref, PARAMS, dt=0.002)
     with pytest.raises(ConfigError) as exc:
-        simulate.run_named("pid", "hover", "paper", 0.01, 0, backend="c")
+        runs.run_named("pid", "hover", "paper", 0.01, 0, backend="c")
     assert exc.value.field == "controller"
     c = runtime.make_c_controller("mpc-paper", ref, PARAMS, dt=0.002)
     assert (c.name, c.n_stages, c.window_step, c.nx) == ("mpc-paper", 11, 0.002, 9)

@@ -17,7 +17,7 @@ from scipy.integrate import solve_ivp
 
 from se23gen import reference
 from se23gen.controllers.base import Status, StepInfo
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp, so3_log
 from se23gen.model import QuadrotorParams, plant_function
 from se23gen.sim import (

@@ -9,7 +9,7 @@
  * the warm-started QP solve (se23_qp_solve) and u = (f_r - du_f, dR w_r - du_w)
  * of du_0, clamped to the vehicle limits.
  *
- * Conventions (CONVENTIONS.md): C99, se23_real (double unless SE23_REAL is
+ * Conventions (docs/CONVENTIONS.md): C99, se23_real (double unless SE23_REAL is
  * defined), row-major matrices, int status codes of se23_types.h (0 = ok), no
  * malloc after se23_mpc_create, never aborts.
  *   state  [p(3), v(3), R(9) row-major]                      SE23_MPC_NSTATE = 15

@@ -21,7 +21,7 @@ from se23gen.controllers.base import RESET_AFTER_FAILS, Controller, InputLimits,
 from se23gen.controllers.lqr import DARELQR, TVLQR, check_reference_mass, dare
 from se23gen.controllers.mpc import SE23MPC, MPCConfig, default_config, paper_config
 from se23gen.controllers.piv import PIVController, PIVGains
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 __all__ = [
     "CONTROLLERS",

@@ -4,7 +4,7 @@
 
 * ``t``: time in s (the reference's clock);
 * ``state``: the measured vehicle state, numpy (18,) = [p(3), v(3), R(9, row-major),
-  w(3) measured body rates], world frame of CONVENTIONS.md;
+  w(3) measured body rates], world frame of docs/CONVENTIONS.md;
 * ``window``: numpy (n_stages, 19) reference stages [p_r, v_r, R_r row-major, f_r,
   w_r] at ``t + k * window_step`` for k = 0 .. n_stages - 1, where ``n_stages`` and
   ``window_step`` are the controller's own attributes (the caller samples the

@@ -51,7 +51,7 @@ import numpy as np
 
 from se23gen import error, validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
 
@@ -397,7 +397,7 @@ def dare(A, B, Q, R, tol: float = 1e-12, max_iter: int = 100) -> np.ndarray:
     poles near the unit circle (small Euler steps) cost only their log2.
     Stops when ||H_{k+1} - H_k|| <= tol ||H_{k+1}|| (Frobenius), then checks
     the Riccati residual and that the closed loop A - B K is Schur stable;
-    raises :class:`~se23gen.errors.Se23genError` otherwise (unstabilisable
+    raises :class:`~se23gen.exceptions.Se23genError` otherwise (unstabilisable
     (A, B) or undetectable (A, Q)).
     """
     A = np.asarray(A, dtype=float)

@@ -60,7 +60,7 @@ from se23gen.controllers.lqr import (
     saturate,
     stage_models,
 )
-from se23gen.errors import ConfigError, Se23genError
+from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
 
@@ -220,7 +220,7 @@ def default_config() -> MPCConfig:
 
     Q = diag(10 I, 10 I, 100 I, 100 I), R = diag(0.05, 2.5, 2.5, 2.5), c1 = 1,
     N = 10, h = 0.002 s (= the control period).  Chosen by measurement (30 s
-    circle, seed 0, ``se23gen.simulate.run_named``): with the paper's LQR
+    circle, seed 0, ``se23gen.runs.run_named``): with the paper's LQR
     integral (Q_int = 0.1, c1 = 0.01) the integral mode has a time constant of
     about an hour, so the plant's drag (``paper``) and the unknown +5 % mass
     (``realistic``) leave 8 mm and 15 mm of steady-state error; with

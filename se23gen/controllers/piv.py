@@ -65,7 +65,7 @@ import numpy as np
 from se23gen import validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
 from se23gen.controllers.lqr import check_step, fallback_input, model_drag_matrix, saturate
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_vee
 from se23gen.model import QuadrotorParams
 

@@ -1,6 +1,6 @@
 """The simulated vehicle: the full plant integrated over one control period by a fused RK4 step.
 
-The plant is :func:`se23gen.model.plant_expr` (CONVENTIONS.md "Models"): the
+The plant is :func:`se23gen.model.plant_expr` (docs/CONVENTIONS.md "Models"): the
 control model with rotor drag D, the rotational dynamics
 ``J w' = tau - w x J w - E v_b - F w`` and the vehicle's body-rate loop of time
 constant ``params.rate_time_constant``, plus an external world-frame force
@@ -49,7 +49,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.model import NU, NX_PLANT, QuadrotorParams, pack_state, plant_expr, unpack_state
 
 __all__ = [

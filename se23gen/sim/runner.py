@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from se23gen import reference as reference_mod
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import NX_PLANT, QuadrotorParams
 from se23gen.reference import STAGE_SIZE, Reference

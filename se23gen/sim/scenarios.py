@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from se23gen import validate
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams
 
 __all__ = [

@@ -10,7 +10,7 @@ paper's flights took off under the vehicle's default controller.
 
 from __future__ import annotations
 
-from se23gen.errors import ConfigError
+from se23gen.exceptions import ConfigError
 
 CONTROLLERS = ("lqr", "mpc", "mpc-paper", "pid")
 TRAJECTORY_NAMES = ("hover", "circle", "lemniscate", "helix")
