@@ -491,7 +491,9 @@ class Companion:
     """The loop (module docstring).  ``cycle()`` is one period; ``run()`` the real-time loop."""
 
     def __init__(self, cfg: FlyConfig, *, link=None, clock=None, params=None) -> None:
-        from se23gen import runs
+        from se23gen import reference
+        from se23gen.controllers.registry import CONTROLLERS
+        from se23gen.sim import scenarios
 
         self.cfg = cfg
         if not (math.isfinite(cfg.rate_hz) and 20.0 <= cfg.rate_hz <= 2000.0):
@@ -501,13 +503,11 @@ class Companion:
         _check_limits(cfg)
         if cfg.pose_source not in ("odometry", "local", "mocap"):
             raise FlyError(f"pose source {cfg.pose_source!r}: allowed odometry | local | mocap")
-        if cfg.controller not in runs.CONTROLLERS:
+        if cfg.controller not in CONTROLLERS:
+            raise FlyError(f"--controller {cfg.controller!r}: allowed {', '.join(CONTROLLERS)}")
+        if cfg.trajectory not in reference.TRAJECTORIES:
             raise FlyError(
-                f"--controller {cfg.controller!r}: allowed {', '.join(runs.CONTROLLERS)}"
-            )
-        if cfg.trajectory not in runs.TRAJECTORY_NAMES:
-            raise FlyError(
-                f"--trajectory {cfg.trajectory!r}: allowed {', '.join(runs.TRAJECTORY_NAMES)}"
+                f"--trajectory {cfg.trajectory!r}: allowed {', '.join(reference.TRAJECTORIES)}"
             )
         # --spin: never sleep (spin_s = inf): the vCPU of a VM that halts between cycles
         # resumes with cold caches, and each cycle then costs about twice as much
@@ -522,9 +522,9 @@ class Companion:
             except (OSError, ValueError, TypeError) as exc:
                 raise FlyError(f"--params {cfg.params_path}: {exc}") from exc
         if params is None:
-            params = runs.make_scenario(cfg.scenario).controller_params
+            params = scenarios.make(cfg.scenario).controller_params
         self.params = params
-        self.ref = runs.make_reference(cfg.trajectory, params, cfg.duration)
+        self.ref = reference.named(cfg.trajectory, params, cfg.duration)
         self.ctrl, self.backend, self.backend_note = make_flight_controller(
             cfg.controller, self.ref, params, self.period, cfg.duration, cfg.backend
         )

@@ -268,8 +268,9 @@ class Sitl:
     """The simulated vehicle (module docstring).  ``step()`` = one plant period."""
 
     def __init__(self, config: SitlConfig | None = None, *, links=None, clock=None) -> None:
-        from se23gen import runs
+        from se23gen import reference
         from se23gen.controllers import make_controller
+        from se23gen.sim import scenarios
         from se23gen.sim.plant import PlantStepper
 
         self.cfg = cfg = config or SitlConfig()
@@ -277,7 +278,7 @@ class Sitl:
             raise ValueError(f"autopilot = {cfg.autopilot!r}: allowed 'px4' | 'ardupilot'")
         self.px4 = cfg.autopilot == "px4"
         self.clock = clock or mio.MonotonicClock(spin_s=0.0)
-        sc = runs.make_scenario(cfg.scenario) if isinstance(cfg.scenario, str) else cfg.scenario
+        sc = scenarios.make(cfg.scenario) if isinstance(cfg.scenario, str) else cfg.scenario
         self.scenario = sc
         self.dt = sc.dt
         self.plant = sc.plant
@@ -296,7 +297,7 @@ class Sitl:
             self.params[k] = float(v)
 
         # Start landed under the trajectory's start.
-        ref = runs.make_reference(cfg.trajectory, self.nominal, 30.0)
+        ref = reference.named(cfg.trajectory, self.nominal, 30.0)
         s0 = ref.sample(0.0)
         xy = s0.p[0:2] if cfg.start_xy is None else np.asarray(cfg.start_xy, float)
         self.home_xyz = np.array([xy[0], xy[1], 0.0])

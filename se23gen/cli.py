@@ -689,9 +689,7 @@ def build_parser() -> argparse.ArgumentParser:
     def run_options(sp, controller: bool = True):
         if controller:
             sp.add_argument("--controller", choices=CONTROLLERS, default="mpc")
-        sp.add_argument(
-            "--trajectory", choices=TRAJECTORY_NAMES, default=runs.DEFAULT_TRAJECTORY
-        )
+        sp.add_argument("--trajectory", choices=TRAJECTORY_NAMES, default=runs.DEFAULT_TRAJECTORY)
         sp.add_argument(
             "--duration",
             type=float,

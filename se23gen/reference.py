@@ -61,7 +61,7 @@ import casadi as ca
 import numpy as np
 
 from se23gen import validate
-from se23gen.exceptions import TrajectoryError
+from se23gen.exceptions import ConfigError, TrajectoryError
 from se23gen.lie import so3_vee
 from se23gen.model import QuadrotorParams
 
@@ -914,5 +914,19 @@ def waypoints(
     )
 
 
-#: Named periodic / stationary trajectories with keyword-only configuration.
+#: Named periodic / stationary trajectories with keyword-only configuration; the one registry.
 TRAJECTORIES = {"hover": hover, "circle": circle, "lemniscate": lemniscate, "helix": helix}
+#: The named trajectories whose length is set by the run (the others are periodic).
+_TAKES_DURATION = ("hover", "helix")
+
+
+def named(trajectory: str, params=None, duration: float | None = None, **options) -> Reference:
+    """The named trajectory for ``params``; ``duration`` sizes hover and helix.
+
+    ConfigError for an unknown name; ``options`` go to the constructor.
+    """
+    if trajectory not in TRAJECTORIES:
+        raise ConfigError("trajectory", f"one of {', '.join(TRAJECTORIES)}", trajectory)
+    if trajectory in _TAKES_DURATION and duration is not None:
+        options["duration"] = duration
+    return TRAJECTORIES[trajectory](params=params, **options)

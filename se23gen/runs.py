@@ -10,15 +10,19 @@ paper's flights took off under the vehicle's default controller.
 
 from __future__ import annotations
 
+from se23gen import reference, validate
+from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
 from se23gen.exceptions import ConfigError
+from se23gen.sim import scenarios
 
-CONTROLLERS = ("lqr", "mpc", "mpc-paper", "pid")
-TRAJECTORY_NAMES = ("hover", "circle", "lemniscate", "helix")
-SCENARIOS = ("paper", "realistic")
+# The names are the registries' (one home each): controllers and their C
+# backends in se23gen.controllers.registry, trajectories in se23gen.reference,
+# scenarios in se23gen.sim.scenarios.
+#: The paper's comparison: what ``compare`` flies unless told otherwise.
+COMPARED = ("lqr", "mpc", "mpc-paper", "pid")
+TRAJECTORY_NAMES = tuple(reference.TRAJECTORIES)
+SCENARIOS = tuple(scenarios.SCENARIOS)
 BACKENDS = ("python", "c")
-#: Controllers with a generated-C backend; ``pid`` (the QDrone-style baseline) runs in
-#: Python under ``compare --backend c``, and its metrics say ``backend: python``.
-C_CONTROLLERS = ("lqr", "mpc", "mpc-paper")
 #: Defaults of a named run (``run_named``, ``compare``; the CLI's sim / compare defaults).
 DEFAULT_TRAJECTORY = "circle"
 DEFAULT_DURATION = 30.0
@@ -27,26 +31,11 @@ DEFAULT_BACKEND = "python"
 
 
 def make_scenario(name: str):
-    from se23gen.sim import scenarios
-
-    if name == "paper":
-        return scenarios.paper()
-    if name == "realistic":
-        return scenarios.realistic()
-    raise ConfigError("scenario", f"one of {', '.join(SCENARIOS)}", name)
+    return scenarios.make(name)
 
 
 def make_reference(trajectory: str, params, duration: float):
-    from se23gen import reference
-
-    if trajectory not in TRAJECTORY_NAMES:
-        raise ConfigError("trajectory", f"one of {', '.join(TRAJECTORY_NAMES)}", trajectory)
-    factory = reference.TRAJECTORIES[trajectory]
-    if trajectory == "helix":
-        return factory(params=params, duration=duration)
-    if trajectory == "hover":
-        return factory(params=params, duration=duration)
-    return factory(params=params)
+    return reference.named(trajectory, params, duration)
 
 
 def run_named(
@@ -65,8 +54,6 @@ def run_named(
         raise ConfigError("controller", f"one of {', '.join(CONTROLLERS)}", controller)
     if backend not in BACKENDS:
         raise ConfigError("backend", f"one of {', '.join(BACKENDS)}", backend)
-    from se23gen import validate
-
     validate.number("duration", duration, 0.0, 1e5, lo_open=True, hi_open=True, unit="s")
     sc = make_scenario(scenario) if isinstance(scenario, str) else scenario
     params = sc.controller_params
@@ -80,8 +67,6 @@ def run_named(
         ctrl = make_controller(controller, ref, params, dt=dt, duration=duration)
     hover_ctrl = None
     if sc.hover_start_s > 0:
-        from se23gen import reference
-
         start = ref.sample(0.0)
         hover_ref = reference.hover(position=tuple(start.p), yaw=float(start.psi), params=params)
         hover_ctrl = make_controller("pid", hover_ref, params, dt=dt)
@@ -123,7 +108,7 @@ def compare(
     duration: float = 30.0,
     seed: int = 0,
     backend: str = "python",
-    controllers=CONTROLLERS,
+    controllers=COMPARED,
     workers: int | None = None,
 ):
     """Every controller on one scenario (same seed); returns (metrics list, traces)."""

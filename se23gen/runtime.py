@@ -41,6 +41,7 @@ import numpy as np
 from se23gen import build
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers.base import Status, StepInfo
+from se23gen.controllers.registry import C_CONTROLLERS
 from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
@@ -56,8 +57,6 @@ __all__ = [
     "make_c_controller",
 ]
 
-#: Controllers with a C backend.
-C_CONTROLLERS = ("mpc", "mpc-paper", "lqr")
 #: The generated directory whose library carries the LQR law (and its limits).
 LQR_LIBRARY = "mpc"
 

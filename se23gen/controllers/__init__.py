@@ -21,10 +21,12 @@ from se23gen.controllers.base import RESET_AFTER_FAILS, Controller, InputLimits,
 from se23gen.controllers.lqr import DARELQR, TVLQR, check_reference_mass, dare
 from se23gen.controllers.mpc import SE23MPC, MPCConfig, default_config, paper_config
 from se23gen.controllers.piv import PIVController, PIVGains
+from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
 from se23gen.exceptions import ConfigError
 
 __all__ = [
     "CONTROLLERS",
+    "C_CONTROLLERS",
     "DARELQR",
     "MPCConfig",
     "PIVController",
@@ -42,8 +44,6 @@ __all__ = [
     "paper_config",
 ]
 
-#: Controller names accepted by :func:`make_controller` (the CLI's spelling).
-CONTROLLERS = ("lqr", "lqr-dare", "mpc", "mpc-paper", "pid")
 
 _MPC_FIELDS = {f.name for f in dataclasses.fields(MPCConfig)}
 

@@ -400,6 +400,17 @@ def realistic(**overrides: Any) -> Scenario:
     return base.replace(**overrides) if overrides else base
 
 
+#: Named scenarios (the CLI's ``--scenario`` spelling); the one registry.
+SCENARIOS = {"paper": paper, "realistic": realistic}
+
+
+def make(name: str) -> Scenario:
+    """The named scenario with its defaults; ConfigError for an unknown name."""
+    if name not in SCENARIOS:
+        raise ConfigError("scenario", f"one of {', '.join(SCENARIOS)}", name)
+    return SCENARIOS[name]()
+
+
 #: Ranges of the Monte Carlo draws.
 MC_POS_RADIUS_M = 1.0
 MC_ATT_MAX_RAD = 0.5 * math.pi
