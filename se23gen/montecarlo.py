@@ -40,8 +40,8 @@ class RunSpec:
 
 def run_one(spec: RunSpec) -> dict:
     """One seeded Monte-Carlo run; a top-level function so that it pickles."""
-    from se23gen.sim import scenarios
     from se23gen.runs import run_named
+    from se23gen.sim import scenarios
 
     rng = np.random.default_rng(spec.seed)
     scenario = scenarios.montecarlo_sample(rng, base=scenarios.paper())
