@@ -1,0 +1,182 @@
+"""Numpy twin of the generated stage-wise OCP QP solver (``templates/se23_ocp.c.j2``).
+
+The problem (N stages, x_k in R^nx, u_k in R^nu, x_0 given)::
+
+    min  sum_{k<N} [ 1/2 x_k'Q_k x_k + q_k'x_k + 1/2 u_k'R_k u_k + r_k'u_k ]
+           + 1/2 x_N'P x_N + p'x_N + sum_soft ( z_j s_j + 1/2 Z_j s_j^2 )
+    s.t. x_{k+1} = A_k x_k + B_k u_k + b_k,
+         lbu_k <= u_k <= ubu_k                               (hard box),
+         lc_j - s_j <= C_j x_k + D_j u_k <= uc_j + s_j        (general, k = 0..N),
+         s_j = 0 (hard rows),  s_j >= 0 (soft rows)
+
+(k = 0 rows constrain u_0 only, since x_0 is given; the terminal rows have no
+D.  lc_j = -inf / uc_j = +inf drop a side.)  Q_k, P positive semidefinite,
+R_k positive definite, all read through their lower triangle; a soft row
+needs z_j >= 0 and Z_j > 0.  z_j is an exact L1 penalty: once it exceeds the
+row's multiplier in the hard problem, the soft row is met exactly whenever
+the hard one can be.
+
+The algorithm: a dual active-set method on the Riccati recursion
+------------------------------------------------------------------
+Goldfarb-Idnani's dual method over y = (u, s) (the states are the Riccati
+recursion's business), written so that every iterate is computed afresh from
+the working set W (residual form, no accumulated updates):
+
+* the **equality-constrained problem EQP(W)** is the LQ problem with
+  - the box rows in W eliminated: those inputs sit exactly on their bound and
+    the Riccati recursion runs on the free inputs of each stage;
+  - the *penalised* soft rows (c-side in W, slack free) folded into the stage
+    cost as ``z h + 1/2 Z h^2``, h = sigma (c - beta) (Q, S, R, q, r change at
+    that stage);
+  - the remaining rows of W (hard rows and soft rows at their bound with the
+    slack fixed at 0: the set E) imposed through a **Schur complement**
+    S_EE = G K^-1 G' built from backward sweeps of the Riccati factors: row e
+    at stage k_e gives l~_k^(e) = Ls_k^-1 l_k^(e) for k <= k_e and
+    S_ef = sum_k l~_k^(e) . l~_k^(f) (the curvature of the value function in
+    the multipliers).
+  The Riccati factors are kept per stage and recomputed only from the highest
+  stage whose box / penalty set changed downwards (a change at stage k leaves
+  stages > k alone).
+* the method starts from the unconstrained minimiser (W = {} cold: **one
+  Riccati pass; if it meets every row it is optimal, KKT-exact**) or from the
+  shifted working set of the previous solve (warm), made dual feasible by
+  dropping rows with a multiplier of the wrong sign (rounds of drops);
+* a pass: if every row outside W is met (within tau), the point is optimal.
+  Otherwise the most violated row p (largest violation / ||(C_j, D_j)||, box
+  rows by 1; first in stage order on ties) becomes *pending*: its multiplier
+  lam_p grows from 0 while W stays satisfied.  The primal direction and the
+  multiplier rates of W come from the same machinery (a sweep of p, the Schur
+  complement, one homogeneous pass); the step is the smaller of the full step
+  (p met with equality: it joins W) and the first multiplier of W reaching 0
+  (that row leaves W: a partial step, p stays pending).  When p depends
+  linearly on W (its Schur pivot <= DEP_FACTOR eps S_pp) only the partial step
+  exists; with no row to drop the hard rows are **infeasible** (status
+  INFEASIBLE, certified by the dual ray).  Each step is one *iteration*.
+
+Soft rows in the working set: each has a c-side (``cstate`` -1 / +1 at lc /
+uc) and a slack bound s >= 0.  0 = inactive (slack bound in W), +-1 = at the
+bound (both in W: an equality of E, multiplier lam in [0, z]), +-2 =
+penalised (c-side in W, slack free, s = h > 0, lam = z + Z s: in the Riccati
+cost), 3 = transient (neither; s = -z/Z, left at once by adding the slack
+bound).  The slack bound of a row at its bound leaves W when lam reaches z
+(+-1 -> +-2); adding it back is the step +-2 -> +-1.  Soft rows never make
+the problem infeasible (the slack bound always has a multiplier to give up).
+
+Tolerances (eps of the scalar type, scale-relative): a box row is violated
+when sigma (u - bound) > TOL_FACTOR eps (|bound| + |u|), a general row when
+sigma (c - beta) - s > TOL_FACTOR eps (|beta| + |C||x| + |D||u| + |s|); a
+multiplier is of the wrong sign (warm start) below -TOL_FACTOR eps max|lam|;
+a multiplier rate blocks a step only below -TOL_FACTOR eps times the size of
+the direction's forcing (||a_p|| + sum |dlam_e| ||a_e||: smaller rates are the
+round-off of a zero rate); the pending row depends on W when its Schur pivot
+is <= DEP_FACTOR eps times the larger of S_pp and its uncancelled size (the
+sweep's sum of (||B_k|| ||p_k+1||)^2 / min Ls_ii^2), and then it does not move
+the primal iterate (its direction is round-off, which lam_p would amplify);
+a Riccati pivot L_jj^2 <= PIVOT_FACTOR eps M_jj fails (R + B'PB not positive
+definite on the free inputs: SOLVER_FAILED).
+
+Termination: the dual objective never decreases and strictly increases with
+each full step; between full steps at most |W| rows leave.  ``max_iter``
+caps the steps: MAX_ITER returns the current (dual) iterate's inputs clipped
+to the box, with x simulated from them (a dual method's iterate meets W but
+not necessarily the other rows).
+
+Warm start: :class:`WorkingSet` keeps the box states, the row states and the
+solution; :func:`shift` moves them one stage ahead (stage k takes stage k+1,
+the last stage repeats; terminal rows keep theirs; transient rows become
+inactive).
+
+Statuses are the C codes (``se23_types.h``): OK = 0, MAX_ITER = 1,
+INVALID_INPUT = 2 (a non-finite entry -- lc / uc may be -inf / +inf --, lbu >
+ubu, lc > uc, lc = +inf, uc = -inf, a soft row with z < 0 or Z <= 0,
+max_iter < 0), SOLVER_FAILED = 3 (a bad Riccati pivot; more than
+``max_active`` rows in E; u = clip(0), the working set turns cold), INFEASIBLE =
+4 (hard rows that cannot be met; u = the iterate's inputs clipped).  u is
+always finite and within [lbu, ubu] (INVALID_INPUT: clip(0) where the box is
+valid, else a finite bound, else 0; x = 0).
+
+The C (``se23_ocp.c``) runs the same decisions (same working sets and
+iteration counts); its Riccati kernels are generated for the known sparsity
+of A_k, B_k (:mod:`se23gen.ocp_codegen`), so results agree to round-off, not
+bitwise.
+
+Measurements (``tests/ocp_callgrind.py``; callgrind instructions per solve,
+gcc 12 -O2, the project's ``mpc`` weights, nx = 12, nu = 4, Euler structure,
+closed loops of 40 steps on the circle, warm-started through shift; the
+condensed path is se23_mpc_condense + se23_qp_solve of the generated MPC at the
+same horizon, warm, on the same QPs).  Flops per stage: factorisation 2189
+(the dense 12 x 4 stage: 8628), pass 400, Schur sweep 208.
+
+==== ============================ ============ ============ ===========
+N    run                          this, cold   this, warm   condensed
+==== ============================ ============ ============ ===========
+10   quiet (no bound binds)           93 k          94 k        153 k
+20   quiet                           187 k         187 k        689 k
+50   quiet                           466 k         466 k      7 090 k
+100  quiet                           975 k         974 k     49 179 k
+10   box (thrust, rates saturate)  2 342 k         106 k        103 k
+20   box                           9 109 k         229 k        382 k
+50   box                          37 423 k         619 k      3 281 k
+100  box                         107 768 k       1 551 k     24 857 k
+10   box + xi_v rows (fixed)       4 287 k         290 k          -
+50   box + xi_v rows (fixed)     144 937 k       3 450 k          -
+100  box + xi_v rows (fixed)     664 291 k      78 932 k          -
+==== ============================ ============ ============ ===========
+
+(warm = mean over steps 2..40; the rows: soft, exact-penalty weight, xi_v <=
+xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N with the first step's xi_v(0);
+they bind over most of the horizon, with the bound moving along with xi_v(0)
+instead 8.0 M at N = 50.)  The cost
+of one pass is linear in N (quiet: 974 k / 466 k = 2.09 from N = 50 to 100);
+a warm step costs about one factorisation plus a few partial refactorisations
+(box: 0.5-0.7 working-set changes per step).  Two costs are not linear: a
+cold start with many bounds to add (one partial refactorisation per bound,
+O(N) bounds), and the Schur set: every factorisation change re-sweeps the m
+rows held as equalities and rebuilds S_EE, O(m N + m^2 N), so rows that bind
+over most of the horizon (m ~ N; the last three lines) cost O(N^2) and more
+per solve.  An interior-point method on the same kernels would pay one
+factorisation and two passes per iteration, ~10-12 iterations on these
+problems (Clarabel's counts at 1e-8: 7 quiet, 10.6 box, 12 rows at N = 50),
+about 6-7 M instructions per step at N = 50 for every run.
+"""
+
+# The rooms: problem (statuses, tolerances, OCPQP, objective, simulate), working_set
+# (WorkingSet, init_state, shift, OCPResult), solver (the method; solve).
+from se23gen.ocp_qp.problem import (
+    DEP_FACTOR,
+    EPS,
+    INFEASIBLE,
+    INVALID_INPUT,
+    MAX_ITER,
+    OCPQP,
+    OK,
+    PIVOT_FACTOR,
+    SOLVER_FAILED,
+    TOL_FACTOR,
+    default_max_iter,
+    objective,
+    simulate,
+)
+from se23gen.ocp_qp.solver import solve
+from se23gen.ocp_qp.working_set import OCPResult, WorkingSet, init_state, shift
+
+__all__ = [
+    "DEP_FACTOR",
+    "EPS",
+    "INFEASIBLE",
+    "INVALID_INPUT",
+    "MAX_ITER",
+    "OK",
+    "PIVOT_FACTOR",
+    "SOLVER_FAILED",
+    "TOL_FACTOR",
+    "OCPQP",
+    "OCPResult",
+    "WorkingSet",
+    "default_max_iter",
+    "init_state",
+    "objective",
+    "shift",
+    "simulate",
+    "solve",
+]
