@@ -2,7 +2,9 @@
 
 * :mod:`firmware_bridge.mavlink_io` -- links (pymavlink URLs), NED/FRD frames,
   the thrust map, parameters and modes, MAVLink 2 signing (with the guard
-  against pymavlink 2.4.50's timestamp-before-signature check);
+  against pymavlink 2.4.50's timestamp-before-signature check): the facade of
+  :mod:`firmware_bridge.wire`, one small module per concern (its docstring
+  maps each name to its module);
 * :mod:`firmware_bridge.safety` -- validation, staleness, the fallback ladder,
   setpoint limits, geofence, watchdog, the pre-arm parameter check;
 * :mod:`firmware_bridge.companion` -- the loop (``se23gen fly``,
