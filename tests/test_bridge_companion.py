@@ -407,7 +407,9 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
         assert comp.clock.spin_s == math.inf
         monkeypatch.setattr(time, "sleep", lambda s: pytest.fail("slept in --spin mode"))
         yields = []
-        monkeypatch.setattr(mio, "_yield", lambda: yields.append(1))  # (hands over the GIL)
+        # the spin hands over the GIL with _yield, in the module MonotonicClock lives in
+        clock_module = sys.modules[mio.MonotonicClock.__module__]
+        monkeypatch.setattr(clock_module, "_yield", lambda: yields.append(1))
         t = [1000.0]  # an injected clock: 0.1 ms per reading, so the count is exact
 
         def fake_monotonic():
