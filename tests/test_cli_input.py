@@ -207,6 +207,43 @@ def test_fly_and_sitl_defaults_come_from_their_config_dataclasses(capsys):
     assert f"(default: {SitlConfig().scenario})" in out
 
 
+def test_bench_and_sitl_link_help_read_their_defaults_from_the_dataclasses(capsys):
+    from firmware_bridge.sitl import SitlConfig
+    from se23gen.bench import BenchOptions
+
+    b = BenchOptions()
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    for text in (
+        f"closed-loop steps (default {b.steps})",
+        f"N values (default {','.join(str(h) for h in b.horizons)})",
+        f"packaged configs ({','.join(b.configs)}; or",
+        f"stops (default {b.row_budget_s:g}; 0 = all steps)",
+        f"install, s (default {b.peer_install_timeout_s:g})",
+        f"(default {b.work.name}/)",
+    ):
+        assert text in out, text
+    with pytest.raises(SystemExit):
+        main(["sitl", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"replaces the defaults {' and '.join(SitlConfig().urls)})" in out
+
+
+def test_options_not_given_are_the_dataclass_defaults(monkeypatch):
+    """What ``bench``, ``fly`` and ``sitl`` run with no options is their dataclass's default."""
+    from firmware_bridge import companion, sitl
+    from se23gen import bench
+
+    seen = []
+    monkeypatch.setattr(bench, "main", lambda opts, json_path: seen.append(opts) or 0)
+    monkeypatch.setattr(companion, "run_fly", lambda cfg: seen.append(cfg) or 0)
+    monkeypatch.setattr(sitl, "main_sitl", lambda cfg, **kw: seen.append(cfg) or 0)
+    for argv in (["bench"], ["fly"], ["sitl"]):
+        assert main(argv) == 0
+    assert seen == [bench.BenchOptions(), companion.FlyConfig(), sitl.SitlConfig()]
+
+
 # --------------------------------------------------------------------------------------
 # 7. one line instead of a traceback; 8. nonsense refused
 # --------------------------------------------------------------------------------------
