@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import casadi as ca
 import numpy as np
@@ -508,17 +507,18 @@ def test_zero_thrust_diverges_and_stops_early():
     assert m["diverged"] is True and m["bound_violations"] == len(res) - 1
 
 
-def test_runner_overhead_per_step():
-    """A 1000-step run with a constant controller: the runner's own cost per step."""
+def test_runner_records_one_row_and_one_step_time_per_step():
+    """A 2 s run at dt = 2 ms: 1000 rows, each with the controller's own step time.
+
+    (The runner's speed is the bench's business -- ``se23gen bench`` prints the
+    simulator's real-time factor -- not a timed unit test's.)"""
     sc = paper()
     ref = reference.circle()
     c = Constant([G, 0.0, 0.0, 0.0], n_stages=11)
-    simulate(c, ref, sc, 0.1, seed=0)  # warm the stepper cache
-    t0 = time.perf_counter()
     res = simulate(c, ref, sc, 2.0, seed=0)
-    per_step = (time.perf_counter() - t0 - res.step_time_s.sum()) / len(res)
     assert len(res) == 1000
-    assert per_step < 150e-6  # measured ~15-25 us; generous for loaded machines
+    assert res.step_time_s.shape == (1000,)
+    assert np.all(np.isfinite(res.step_time_s)) and np.all(res.step_time_s >= 0.0)
 
 
 # --------------------------------------------------------------------------------------
