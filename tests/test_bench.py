@@ -166,8 +166,8 @@ def test_a_wrong_solver_row_is_marked_wrong_and_daqp_is_not(qps):
     order = np.arange(len(q))
     right = bench.run_qp_solver(bench.DaqpQP(q), q, order, 0.0)
     wrong = bench.run_qp_solver(_OffByAPercent(q), q, order, 0.0)
-    r_right = bench._row_dict(right, 10, "mpc", Ustar, q)
-    r_wrong = bench._row_dict(wrong, 10, "mpc", Ustar, q)
+    r_right = bench.scored_row(right, 10, "mpc", Ustar, q)
+    r_wrong = bench.scored_row(wrong, 10, "mpc", Ustar, q)
     assert r_right["wrong"] is False and r_right["max_err"] <= bench.ERR_TOL
     assert r_wrong["wrong"] is True and r_wrong["wrong_steps"] == len(q)
     assert r_wrong["max_err"] == pytest.approx(0.01, rel=1e-6)
@@ -188,9 +188,9 @@ def test_du0_of_u_inverts_the_applied_input(qps):
 def test_peer_model_layout_is_the_python_model(qps):
     cfg, rec, _, _, _ = qps
     two = bench.Recording(rec.t[:2], rec.state[:2], rec.window[:2], rec.dt[:2])
-    p, mode, consts = bench._stage_params(cfg, two)
+    p, mode, consts = bench.stage_params(cfg, two)
     assert mode == "euler" and p.shape == (2, cfg.mpc.horizon, 27)
-    assert bench._check_model_layout(cfg, rec, p, mode, consts) <= 1e-12
+    assert bench.check_model_layout(cfg, rec, p, mode, consts) <= 1e-12
 
 
 def test_a_peer_that_cannot_install_is_a_skipped_row(qps, tmp_path, monkeypatch):
@@ -200,7 +200,7 @@ def test_a_peer_that_cannot_install_is_a_skipped_row(qps, tmp_path, monkeypatch)
     assert py is None and "Python 2.1" in info["reason"]
     opts = bench.BenchOptions(steps=10, horizons=(10,), skip_peers=True, work=tmp_path)
     rows = bench.peer_rows(cfg, "mpc", rec, q, opts, {"acados": (py, info)}, "t")
-    assert rows == [bench._skipped("acados", 10, "mpc", info["reason"])]
+    assert rows == [bench.skipped_row("acados", 10, "mpc", info["reason"])]
 
 
 def test_spread_order_is_a_permutation_whose_prefixes_spread():
@@ -221,3 +221,80 @@ def test_options_are_validated():
     with pytest.raises(Se23genError, match="--configs"):
         bench.BenchOptions(configs=("nope",))
     assert main(["bench", "--horizons", "10,x"]) == 2
+
+
+# --------------------------------------------------------------------------------------
+# The registries: rows are added in one place
+# --------------------------------------------------------------------------------------
+
+
+def test_the_registries_give_the_table_order_and_find_their_files():
+    assert bench.ROW_NAMES == (
+        "generated_c", "generated_ctypes", "generated_qp_only", "python_reference",
+        "clarabel", "osqp", "daqp", "qpoases", "qrqp", "qrqp_codegen", "acados", "tinympc",
+    )  # fmt: skip
+    from se23gen.bench import peers, steps
+
+    for peer in bench.PEER_ROWS:
+        assert peer.env in bench.PEERS and (peers.PEERS_DIR / peer.script).is_file(), peer.name
+    assert steps.HARNESS_SOURCE.is_file() and steps.HARNESS_SOURCE.suffix == ".c"
+
+
+class _NoSetUp:
+    def __init__(self, *_a):
+        raise RuntimeError("not installed here")
+
+
+def test_a_qp_row_that_cannot_be_set_up_is_skipped_unless_required(qps, monkeypatch):
+    from se23gen.bench import runner, solvers
+    from se23gen.bench.recording import active_bound_set
+
+    cfg, rec, q, _, lib_dir = qps
+    ctx = solvers.SolverContext(cfg=cfg, lib_dir=lib_dir, sizes={}, rec=rec, work=None)
+    aq, _idx, _scale = active_bound_set(q, 5)
+    registry = (
+        solvers.QPRow("daqp", lambda c, qq: bench.DaqpQP(qq), required=True),
+        solvers.QPRow("absent", lambda c, qq: _NoSetUp()),
+    )
+    monkeypatch.setattr(runner, "QP_ROWS", registry)
+    rows = runner._qp_rows(ctx, q, aq, 0.0, 10, "mpc", "t")
+    assert [r.name if isinstance(r, bench.RowData) else r["name"] for r in rows] == [
+        "daqp",
+        "absent",
+    ]
+    assert rows[0].U.shape == (len(q), q.n) and rows[0].U_active.shape == (len(aq), q.n)
+    assert rows[1] == bench.skipped_row("absent", 10, "mpc", "set-up failed: not installed here")
+    monkeypatch.setattr(runner, "QP_ROWS", (solvers.QPRow("absent", registry[1].make, True),))
+    with pytest.raises(RuntimeError, match="not installed here"):
+        runner._qp_rows(ctx, q, aq, 0.0, 10, "mpc", "t")
+
+
+def test_each_peer_gets_the_common_inputs_and_its_own(qps, tmp_path, monkeypatch):
+    from se23gen.bench.peers import rows as peer_rows_mod
+    from se23gen.bench.recording import active_bound_set
+
+    cfg, rec, q, _, _ = qps
+    aq, a_idx, _ = active_bound_set(q, 4)
+    given = {}
+
+    def fake_run_peer(peer, python, inputs, work, tag, timeout_s):
+        given[peer.name] = inputs
+        K, m = inputs["lb"].shape
+        res = {"U": np.zeros((K, m)), "time_us": np.ones(K), "meta": np.array('{"v": 1}')}
+        res.update(qp_iter=np.ones(K), status=np.zeros(K), wall_us=np.full(K, 3.0))
+        res.update(iterations=np.ones(K), solved=np.ones(K), U_active=np.zeros((len(aq), m)))
+        return res, ""
+
+    monkeypatch.setattr(peer_rows_mod, "run_peer", fake_run_peer)
+    opts = bench.BenchOptions(steps=10, horizons=(10,), skip_peers=True, work=tmp_path)
+    envs = {"acados": ("py-a", {"package": "a"}), "tinympc": ("py-t", {"package": "t"})}
+    rows = bench.peer_rows(cfg, "mpc", rec, q, opts, envs, "t", (aq, a_idx))
+    common = {"N", "Q", "R", "xi0", "lb", "ub", "budget_s", "active_xi0", "active_lb", "active_ub"}
+    assert set(given["acados"]) == common | {"nx", "h", "mode", "P", "p", "consts", "active_p"}
+    assert set(given["tinympc"]) == common | {"A", "B"}
+    assert given["acados"]["active_p"].shape[0] == len(aq)
+    acados, tiny = rows
+    assert (acados.name, tiny.name) == ("acados", "tinympc")
+    assert list(acados.extra) == ["wall_us_median", "peer"] and list(tiny.extra) == ["peer"]
+    assert acados.extra["peer"] == {"v": 1, "env": {"package": "a"}}
+    assert acados.solver_ok.all() and tiny.solver_ok.all() and tiny.U_active.shape[0] == len(aq)

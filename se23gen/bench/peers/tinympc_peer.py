@@ -1,6 +1,6 @@
 """TinyMPC peer of ``se23gen bench``: the MPC problem by TinyMPC's ADMM (PyPI ``tinympc``).
 
-Run by :mod:`se23gen.bench` as a subprocess inside its own virtual
+Run by :mod:`se23gen.bench.peers` as a subprocess inside its own virtual
 environment (``.bench/venv-tinympc``: tinympc pins scipy < 1.12 and so an old
 numpy); imports only numpy, the standard library and tinympc.
 

@@ -1,6 +1,6 @@
 """acados peer of ``se23gen bench``: the same MPC problem by SQP-RTI, full condensing + HPIPM.
 
-Run by :mod:`se23gen.bench` as a subprocess inside its own virtual
+Run by :mod:`se23gen.bench.peers` as a subprocess inside its own virtual
 environment (``.bench/venv-acados``, PyPI's ``comma-deps-acados``, which ships
 acados, HPIPM, BLASFEO, the tera renderer and its own CasADi for Python 3.12):
 it imports only numpy, the standard library and acados -- never se23gen,

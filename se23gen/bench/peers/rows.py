@@ -1,0 +1,251 @@
+"""The peer rows: what each peer script is given, how it is run, and the row it makes.
+
+A peer row is a :class:`Peer`: the environment it runs in (a key of
+:data:`~se23gen.bench.peers.environments.PEERS`), its script beside this file,
+the inputs it adds to the common ones (:meth:`Peer.inputs`; raising
+:class:`PeerSkip` makes it a skipped row), and how its outputs read as a
+:class:`~se23gen.bench.timing.RowData`.  :data:`PEER_ROWS` lists them in
+table order; :func:`peer_rows` runs those whose environment was asked for.
+
+Every peer is given, per recorded step, ``N``, the weights ``Q`` and ``R``
+(diagonals), ``xi0``, ``lb`` / ``ub`` (K, 4N), ``budget_s`` (the row budget),
+and with active-bound QPs ``active_xi0``, ``active_lb``, ``active_ub``; it
+writes ``U``, ``time_us``, ``meta`` (JSON text) and ``U_active`` back
+(:func:`run_peer`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from se23gen.bench.options import log
+from se23gen.bench.peers.environments import run_limited
+from se23gen.bench.peers.stage_data import check_model_layout, stage_params, terminal_cost
+from se23gen.bench.recording import QPSet, Recording
+from se23gen.bench.scoring import skipped_row
+from se23gen.bench.timing import RowData
+
+#: The folder of the peer scripts.
+PEERS_DIR = Path(__file__).resolve().parent
+
+
+class PeerSkip(Exception):
+    """A peer row that cannot run on this problem; the message is the reason."""
+
+
+@dataclass
+class PeerProblem:
+    """What a peer's inputs are made from: one (config, N)'s recording and QPs."""
+
+    cfg: object
+    rec: Recording
+    qps: QPSet
+    active_qps: QPSet | None = None
+    active_idx: np.ndarray | None = None
+
+    @property
+    def has_active(self) -> bool:
+        return self.active_qps is not None and len(self.active_qps) > 0
+
+    def common_inputs(self, budget_s: float) -> dict:
+        """The inputs every peer is given (see the module docstring)."""
+        mc, q = self.cfg.mpc, self.qps
+        inputs = {
+            "N": mc.horizon,
+            "Q": np.asarray(mc.Q, float),
+            "R": np.asarray(mc.R, float),
+            "xi0": q.xi0,
+            "lb": q.lb,
+            "ub": q.ub,
+            "budget_s": budget_s,
+        }
+        if self.has_active:
+            aq = self.active_qps
+            inputs.update(active_xi0=aq.xi0, active_lb=aq.lb, active_ub=aq.ub)
+        return inputs
+
+
+class Peer:
+    """One peer row (subclass it, or instantiate with other settings, to add one)."""
+
+    name = ""  # the row's name (and its run directory .bench/peers/NAME-TAG)
+    env = ""  # the key of PEERS: the virtual environment the script runs in
+    script = ""  # the script, in PEERS_DIR
+    label = ""  # how the progress log names it
+    timing = ""
+    note = ""
+    iterations_key = "iterations"  # the output holding each step's iteration count
+
+    def inputs(self, problem: PeerProblem) -> dict:
+        """The inputs this peer adds to the common ones (raise PeerSkip to skip it)."""
+        return {}
+
+    def args(self, run_dir: Path) -> list:
+        """Command-line arguments after ``--input IN --output OUT``."""
+        return []
+
+    def solver_ok(self, res: dict) -> np.ndarray:
+        """The peer solver's own success flag per step."""
+        raise NotImplementedError
+
+    def extra(self, res: dict) -> dict:
+        """Fields of the JSON row beyond the common ones (before ``peer``)."""
+        return {}
+
+    def row(self, res: dict, env_info: dict) -> RowData:
+        meta = json.loads(str(res["meta"]))
+        k = res["U"].shape[0]
+        return RowData(
+            name=self.name,
+            idx=np.arange(k),
+            times_us=res["time_us"],
+            U=res["U"],
+            iterations=res[self.iterations_key],
+            solver_ok=self.solver_ok(res),
+            timing=self.timing,
+            note=self.note,
+            extra={**self.extra(res), "peer": {**meta, "env": env_info}},
+            U_active=res.get("U_active"),
+        )
+
+
+class AcadosPeer(Peer):
+    """acados: SQP-RTI, full condensing + HPIPM, on the LTV error model with the stage
+    blocks as parameters; timed by acados' own ``time_tot``."""
+
+    name = "acados"
+    env = "acados"
+    script = "acados_peer.py"
+    label = "acados (SQP-RTI, FULL_CONDENSING_HPIPM)"
+    timing = "acados get_stats('time_tot') of each SQP-RTI solve"
+    note = "LTV error model as DISCRETE dynamics, stage blocks as parameters"
+    iterations_key = "qp_iter"
+
+    def inputs(self, problem: PeerProblem) -> dict:
+        cfg, rec = problem.cfg, problem.rec
+        p, mode, consts = stage_params(cfg, rec)
+        worst = check_model_layout(cfg, rec, p, mode, consts)
+        if worst > 1e-12:
+            raise PeerSkip(f"model layout check failed ({worst:.2e})")
+        inputs = {
+            "nx": cfg.nx,
+            "h": cfg.mpc.step,
+            "mode": mode,
+            "P": terminal_cost(cfg),
+            "p": p,
+            "consts": json.dumps(consts),
+        }
+        if problem.has_active:
+            inputs["active_p"] = p[problem.active_idx]
+        return inputs
+
+    def args(self, run_dir: Path) -> list:
+        return ["--workdir", run_dir / "acados"]
+
+    def solver_ok(self, res: dict) -> np.ndarray:
+        return res["status"] == 0
+
+    def extra(self, res: dict) -> dict:
+        return {"wall_us_median": float(np.median(res["wall_us"]))}
+
+
+class TinympcPeer(Peer):
+    """TinyMPC: ADMM on the LTI hover-stage model, the per-step xi_0 and input box."""
+
+    name = "tinympc"
+    env = "tinympc"
+    script = "tinympc_peer.py"
+    label = "tinympc"
+    timing = "the pybind solve() call of TinyMPC"
+    note = "LTI hover-stage model (TinyMPC takes no time-varying A_k, B_k), default settings"
+
+    def inputs(self, problem: PeerProblem) -> dict:
+        from se23gen.controllers.lqr import hover_stage, stage_models
+
+        cfg = problem.cfg
+        mc = cfg.mpc
+        As, Bs = stage_models(
+            hover_stage(cfg.params),
+            cfg.params,
+            model_drag=mc.model_drag,
+            integral=mc.integral,
+            c1=mc.c1,
+            h=mc.step,
+            method=mc.discretization,
+        )
+        return {"A": As[0], "B": Bs[0]}
+
+    def solver_ok(self, res: dict) -> np.ndarray:
+        return res["solved"] == 1
+
+
+#: The peer rows, in table order.
+PEER_ROWS: tuple[Peer, ...] = (AcadosPeer(), TinympcPeer())
+
+
+def run_peer(
+    peer: Peer, python: str, inputs: dict, work: Path, tag: str, timeout_s: float
+) -> tuple[dict | None, str]:
+    """Run a peer script on ``inputs`` in its venv: (outputs, '') or (None, reason)."""
+    name = peer.name
+    d = Path(work) / "peers" / f"{name}-{tag}"
+    d.mkdir(parents=True, exist_ok=True)
+    inp, out, log_path = d / "in.npz", d / "out.npz", d / "run.log"
+    np.savez(inp, **inputs)
+    if out.exists():
+        out.unlink()
+    log_path.write_text("")
+    cmd = [python, PEERS_DIR / peer.script, "--input", inp, "--output", out, *peer.args(d)]
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    rc, tail = run_limited(cmd, timeout_s, log_path, cwd=d, env=env)
+    if rc is None:
+        return None, f"{name} peer exceeded the {timeout_s:g} s limit"
+    if rc != 0 or not out.is_file():
+        return None, f"{name} peer failed (exit {rc}): {tail}"
+    with np.load(out, allow_pickle=False) as z:
+        res = {k: z[k] for k in z.files}
+    out.unlink()
+    inp.unlink()  # kept (with run.log) when the peer fails, to rerun it by hand
+    return res, ""
+
+
+def peer_rows(
+    cfg,
+    config: str,
+    rec: Recording,
+    qps: QPSet,
+    opts,
+    envs: dict,
+    tag: str,
+    active=None,
+) -> list[RowData | dict]:
+    """The peer rows of one (config, N) whose environment is in ``envs`` (name ->
+    (python or None, info)): RowData, or a skipped dict.  ``active``: (QPs, idx)."""
+    N = cfg.mpc.horizon
+    aq, a_idx = active if active is not None else (None, None)
+    problem = PeerProblem(cfg, rec, qps, aq, a_idx)
+    out: list = []
+    for peer in PEER_ROWS:
+        if peer.env not in envs:
+            continue
+        py, info = envs[peer.env]
+        if py is None:
+            out.append(skipped_row(peer.name, N, config, info["reason"]))
+            continue
+        try:
+            inputs = {**problem.common_inputs(opts.row_budget_s), **peer.inputs(problem)}
+        except PeerSkip as why:
+            out.append(skipped_row(peer.name, N, config, str(why)))
+            continue
+        log(f"{tag}: {peer.label} in {py}")
+        res, why = run_peer(peer, py, inputs, opts.work, tag, opts.peer_run_timeout_s)
+        if res is None:
+            out.append(skipped_row(peer.name, N, config, why))
+        else:
+            out.append(peer.row(res, info))
+    return out

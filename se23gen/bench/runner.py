@@ -1,0 +1,246 @@
+"""The orchestration of ``se23gen bench``: every row of one (config, N), the whole run, main.
+
+:func:`bench_one` does, for one configuration at horizon N: the generated code
+(:mod:`~se23gen.bench.library`), the closed-loop recording
+(:mod:`~se23gen.bench.recording`), the rows of the whole step and the QPs the
+step built (:mod:`~se23gen.bench.steps`), the QP-level rows of
+:data:`~se23gen.bench.solvers.QP_ROWS` on those QPs and on the active-bound
+set, the peer rows (:mod:`~se23gen.bench.peers`), then the tight reference
+and every row's score (:mod:`~se23gen.bench.scoring`).  :func:`run` sets up
+the peers' environments, calls it for every (config, N), adds the real-time
+measurements (:mod:`~se23gen.bench.realtime`) and assembles the JSON document
+(:mod:`~se23gen.bench.table`); :func:`main` prints the table and writes the JSON.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from se23gen import __version__
+from se23gen.bench.library import library_dir
+from se23gen.bench.options import BenchOptions, log
+from se23gen.bench.peers import PEER_ROWS, PEERS, ensure_peer_env, peer_rows
+from se23gen.bench.realtime import realtime_factor, sim_subprocess
+from se23gen.bench.recording import (
+    QPSet,
+    Recording,
+    active_bound_set,
+    du0_of_u,
+    extract_qps,
+    record_closed_loop,
+)
+from se23gen.bench.scoring import (
+    active_bounds_entry,
+    reference_solutions,
+    scored_row,
+    skipped_row,
+)
+from se23gen.bench.solvers import QP_ROWS, SolverContext
+from se23gen.bench.steps import checked_harness, harness_row, run_harness, time_ctypes
+from se23gen.bench.table import machine, print_table, settings, targets, write_json
+from se23gen.bench.timing import RowData, quiet_stdout, run_qp_solver, spread_order
+
+#: Row names of the JSON, in table order: the whole step from C and through ctypes,
+#: the QP-level rows, the peers.
+ROW_NAMES = (
+    "generated_c",
+    "generated_ctypes",
+    *(row.name for row in QP_ROWS),
+    *(peer.name for peer in PEER_ROWS),
+)
+#: The rows whose answers seed the certified polish of the reference (the last one
+#: present wins: DAQP's answer where both exist).
+SEED_ROWS = ("generated_qp_only", "daqp")
+
+
+def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
+    """([generated_c, generated_ctypes], the library's sizes, the QPs the step built).
+
+    Both rows are compared by du_0, which needs the QPs' rate boxes; their extras
+    check that the replays agree (the harness with ctypes, ctypes with the QP replay)."""
+    exe, sizes = checked_harness(lib_dir, N, opts.work, tag)
+    log(f"{tag}: generated_c (C harness), generated_ctypes")
+    hr = run_harness(exe, rec, opts.work, tag)
+    c_row = harness_row(hr)
+    ctypes_row = time_ctypes(lib_dir, rec)
+    qps, u_step = extract_qps(lib_dir, rec)
+    du0_step = du0_of_u(u_step, rec, qps)
+    c_row.U = du0_of_u(hr["u"], rec, qps)
+    c_row.extra["max_abs_u_vs_ctypes"] = float(np.max(np.abs(hr["u"] - ctypes_row.U)))
+    ctypes_row.U = du0_of_u(ctypes_row.U, rec, qps)
+    ctypes_row.extra["max_abs_u_vs_qp_replay"] = float(np.max(np.abs(du0_step - ctypes_row.U)))
+    return [c_row, ctypes_row], sizes, qps
+
+
+def _qp_rows(
+    ctx: SolverContext, qps: QPSet, aq: QPSet, budget_s: float, N: int, config: str, tag: str
+) -> list[RowData | dict]:
+    """Every row of QP_ROWS on the run's QPs (timed) and the active-bound QPs (untimed)."""
+    warm_order = np.arange(len(qps))
+    cold_order = spread_order(len(qps))
+    out: list[RowData | dict] = []
+    for row in QP_ROWS:
+        try:
+            with quiet_stdout():
+                solver = row.make(ctx, qps)
+        except Exception as exc:  # noqa: BLE001 - a solver that cannot be set up is a skip
+            if row.required:
+                raise
+            out.append(skipped_row(row.name, N, config, f"set-up failed: {exc}"))
+            continue
+        log(f"{tag}: {row.name}")
+        order = warm_order if solver.warm else cold_order
+        with quiet_stdout():
+            rd = run_qp_solver(solver, qps, order, budget_s)
+            if row.active_bounds and len(aq):
+                # a fresh instance on the active-bound QPs (in order, no budget)
+                rd.U_active = run_qp_solver(row.make(ctx, aq), aq, np.arange(len(aq)), 0.0).U
+        out.append(rd)
+    return out
+
+
+def _references(qps: QPSet, aq: QPSet, a_scale, by_name: dict, opts: BenchOptions, tag: str):
+    """(U*, its info, U* of the active-bound QPs, its info) -- the last two None without
+    active-bound QPs."""
+    K = len(qps)
+    seeds = np.full((K, qps.n), np.nan)
+    for src in SEED_ROWS:
+        rd = by_name.get(src)
+        if rd is not None:
+            seeds[rd.idx] = rd.U
+    log(f"{tag}: tight reference of {K} QPs")
+    Ustar, ref_info = reference_solutions(qps, seeds, opts.reference_budget_s, opts.workers)
+    if not len(aq):
+        return Ustar, ref_info, None, None
+    log(f"{tag}: tight reference of {len(aq)} active-bound QPs")
+    a_seeds = None
+    for src in SEED_ROWS:
+        rd = by_name.get(src)
+        if rd is not None and rd.U_active is not None:
+            a_seeds = rd.U_active
+    Ua, a_ref = reference_solutions(aq, a_seeds, opts.reference_budget_s, opts.workers)
+    a_ref["scale_min"] = float(np.min(a_scale))
+    a_ref["scale_max"] = float(np.max(a_scale))
+    return Ustar, ref_info, Ua, a_ref
+
+
+def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, Ua, aq: QPSet, a_ref) -> list:
+    """The JSON rows, scored, with their speed-up over the Python reference, in table order."""
+    out = []
+    for r in rows:
+        if isinstance(r, dict):
+            out.append(r)
+            continue
+        row = scored_row(r, N, config, Ustar, qps)
+        if r.U_active is not None and a_ref is not None:
+            row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq)
+        out.append(row)
+    by = {r["name"]: r for r in out}
+    py_med = (by.get("python_reference") or {}).get("median_us")
+    for r in out:
+        if r.get("median_us") and py_med:
+            r["speedup_vs_python"] = py_med / r["median_us"]
+    order = {n: i for i, n in enumerate(ROW_NAMES)}
+    out.sort(key=lambda r: order.get(r["name"], 99))
+    return out
+
+
+def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list[dict], dict]:
+    """Every row of one configuration at horizon N; (rows, info)."""
+    from se23gen import build
+
+    tag = f"{config}-n{N}"
+    t_start = time.perf_counter()
+    lib_dir, cfg, origin = library_dir(config, N, opts.work)
+    build.ensure_built(lib_dir)
+    log(f"{tag}: {origin}; recording {opts.steps} closed-loop steps")
+    rec = record_closed_loop(lib_dir, opts.steps, opts.seed)
+    rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
+    aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
+    ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
+    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag)
+    if envs:
+        rows += peer_rows(cfg, config, rec, qps, opts, envs, tag, (aq, a_idx))
+    by_name = {r.name: r for r in rows if isinstance(r, RowData)}
+    Ustar, ref_info, Ua, a_ref = _references(qps, aq, a_scale, by_name, opts, tag)
+    out = _scored_rows(rows, N, config, Ustar, qps, Ua, aq, a_ref)
+    info = {
+        "config": config,
+        "N": N,
+        "library": origin,
+        "steps_recorded": len(rec),
+        "reference": ref_info,
+        "active_bound_qps": a_ref,
+        "wall_s": time.perf_counter() - t_start,
+    }
+    return out, info
+
+
+def _peer_environments(opts: BenchOptions) -> tuple[dict, dict]:
+    """(envs: name -> (python or None, info), the document's ``peers``)."""
+    if opts.skip_peers:
+        peers_info = {n: {"status": "skipped", "reason": "--skip-peers"} for n in PEERS}
+        envs = {n: (None, {"reason": "--skip-peers"}) for n in PEERS}
+        return envs, peers_info
+    envs: dict = {}
+    peers_info: dict = {}
+    for name in PEERS:
+        log(f"peer environment {name} (install limit {opts.peer_install_timeout_s:g} s)")
+        py, info = ensure_peer_env(name, opts.work, opts.peer_install_timeout_s)
+        envs[name] = (py, info)
+        peers_info[name] = {"status": "ok" if py else "skipped", **info}
+        if py is None:
+            log(f"{name}: skipped: {info['reason']}")
+    return envs, peers_info
+
+
+def _add_realtime(doc: dict, opts: BenchOptions) -> None:
+    """The document's ``realtime_factor``, ``realtime`` and ``sim_subprocess``."""
+    if opts.realtime_duration_s > 0:
+        log(f"real-time factor: {opts.realtime_duration_s:g} s paper circle, C backend")
+        rt = realtime_factor(opts.realtime_duration_s, opts.seed, opts.work)
+        doc["realtime_factor"] = rt["realtime_factor"]
+        doc["realtime"] = rt
+    else:
+        doc["realtime_factor"] = None
+    if opts.sim_duration_s > 0:
+        log(f"se23gen sim --backend c --duration {opts.sim_duration_s:g} as a subprocess")
+        doc["sim_subprocess"] = sim_subprocess(opts.sim_duration_s)
+
+
+def run(opts: BenchOptions) -> dict:
+    """The whole benchmark; returns the JSON document."""
+    t0 = time.perf_counter()
+    opts.work.mkdir(parents=True, exist_ok=True)
+    load0 = os.getloadavg()
+    envs, peers_info = _peer_environments(opts)
+    results: list[dict] = []
+    runs: list[dict] = []
+    for config in opts.configs:
+        for N in opts.horizons:
+            rows, info = bench_one(config, N, opts, envs)
+            results.extend(rows)
+            runs.append(info)
+    doc: dict = {"results": results}
+    _add_realtime(doc, opts)
+    doc["targets"] = targets(results, doc)
+    doc["peers"] = peers_info
+    doc["runs"] = runs
+    doc["settings"] = settings(opts)
+    doc["machine"] = {**machine(), "loadavg_start": load0, "loadavg_end": os.getloadavg()}
+    doc["se23gen"] = __version__
+    doc["wall_s"] = time.perf_counter() - t0
+    return doc
+
+
+def main(argv_opts: BenchOptions, json_path: str | None = None) -> int:
+    """Run, print the table, write the JSON; 0 (the numbers are reported, not asserted)."""
+    doc = run(argv_opts)
+    print_table(doc)
+    if json_path:
+        p = write_json(doc, json_path)
+        print(f"wrote {p}")
+    return 0

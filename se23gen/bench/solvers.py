@@ -1,0 +1,388 @@
+"""The QP-level rows: adapters of the condensed box QP solvers, and their registry.
+
+Every adapter solves the same condensed QPs (H and f change every step) that
+the generated step built (:mod:`se23gen.bench.recording`), timed by
+:func:`se23gen.bench.timing.run_qp_solver` (see there for the adapter
+interface):
+
+* ``generated_qp_only`` -- ``se23_qp_shift`` + ``se23_qp_solve`` of the same
+  library, called through ctypes, warm-started as in the step;
+* ``clarabel`` (default settings, cold: it has no warm start);
+* ``osqp`` (default settings, warm: ``update(Px, q, l, u)``);
+* ``daqp`` (``daqp.Model``: ``update(H, f, bounds)`` + ``solve``, warm from its
+  last working set);
+* ``qpoases`` and ``qrqp`` through CasADi's ``conic`` interface (arguments
+  converted to DM outside the timed call);
+* ``qrqp_codegen`` -- the same qrqp conic generated to C by CasADi, compiled
+  ``-O2`` and called through ctypes.
+
+:data:`QP_ROWS` lists them in table order, with ``python_reference``
+(:class:`se23gen.bench.steps.PythonReference`, the same interface on the
+recorded inputs).  A row's factory gets a :class:`SolverContext` and the
+:class:`~se23gen.bench.recording.QPSet` it is to solve (the run's, or the
+active-bound set, for which a fresh instance is made).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import subprocess
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from se23gen.bench.recording import QPSet, Recording
+from se23gen.bench.steps import PythonReference
+from se23gen.bench.timing import quiet_stdout
+from se23gen.exceptions import Se23genError
+
+
+class GeneratedQP:
+    """se23_qp_shift + se23_qp_solve of the generated library, through ctypes."""
+
+    name = "generated_qp_only"
+    warm = True
+    note = "warm as in the step: se23_qp_shift by one stage, then solve"
+    timing = "ctypes se23_qp_shift + se23_qp_solve (pointers prepared outside the timed call)"
+
+    def __init__(self, lib_dir: Path, qp_workspace_bytes: int, n: int, max_iter: int) -> None:
+        from se23gen import build
+
+        self.lib = ctypes.CDLL(str(build.library_path(lib_dir)))
+        vp = ctypes.c_void_p
+        self._init = self.lib.se23_qp_init
+        self._init.argtypes, self._init.restype = [vp], None
+        self._shift = self.lib.se23_qp_shift
+        self._shift.argtypes, self._shift.restype = [vp, ctypes.c_int], None
+        self._solve = self.lib.se23_qp_solve
+        self._solve.argtypes = [vp, vp, vp, vp, vp, vp, ctypes.c_int, ctypes.POINTER(ctypes.c_int)]
+        self._solve.restype = ctypes.c_int
+        self._ws_buf = ctypes.create_string_buffer(int(qp_workspace_bytes) + 64)
+        addr = ctypes.addressof(self._ws_buf)
+        self.ws = vp(addr + (-addr % 16))
+        self._init(self.ws)
+        self.U = np.zeros(n)
+        self.pU = vp(self.U.ctypes.data)
+        self.it = ctypes.c_int(0)
+        self.p_it = ctypes.pointer(self.it)
+        self.max_iter = int(max_iter)
+        self.first = True
+        self.status = -1
+
+    def prepare(self, qps: QPSet, i: int):
+        vp = ctypes.c_void_p
+        return (
+            vp(qps.H[i].ctypes.data),
+            vp(qps.g[i].ctypes.data),
+            vp(qps.lb[i].ctypes.data),
+            vp(qps.ub[i].ctypes.data),
+        )
+
+    def solve(self, a) -> None:
+        if not self.first:
+            self._shift(self.ws, 4)
+        self.first = False
+        self.status = self._solve(
+            self.ws, a[0], a[1], a[2], a[3], self.pU, self.max_iter, self.p_it
+        )
+
+    def result(self):
+        return self.U, self.status == 0, self.it.value
+
+
+class DaqpQP:
+    """daqp.Model: update(H, f, bounds) + solve, warm from its previous working set."""
+
+    name = "daqp"
+    warm = True
+    timing = "daqp.Model.update(H, f, bupper, blower) + solve()"
+
+    def __init__(self, qps: QPSet) -> None:
+        import daqp
+
+        n = qps.n
+        self.m = daqp.Model()
+        self.A = np.zeros((0, n))
+        flag = self.m.setup(qps.H[0], qps.g[0], self.A, qps.ub[0], qps.lb[0])
+        if isinstance(flag, tuple):
+            flag = flag[0]
+        if flag is not None and flag < 0:
+            raise Se23genError(f"daqp setup failed (exitflag {flag})")
+        self.out = None
+
+    def prepare(self, qps: QPSet, i: int):
+        return qps.H[i], qps.g[i], qps.ub[i], qps.lb[i]
+
+    def solve(self, a) -> None:
+        self.m.update(H=a[0], f=a[1], bupper=a[2], blower=a[3])
+        self.out = self.m.solve()
+
+    def result(self):
+        x, _fval, flag, info = self.out
+        return np.asarray(x, float), flag > 0, int(info.get("iterations", 0))
+
+
+def _upper_triangle_csc(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows, cols, indptr) of the dense upper triangle of an n x n matrix in CSC order:
+    ``H[rows, cols]`` are then the values of the sparse P that OSQP and Clarabel take."""
+    cols = np.concatenate([np.full(j + 1, j) for j in range(n)])
+    rows = np.concatenate([np.arange(j + 1) for j in range(n)])
+    indptr = np.concatenate([[0], np.cumsum(np.arange(1, n + 1))])
+    return rows, cols, indptr
+
+
+class OsqpQP:
+    """OSQP at its default settings, warm-started: update(Px, q, l, u) + solve."""
+
+    name = "osqp"
+    warm = True
+    timing = "osqp update(Px, q, l, u) + solve() (dense H -> CSC values outside)"
+
+    def __init__(self, qps: QPSet) -> None:
+        import osqp
+        import scipy.sparse as sp
+
+        n = qps.n
+        rows, cols, indptr = _upper_triangle_csc(n)
+        self.rows, self.cols = rows, cols
+        P = sp.csc_matrix((qps.H[0][rows, cols], rows, indptr), shape=(n, n))
+        self.o = osqp.OSQP()
+        self.o.setup(P, qps.g[0], sp.identity(n, format="csc"), qps.lb[0], qps.ub[0], verbose=False)
+        self.r = None
+
+    def prepare(self, qps: QPSet, i: int):
+        return qps.H[i][self.rows, self.cols], qps.g[i], qps.lb[i], qps.ub[i]
+
+    def solve(self, a) -> None:
+        self.o.update(Px=a[0], q=a[1], l=a[2], u=a[3])
+        self.r = self.o.solve(raise_error=False)
+
+    def result(self):
+        r = self.r
+        return np.asarray(r.x, float), int(r.info.status_val) == 1, int(r.info.iter)
+
+
+class ClarabelQP:
+    """Clarabel at its default settings, cold (new solver each step)."""
+
+    name = "clarabel"
+    warm = False
+    note = "cold (Clarabel has no warm start), default tolerances"
+    timing = "clarabel.DefaultSolver(P, q, [I; -I], [ub; -lb]) + solve() (CSC outside)"
+
+    def __init__(self, qps: QPSet) -> None:
+        import clarabel
+        import scipy.sparse as sp
+
+        n = qps.n
+        self.clarabel = clarabel
+        self.rows, self.cols, self.indptr = _upper_triangle_csc(n)
+        self.n = n
+        I = sp.identity(n, format="csc")
+        self.A = sp.vstack([I, -I], format="csc")
+        self.cones = [clarabel.NonnegativeConeT(2 * n)]
+        self.settings = clarabel.DefaultSettings()
+        self.settings.verbose = False
+        self.sol = None
+
+    def prepare(self, qps: QPSet, i: int):
+        import scipy.sparse as sp
+
+        P = sp.csc_matrix(
+            (qps.H[i][self.rows, self.cols], self.rows, self.indptr), shape=(self.n, self.n)
+        )
+        return P, qps.g[i], np.concatenate([qps.ub[i], -qps.lb[i]])
+
+    def solve(self, a) -> None:
+        s = self.clarabel.DefaultSolver(a[0], a[1], self.A, a[2], self.cones, self.settings)
+        self.sol = s.solve()
+
+    def result(self):
+        st = str(self.sol.status).split(".")[-1]
+        return (
+            np.asarray(self.sol.x, float),
+            st in ("Solved", "AlmostSolved"),
+            int(self.sol.iterations),
+        )
+
+
+def _box_conic(name: str, plugin: str, n: int):
+    """A CasADi conic of ``plugin`` on the dense n-variable box QP (no linear constraints),
+    silent and returning (not raising) on failure."""
+    import casadi as ca
+
+    opts = {"error_on_fail": False}
+    if plugin == "qpoases":
+        opts["printLevel"] = "none"
+    else:
+        opts.update(print_iter=False, print_header=False, print_info=False)
+    return ca.conic(name, plugin, {"h": ca.Sparsity.dense(n, n), "a": ca.Sparsity(0, n)}, opts)
+
+
+class ConicQP:
+    """A CasADi conic plugin (qpoases, qrqp) on the dense box QP."""
+
+    warm = False
+
+    def __init__(self, plugin: str, n: int) -> None:
+        import casadi as ca
+
+        self.ca = ca
+        self.name = plugin
+        with quiet_stdout():
+            self.S = _box_conic(f"bench_{plugin}", plugin, n)
+        self.timing = f"casadi.conic('{plugin}') call (DM arguments built outside)"
+        self.note = f"cold: CasADi's {plugin} interface starts every call afresh"
+        self.out = None
+
+    def prepare(self, qps: QPSet, i: int):
+        DM = self.ca.DM
+        return {"h": DM(qps.H[i]), "g": DM(qps.g[i]), "lbx": DM(qps.lb[i]), "ubx": DM(qps.ub[i])}
+
+    def solve(self, a) -> None:
+        self.out = self.S.call(a)
+
+    def result(self):
+        st = self.S.stats()
+        x = np.asarray(self.out["x"], float).reshape(-1)
+        return x, bool(st.get("success", False)), int(st.get("iter_count", 0) or 0)
+
+
+def _qrqp_library(fname: str, n: int, d: Path) -> Path:
+    """lib{fname}.so in ``d``: CasADi's qrqp conic on the n-variable box QP, generated to C
+    and compiled ``gcc -O2`` (again only when the source, CasADi or the flags changed)."""
+    import casadi as ca
+
+    from se23gen import build
+
+    d.mkdir(parents=True, exist_ok=True)
+    src = d / f"{fname}.c"
+    cg = ca.CodeGenerator(f"{fname}.c", {"with_header": False, "casadi_int": "long long int"})
+    cg.add(_box_conic(fname, "qrqp", n))
+    cg.generate(str(d) + os.sep)
+    lib = d / f"lib{fname}.so"
+    stamp = d / "build.json"
+    key = {"casadi": ca.__version__, "source_sha256": build._sha256_file(src), "cc": "gcc -O2"}
+    if not (lib.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):
+        cmd = ["gcc", "-O2", "-fPIC", "-shared", "-o", str(lib), str(src), "-lm"]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            raise Se23genError(f"qrqp_codegen: {' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+        stamp.write_text(json.dumps(key))
+    return lib
+
+
+class QrqpCodegenQP:
+    """CasADi's qrqp conic generated to C, compiled -O2, called through ctypes."""
+
+    name = "qrqp_codegen"
+    warm = False
+    note = "cold, as the interpreted qrqp"
+    timing = "ctypes call of the CasADi-generated qrqp (pointers prepared outside)"
+
+    def __init__(self, n: int, work: Path) -> None:
+        fname = f"se23bench_qrqp_n{n}"
+        self.lib = ctypes.CDLL(str(_qrqp_library(fname, n, Path(work) / "qrqp_codegen" / f"n{n}")))
+        n_arg, n_res, n_iw, n_w = self._work_sizes(fname)
+        LL = ctypes.c_longlong
+        self.fn = getattr(self.lib, fname)
+        self.fn.argtypes = [
+            ctypes.POINTER(ctypes.c_void_p),
+            ctypes.POINTER(ctypes.c_void_p),
+            ctypes.POINTER(LL),
+            ctypes.POINTER(ctypes.c_double),
+            ctypes.c_int,
+        ]
+        self.fn.restype = ctypes.c_int
+        self.arg = (ctypes.c_void_p * n_arg)()
+        self.res = (ctypes.c_void_p * n_res)()
+        self.iw = (LL * max(1, n_iw))()
+        self.w = (ctypes.c_double * max(1, n_w))()
+        # the conic's outputs: x, cost, lam_a (none: no linear constraints), lam_x
+        self.x = np.zeros(n)
+        self.cost = np.zeros(1)
+        self.lam_x = np.zeros(n)
+        self.res[0] = self.x.ctypes.data
+        self.res[1] = self.cost.ctypes.data
+        self.res[3] = self.lam_x.ctypes.data
+        self.flag = -1
+
+    def _work_sizes(self, fname: str) -> tuple[int, int, int, int]:
+        """(n_arg, n_res, n_iw, n_w) of the generated function's ``{fname}_work``."""
+        LL = ctypes.c_longlong
+        work_fn = getattr(self.lib, f"{fname}_work")
+        work_fn.argtypes = [ctypes.POINTER(LL)] * 4
+        work_fn.restype = ctypes.c_int
+        sz = [LL(0) for _ in range(4)]
+        work_fn(*[ctypes.byref(s) for s in sz])
+        n_arg, n_res, n_iw, n_w = (int(s.value) for s in sz)
+        return n_arg, n_res, n_iw, n_w
+
+    def prepare(self, qps: QPSet, i: int):
+        # the conic's inputs: h, g, a, lba, uba, lbx, ubx (a, lba, uba empty)
+        a = self.arg
+        a[0] = qps.H[i].ctypes.data
+        a[1] = qps.g[i].ctypes.data
+        a[5] = qps.lb[i].ctypes.data
+        a[6] = qps.ub[i].ctypes.data
+        return None
+
+    def solve(self, _a) -> None:
+        self.flag = self.fn(self.arg, self.res, self.iw, self.w, 0)
+
+    def result(self):
+        return self.x, self.flag == 0, 0
+
+
+# --------------------------------------------------------------------------------------
+# The registry
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SolverContext:
+    """What a row's factory may use besides the QPs it is to solve."""
+
+    cfg: object  # the CodegenConfig of this (config, N)
+    lib_dir: Path  # its generated code (built)
+    sizes: dict  # the library's compile-time sizes (se23gen.bench.steps.harness_sizes)
+    rec: Recording  # the recorded inputs the QPs were built from
+    work: Path  # the bench's cache and scratch directory
+
+
+@dataclass(frozen=True)
+class QPRow:
+    """One QP-level row: its name and how to make its adapter."""
+
+    name: str
+    make: Callable[[SolverContext, QPSet], object]
+    #: a set-up failure is an error of the bench (else the row is skipped, saying why)
+    required: bool = False
+    #: also solve the active-bound QPs (untimed, a fresh instance) for accuracy
+    active_bounds: bool = True
+
+
+def _generated(ctx: SolverContext, q: QPSet) -> GeneratedQP:
+    return GeneratedQP(ctx.lib_dir, ctx.sizes["qp_workspace_bytes"], q.n, ctx.sizes["qp_max_iter"])
+
+
+#: The QP-level rows, in table order (they run in this order too).
+QP_ROWS: tuple[QPRow, ...] = (
+    QPRow("generated_qp_only", _generated, required=True),
+    QPRow(
+        "python_reference",
+        lambda ctx, q: PythonReference(ctx.cfg, ctx.rec, q.n),
+        required=True,
+        active_bounds=False,
+    ),
+    QPRow("clarabel", lambda ctx, q: ClarabelQP(q)),
+    QPRow("osqp", lambda ctx, q: OsqpQP(q), required=True),
+    QPRow("daqp", lambda ctx, q: DaqpQP(q), required=True),
+    QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n)),
+    QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n)),
+    QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work)),
+)

@@ -1,0 +1,246 @@
+"""The bench's report: the JSON document's parts besides the rows, and the readable table.
+
+* :func:`targets` -- the project's targets (``generated_c`` N = 10 median <=
+  10 us, the generated QP no slower than DAQP's, >= 4x faster than acados at
+  N = 10, >= 20x real time, ``se23gen sim`` under 3.5 s, the generated rows
+  right), each ``{target, value, limit, met}``;
+* :func:`machine` and :func:`settings` -- what ran, where;
+* :func:`verdict` -- a row's last column: ``ok``, ``WRONG on the run`` and / or
+  ``WRONG with active bounds`` (with the counts), or ``skipped: why``;
+* :func:`print_table` -- the table, then the real-time lines, the peers, the
+  reference of every run and the targets;
+* :func:`write_json` -- the document as JSON (NaN allowed).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from se23gen.bench.options import BOUND_TOL, ERR_TOL
+
+# --------------------------------------------------------------------------------------
+# The document
+# --------------------------------------------------------------------------------------
+
+
+def targets(results: list[dict], doc: dict) -> list[dict]:
+    """The targets the run's numbers are held to (reported, not asserted)."""
+
+    def get(name, N, config="mpc"):
+        for r in results:
+            if r["name"] == name and r["N"] == N and r.get("config") == config:
+                return r if r.get("median_us") is not None else None
+        return None
+
+    out = []
+
+    def add(what, value, limit, met):
+        out.append({"target": what, "value": value, "limit": limit, "met": bool(met)})
+
+    for name, limit in (("generated_c", 10.0), ("generated_ctypes", 15.0)):
+        r = get(name, 10)
+        if r:
+            med = r["median_us"]
+            add(f"{name} N=10 median <= {limit:g} us", med, limit, med <= limit)
+    for N in sorted({r["N"] for r in results}):
+        q, d = get("generated_qp_only", N), get("daqp", N)
+        if q and d:
+            qm, dm = q["median_us"], d["median_us"]
+            add(f"generated_qp_only N={N} median <= daqp's", qm, dm, qm <= dm)
+        c, a = get("generated_c", N), get("acados", N)
+        if c and a and N == 10:
+            cm, am = c["median_us"], a["median_us"]
+            what = f"generated_c N={N} >= 4x faster than acados (median)"
+            add(what, am / cm, 4.0, am >= 4.0 * cm)
+    rt = doc.get("realtime") or {}
+    if "realtime_factor" in rt:
+        f = rt["realtime_factor"]
+        add("paper 30 s circle, C backend: >= 20x real time", f, 20.0, f >= 20.0)
+    sp_ = doc.get("sim_subprocess") or {}
+    if sp_.get("returncode") == 0:
+        what = f"se23gen sim --backend c --duration {sp_['duration_s']:g}: wall < 3.5 s"
+        add(what, sp_["wall_s"], 3.5, sp_["wall_s"] < 3.5)
+    for r in results:
+        if r["name"].startswith("generated") and r.get("max_err") is not None:
+            what = f"{r['name']} {r['config']} N={r['N']} max_err <= 1e-6"
+            add(what, r["max_err"], ERR_TOL, not r["wrong"])
+    return out
+
+
+def machine() -> dict:
+    """The CPU, cores, platform, versions of the solvers and the compiler."""
+    cpu = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    import casadi as ca
+
+    vers = {"python": platform.python_version(), "numpy": np.__version__, "casadi": ca.__version__}
+    for mod in ("clarabel", "osqp", "daqp", "scipy"):
+        try:
+            from importlib.metadata import version
+
+            vers[mod] = version(mod)
+        except Exception:  # noqa: BLE001
+            pass
+    cc = subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "platform": platform.platform(),
+        "versions": vers,
+        "gcc": (cc.splitlines() or [""])[0],
+    }
+
+
+def settings(opts) -> dict:
+    """The document's ``settings``: what the run was asked for."""
+    return {
+        "steps": opts.steps,
+        "horizons": list(opts.horizons),
+        "configs": list(opts.configs),
+        "row_budget_s": opts.row_budget_s,
+        "reference_budget_s": opts.reference_budget_s,
+        "err_tol": ERR_TOL,
+        "bound_tol": BOUND_TOL,
+        "scenario": "paper",
+        "trajectory": "circle",
+        "seed": opts.seed,
+    }
+
+
+def write_json(doc: dict, json_path: str) -> Path:
+    """Write ``doc`` to ``json_path`` (its folder created); returns the path."""
+    p = Path(json_path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    return p
+
+
+# --------------------------------------------------------------------------------------
+# The table
+# --------------------------------------------------------------------------------------
+
+
+def _fmt(x, spec: str) -> str:
+    width = int(spec.split(".")[0] or 0) if spec[:1].isdigit() else 0
+    if x is None:
+        return "-".rjust(width)
+    if isinstance(x, float) and not math.isfinite(x):
+        return str(x).rjust(width)
+    return format(x, spec)
+
+
+def verdict(r: dict) -> str:
+    """A row's verdict column (see the module docstring)."""
+    if r.get("skipped"):
+        v = f"skipped: {r['skipped']}"
+        return v if len(v) < 100 else v[:97] + "..."
+    parts = []
+    if r["wrong"]:
+        parts.append(f"WRONG on the run ({r['wrong_steps']}/{r['steps']})")
+    a = r.get("active_bounds")
+    if a and a["wrong"]:
+        parts.append(f"WRONG with active bounds ({a['wrong_steps']}/{a['qps']})")
+    return "; ".join(parts) or "ok"
+
+
+def _print_results(results: list[dict], f) -> None:
+    head = (
+        f"{'config':<9} {'N':>3} {'row':<18} {'median us':>10} {'p99 us':>10} {'max_err':>9} "
+        f"{'bound viol':>10} {'steps':>6} {'err@active':>10} {'xPython':>8}  verdict"
+    )
+    print(head, file=f)
+    print("-" * len(head), file=f)
+    last = None
+    for r in results:
+        key = (r.get("config"), r["N"])
+        if last is not None and key != last:
+            print("", file=f)
+        last = key
+        a = r.get("active_bounds") or {}
+        print(
+            f"{r.get('config', ''):<9} {r['N']:>3} {r['name']:<18} "
+            f"{_fmt(r.get('median_us'), '10.2f')} {_fmt(r.get('p99_us'), '10.2f')} "
+            f"{_fmt(r.get('max_err'), '9.1e')} {_fmt(r.get('bound_violation'), '10.1e')} "
+            f"{r.get('steps', 0):>6} {_fmt(a.get('max_err'), '10.1e')} "
+            f"{_fmt(r.get('speedup_vs_python'), '8.1f')}  {verdict(r)}",
+            file=f,
+        )
+    print(
+        "max_err: max |U - U*| / (ub - lb) on the run's QPs (du_0 for generated_c/_ctypes); "
+        "err@active: the same on QPs with active bounds",
+        file=f,
+    )
+
+
+def _print_realtime_and_peers(doc: dict, f) -> None:
+    rt = doc.get("realtime")
+    if rt:
+        print(
+            f"\nreal-time factor: {rt['realtime_factor']:.1f}x ({rt['duration_s']:g} s paper "
+            f"circle, C backend, {rt['wall_s']:.2f} s wall; {rt['source']})",
+            file=f,
+        )
+    sp_ = doc.get("sim_subprocess")
+    if sp_:
+        extra = "" if sp_.get("returncode") == 0 else f" FAILED: {sp_.get('error', '')}"
+        print(f"{sp_['cmd']}: {sp_['wall_s']:.2f} s wall, start-up included{extra}", file=f)
+    for name, p in (doc.get("peers") or {}).items():
+        if p.get("status") == "ok":
+            print(
+                f"peer {name}: {p.get('package')} {p.get('version', '')} (Python "
+                f"{p.get('python', '?')}, {p.get('venv')})",
+                file=f,
+            )
+        else:
+            print(f"peer {name}: skipped: {p.get('reason')}", file=f)
+
+
+def _print_references(runs: list[dict], f) -> None:
+    for run_ in runs:
+        ref = run_["reference"]
+        print(
+            f"reference {run_['config']} N={run_['N']}: {ref['tight_steps']} tight, "
+            f"{ref['certified_polish_steps']} certified-polish steps (max difference where "
+            f"both ran {ref['max_polish_vs_tight']:.1e}); {ref['active_bound_steps']} of "
+            f"{run_['steps_recorded']} with an active bound; code: {run_['library']}",
+            file=f,
+        )
+        a = run_.get("active_bound_qps")
+        if a:
+            print(
+                f"  active-bound QPs: {a['active_bound_steps']} of "
+                f"{a['tight_steps'] + a['certified_polish_steps']} with an active bound "
+                f"(initial error x{a['scale_min']:.3g} .. x{a['scale_max']:.3g})",
+                file=f,
+            )
+
+
+def _print_targets(targets_: list[dict], f) -> None:
+    if targets_:
+        print("targets:", file=f)
+        for t in targets_:
+            v = t["value"]
+            vs = f"{v:.3g}" if isinstance(v, float) else str(v)
+            print(f"  [{'met' if t['met'] else 'MISSED'}] {t['target']}: {vs}", file=f)
+
+
+def print_table(doc: dict, file=None) -> None:
+    """The readable table of a bench document."""
+    f = file or sys.stdout
+    _print_results(doc["results"], f)
+    _print_realtime_and_peers(doc, f)
+    _print_references(doc.get("runs", []), f)
+    _print_targets(doc.get("targets") or [], f)
