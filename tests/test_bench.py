@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -298,3 +301,41 @@ def test_each_peer_gets_the_common_inputs_and_its_own(qps, tmp_path, monkeypatch
     assert list(acados.extra) == ["wall_us_median", "peer"] and list(tiny.extra) == ["peer"]
     assert acados.extra["peer"] == {"v": 1, "env": {"package": "a"}}
     assert acados.solver_ok.all() and tiny.solver_ok.all() and tiny.U_active.shape[0] == len(aq)
+
+
+STUBS = Path(__file__).resolve().parent / "bench_peer_stubs"
+
+
+def test_the_peer_scripts_keep_their_contract_with_the_bench(qps, tmp_path):
+    """Both peer scripts, run by run_peer as the bench runs them, on stand-in solvers
+    (tests/bench_peer_stubs: the real ones install from PyPI into .bench/ venvs): their
+    inputs, options, model and outputs are what the bench's side reads."""
+    from se23gen.bench.peers import stage_data
+    from se23gen.bench.recording import active_bound_set
+    from se23gen.controllers.mpc import SE23MPC
+
+    cfg, rec, q, _, _ = qps
+    aq, a_idx, _ = active_bound_set(q, 4)
+    python = tmp_path / "python"  # run_peer drops PYTHONPATH: put the stand-ins on it here
+    python.write_text(f'#!/bin/sh\nPYTHONPATH={STUBS} exec {sys.executable} "$@"\n')
+    os.chmod(python, 0o755)
+    opts = bench.BenchOptions(steps=10, horizons=(10,), skip_peers=True, work=tmp_path)
+    envs = {"acados": (str(python), {}), "tinympc": (str(python), {})}
+    rows = bench.peer_rows(cfg, "mpc", rec, q, opts, envs, "t", (aq, a_idx))
+    assert [getattr(r, "name", r) for r in rows] == ["acados", "tinympc"]
+    N = cfg.mpc.horizon
+    for r in rows:
+        assert r.U.shape == (len(q), 4 * N) and r.times_us.shape == (len(q),), r.name
+        assert r.U_active.shape == (len(aq), 4 * N) and r.solver_ok.all(), r.name
+        assert bench.score(r.U, r.U, q.lb, q.ub)["bound_violation"] == 0.0, r.name
+        assert r.extra["peer"]["solver"] == r.name
+    ocp = json.loads((tmp_path / "peers" / "acados-t" / "acados" / "ocp.json").read_text())
+    assert ocp["qp_solver"] == "FULL_CONDENSING_HPIPM" and ocp["nlp_solver_type"] == "SQP_RTI"
+    assert ocp["integrator_type"] == "DISCRETE" and ocp["tf"] == float(N)  # unit time steps
+    W = np.diag(2.0 * np.concatenate([np.asarray(cfg.mpc.Q), np.asarray(cfg.mpc.R)]))
+    assert np.array_equal(ocp["W"], W)
+    assert np.array_equal(ocp["W_e"], 2.0 * stage_data.terminal_cost(cfg))
+    # the script's CasADi model of the stage blocks is the bench's A_0, B_0 of step 0
+    As, Bs = SE23MPC(cfg.mpc, cfg.params, cfg.mpc.step).models(rec.window[0])
+    assert np.max(np.abs(np.asarray(ocp["A0"]) - As[0])) <= 1e-12
+    assert np.max(np.abs(np.asarray(ocp["B0"]) - Bs[0])) <= 1e-12
