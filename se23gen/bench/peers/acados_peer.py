@@ -81,18 +81,9 @@ def _dense_model(ca, nx: int):
     return x, u, p, ca.mtimes(A, x) + ca.mtimes(B, u)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--input", required=True)
-    ap.add_argument("--output", required=True)
-    ap.add_argument("--workdir", required=True)
-    args = ap.parse_args(argv)
-    args.input, args.output, args.workdir = (
-        os.path.abspath(p) for p in (args.input, args.output, args.workdir)
-    )
-
+def _import_acados():
+    """(casadi, AcadosModel, AcadosOcp, AcadosOcpSolver) of the wheel, its paths set."""
     import acados
-    import numpy as np
 
     os.environ.setdefault("ACADOS_SOURCE_DIR", acados.DIR)
     os.environ.setdefault("TERA_PATH", acados.TERA_PATH)
@@ -108,27 +99,18 @@ def main(argv=None) -> int:
     import casadi as ca
     from acados.acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver
 
-    data = np.load(args.input, allow_pickle=False)
+    return ca, AcadosModel, AcadosOcp, AcadosOcpSolver
+
+
+def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str):
+    """The OCP of the module docstring, its first stage's data as placeholders."""
     N = int(data["N"])
     nx = int(data["nx"])
-    h = float(data["h"])
-    mode = str(data["mode"])
     Q = np.asarray(data["Q"], float)
     R = np.asarray(data["R"], float)
     P = np.asarray(data["P"], float)
-    xi0 = np.asarray(data["xi0"], float)
-    lb = np.asarray(data["lb"], float)
-    ub = np.asarray(data["ub"], float)
-    pp = np.asarray(data["p"], float)
-    consts = json.loads(str(data["consts"]))
-    budget = float(data["budget_s"])
-    K = xi0.shape[0]
-
-    os.makedirs(args.workdir, exist_ok=True)
-    os.chdir(args.workdir)
-
-    if mode == "euler":
-        x, u, p, x_next = _blocks_model(ca, nx, consts)
+    if str(data["mode"]) == "euler":
+        x, u, p, x_next = _blocks_model(ca, nx, json.loads(str(data["consts"])))
     else:
         x, u, p, x_next = _dense_model(ca, nx)
     model = AcadosModel()
@@ -141,7 +123,7 @@ def main(argv=None) -> int:
     ocp = AcadosOcp()
     ocp.model = model
     ocp.dims.N = N
-    ocp.parameter_values = np.asarray(pp[0, 0], float)
+    ocp.parameter_values = np.asarray(data["p"][0, 0], float)
     ny = nx + 4
     ocp.cost.cost_type = "LINEAR_LS"
     ocp.cost.cost_type_e = "LINEAR_LS"
@@ -159,10 +141,10 @@ def main(argv=None) -> int:
     ocp.cost.Vx_e = np.eye(nx)
     ocp.cost.yref = np.zeros(ny)
     ocp.cost.yref_e = np.zeros(nx)
-    ocp.constraints.x0 = np.asarray(xi0[0], float)
+    ocp.constraints.x0 = np.asarray(data["xi0"][0], float)
     ocp.constraints.idxbu = np.arange(4)
-    ocp.constraints.lbu = np.asarray(lb[0, :4], float)
-    ocp.constraints.ubu = np.asarray(ub[0, :4], float)
+    ocp.constraints.lbu = np.asarray(data["lb"][0, :4], float)
+    ocp.constraints.ubu = np.asarray(data["ub"][0, :4], float)
     so = ocp.solver_options
     # acados weights every stage cost by its time step (the terminal cost
     # not); the dynamics are discrete, so unit time steps leave them alone and
@@ -173,12 +155,28 @@ def main(argv=None) -> int:
     so.qp_solver = "FULL_CONDENSING_HPIPM"
     so.hessian_approx = "GAUSS_NEWTON"
     so.print_level = 0
-    ocp.code_export_directory = os.path.join(args.workdir, "c_generated_code")
+    ocp.code_export_directory = os.path.join(workdir, "c_generated_code")
+    return ocp
 
-    t0 = time.perf_counter()
-    solver = AcadosOcpSolver(ocp, json_file=os.path.join(args.workdir, "ocp.json"), verbose=False)
-    build_s = time.perf_counter() - t0
 
+def _set_problem(solver, N: int, x0, p, lb, ub) -> None:
+    """One QP's data: xi_0 (as equal state bounds at stage 0), the stage parameters
+    p (N, n_p) and the input boxes lb, ub (4N)."""
+    solver.set(0, "lbx", x0)
+    solver.set(0, "ubx", x0)
+    for k in range(N):
+        solver.set(k, "p", p[k])
+        solver.set(k, "lbu", lb[4 * k : 4 * k + 4])
+        solver.set(k, "ubu", ub[4 * k : 4 * k + 4])
+
+
+def _get_U(np, solver, N: int):
+    return np.concatenate([solver.get(k, "u") for k in range(N)])
+
+
+def _solve_steps(np, solver, N: int, xi0, pp, lb, ub, budget: float) -> dict:
+    """Every recorded step's QP, timed; stops after ``budget`` s (at least 100 steps)."""
+    K = xi0.shape[0]
     U = np.empty((K, 4 * N))
     time_us = np.empty(K)
     wall_us = np.empty(K)
@@ -188,12 +186,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     done = 0
     for i in range(K):
-        solver.set(0, "lbx", xi0[i])
-        solver.set(0, "ubx", xi0[i])
-        for k in range(N):
-            solver.set(k, "p", pp[i, k])
-            solver.set(k, "lbu", lb[i, 4 * k : 4 * k + 4])
-            solver.set(k, "ubu", ub[i, 4 * k : 4 * k + 4])
+        _set_problem(solver, N, xi0[i], pp[i], lb[i], ub[i])
         a = perf()
         st = solver.solve()
         wall_us[i] = (perf() - a) * 1e-3
@@ -203,30 +196,30 @@ def main(argv=None) -> int:
             qp_iter[i] = int(np.sum(solver.get_stats("qp_iter")))
         except Exception:  # noqa: BLE001 - the field differs between acados versions
             qp_iter[i] = -1
-        for k in range(N):
-            U[i, 4 * k : 4 * k + 4] = solver.get(k, "u")
+        U[i] = _get_U(np, solver, N)
         done = i + 1
         if budget > 0 and time.perf_counter() - start > budget and done >= 100:
             break
+    out = {"U": U, "time_us": time_us, "wall_us": wall_us, "status": status, "qp_iter": qp_iter}
+    return {k: v[:done] for k, v in out.items()}
 
-    U_active = None
-    if "active_xi0" in data.files:
-        # the active-bound QPs (same stage data, a scaled initial error): accuracy only
-        axi0, alb, aub, ap = (
-            np.asarray(data[k], float) for k in ("active_xi0", "active_lb", "active_ub", "active_p")
-        )
-        U_active = np.empty((axi0.shape[0], 4 * N))
-        for i in range(axi0.shape[0]):
-            solver.set(0, "lbx", axi0[i])
-            solver.set(0, "ubx", axi0[i])
-            for k in range(N):
-                solver.set(k, "p", ap[i, k])
-                solver.set(k, "lbu", alb[i, 4 * k : 4 * k + 4])
-                solver.set(k, "ubu", aub[i, 4 * k : 4 * k + 4])
-            solver.solve()
-            for k in range(N):
-                U_active[i, 4 * k : 4 * k + 4] = solver.get(k, "u")
 
+def _solve_active(np, solver, N: int, data):
+    """The active-bound QPs (same stage data, a scaled initial error): accuracy only."""
+    if "active_xi0" not in data.files:
+        return None
+    axi0, alb, aub, ap = (
+        np.asarray(data[k], float) for k in ("active_xi0", "active_lb", "active_ub", "active_p")
+    )
+    U_active = np.empty((axi0.shape[0], 4 * N))
+    for i in range(axi0.shape[0]):
+        _set_problem(solver, N, axi0[i], ap[i], alb[i], aub[i])
+        solver.solve()
+        U_active[i] = _get_U(np, solver, N)
+    return U_active
+
+
+def _meta(ca, so, build_s: float, h: float) -> dict:
     meta = {
         "solver": "acados",
         "nlp_solver_type": so.nlp_solver_type,
@@ -247,13 +240,47 @@ def main(argv=None) -> int:
         meta["comma-deps-acados"] = version("comma-deps-acados")
     except Exception:  # noqa: BLE001
         pass
+    return meta
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--input", required=True)
+    ap.add_argument("--output", required=True)
+    ap.add_argument("--workdir", required=True)
+    args = ap.parse_args(argv)
+    args.input, args.output, args.workdir = (
+        os.path.abspath(p) for p in (args.input, args.output, args.workdir)
+    )
+
+    ca, AcadosModel, AcadosOcp, AcadosOcpSolver = _import_acados()
+    import numpy as np
+
+    data = np.load(args.input, allow_pickle=False)
+    N = int(data["N"])
+    os.makedirs(args.workdir, exist_ok=True)
+    os.chdir(args.workdir)
+    ocp = _ocp(np, ca, AcadosModel, AcadosOcp, data, args.workdir)
+
+    t0 = time.perf_counter()
+    solver = AcadosOcpSolver(ocp, json_file=os.path.join(args.workdir, "ocp.json"), verbose=False)
+    build_s = time.perf_counter() - t0
+
+    steps = _solve_steps(
+        np,
+        solver,
+        N,
+        np.asarray(data["xi0"], float),
+        np.asarray(data["p"], float),
+        np.asarray(data["lb"], float),
+        np.asarray(data["ub"], float),
+        float(data["budget_s"]),
+    )
+    U_active = _solve_active(np, solver, N, data)
+    meta = _meta(ca, ocp.solver_options, build_s, float(data["h"]))
     np.savez(
         args.output,
-        U=U[:done],
-        time_us=time_us[:done],
-        wall_us=wall_us[:done],
-        status=status[:done],
-        qp_iter=qp_iter[:done],
+        **steps,
         meta=json.dumps(meta),
         **({"U_active": U_active} if U_active is not None else {}),
     )

@@ -34,6 +34,103 @@ import sys
 import time
 
 
+class _Problem:
+    """TinyMPC set up on the hover-stage model, with the bound arrays it is given."""
+
+    def __init__(self, np, tinympc, A, B, Q, R, N: int) -> None:
+        nx = A.shape[0]
+        knots = N + 1  # TinyMPC's horizon counts states: N + 1 states, N inputs
+        self.np, self.N = np, N
+        self.mpc = tinympc.TinyMPC()
+        t0 = time.perf_counter()
+        self.mpc.setup(A, B, np.diag(Q), np.diag(R), knots, verbose=False)
+        self.setup_s = time.perf_counter() - t0
+        big = 1e17
+        self.x_min = np.asfortranarray(np.full((nx, knots), -big))
+        self.x_max = np.asfortranarray(np.full((nx, knots), big))
+        self.u_min = np.asfortranarray(np.empty((4, N)))
+        self.u_max = np.asfortranarray(np.empty((4, N)))
+        self.solver = self.mpc._solver  # the pybind object: the calls are TinyMPC's C++ API
+        self.settings = self.mpc.settings
+        self.settings.en_state_bound = 0
+        self.settings.en_input_bound = 1
+        self.solver.update_settings(self.settings)
+
+    def set_qp(self, x0, lb, ub) -> None:
+        """One QP's initial error and input boxes (4N)."""
+        N, np = self.N, self.np
+        self.u_min[:] = lb.reshape(N, 4).T
+        self.u_max[:] = ub.reshape(N, 4).T
+        self.solver.set_bound_constraints(self.x_min, self.x_max, self.u_min, self.u_max)
+        self.solver.set_x0(np.ascontiguousarray(x0))
+
+    def U(self):
+        """The inputs of the last solve, stage-major (4N)."""
+        return self.np.asarray(self.solver.solution.u, float)[:, : self.N].T.reshape(-1)
+
+
+def _solve_steps(np, tp: _Problem, xi0, lb, ub, budget: float) -> dict:
+    """Every recorded step's QP, timed; stops after ``budget`` s (at least 100 steps)."""
+    K, N = xi0.shape[0], tp.N
+    U = np.empty((K, 4 * N))
+    time_us = np.empty(K)
+    iters = np.empty(K, dtype=np.int64)
+    solved = np.empty(K, dtype=np.int64)
+    solver = tp.solver
+    perf = time.perf_counter_ns
+    start = time.perf_counter()
+    done = 0
+    for i in range(K):
+        tp.set_qp(xi0[i], lb[i], ub[i])
+        a = perf()
+        solver.solve()
+        time_us[i] = (perf() - a) * 1e-3
+        sol = solver.solution
+        U[i] = tp.U()
+        iters[i] = int(sol.iter)
+        solved[i] = int(sol.solved)
+        done = i + 1
+        if budget > 0 and time.perf_counter() - start > budget and done >= 100:
+            break
+    out = {"U": U, "time_us": time_us, "iterations": iters, "solved": solved}
+    return {k: v[:done] for k, v in out.items()}
+
+
+def _solve_active(np, tp: _Problem, data):
+    """The active-bound QPs (a scaled initial error): accuracy only, untimed."""
+    if "active_xi0" not in data.files:
+        return None
+    axi0, alb, aub = (np.asarray(data[k], float) for k in ("active_xi0", "active_lb", "active_ub"))
+    U_active = np.empty((axi0.shape[0], 4 * tp.N))
+    for i in range(axi0.shape[0]):
+        tp.set_qp(axi0[i], alb[i], aub[i])
+        tp.solver.solve()
+        U_active[i] = tp.U()
+    return U_active
+
+
+def _meta(np, tp: _Problem) -> dict:
+    settings = tp.settings
+    meta = {
+        "solver": "tinympc",
+        "model": "LTI hover-stage error model (TinyMPC takes no time-varying A_k, B_k)",
+        "rho": float(tp.mpc.rho),
+        "abs_pri_tol": float(settings.abs_pri_tol),
+        "abs_dua_tol": float(settings.abs_dua_tol),
+        "max_iter": int(settings.max_iter),
+        "setup_s": tp.setup_s,
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+    }
+    try:
+        from importlib.metadata import version
+
+        meta["tinympc"] = version("tinympc")
+    except Exception:  # noqa: BLE001
+        pass
+    return meta
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--input", required=True)
@@ -44,96 +141,21 @@ def main(argv=None) -> int:
     import tinympc
 
     data = np.load(args.input, allow_pickle=False)
-    A = np.asarray(data["A"], float)
-    B = np.asarray(data["B"], float)
-    Q = np.asarray(data["Q"], float)
-    R = np.asarray(data["R"], float)
-    N = int(data["N"])
-    xi0 = np.asarray(data["xi0"], float)
-    lb = np.asarray(data["lb"], float)
-    ub = np.asarray(data["ub"], float)
-    budget = float(data["budget_s"])
-    nx = A.shape[0]
-    K = xi0.shape[0]
-
-    knots = N + 1  # TinyMPC's horizon counts states: N + 1 states, N inputs
-    mpc = tinympc.TinyMPC()
-    t0 = time.perf_counter()
-    mpc.setup(A, B, np.diag(Q), np.diag(R), knots, verbose=False)
-    setup_s = time.perf_counter() - t0
-    big = 1e17
-    x_min = np.asfortranarray(np.full((nx, knots), -big))
-    x_max = np.asfortranarray(np.full((nx, knots), big))
-    u_min = np.asfortranarray(np.empty((4, N)))
-    u_max = np.asfortranarray(np.empty((4, N)))
-    solver = mpc._solver  # the pybind object: the calls below are TinyMPC's C++ API
-    settings = mpc.settings
-    settings.en_state_bound = 0
-    settings.en_input_bound = 1
-    solver.update_settings(settings)
-
-    U = np.empty((K, 4 * N))
-    time_us = np.empty(K)
-    iters = np.empty(K, dtype=np.int64)
-    solved = np.empty(K, dtype=np.int64)
-    perf = time.perf_counter_ns
-    start = time.perf_counter()
-    done = 0
-    for i in range(K):
-        u_min[:] = lb[i].reshape(N, 4).T
-        u_max[:] = ub[i].reshape(N, 4).T
-        solver.set_bound_constraints(x_min, x_max, u_min, u_max)
-        solver.set_x0(np.ascontiguousarray(xi0[i]))
-        a = perf()
-        solver.solve()
-        time_us[i] = (perf() - a) * 1e-3
-        sol = solver.solution
-        U[i] = np.asarray(sol.u, float)[:, :N].T.reshape(-1)
-        iters[i] = int(sol.iter)
-        solved[i] = int(sol.solved)
-        done = i + 1
-        if budget > 0 and time.perf_counter() - start > budget and done >= 100:
-            break
-
-    U_active = None
-    if "active_xi0" in data.files:
-        # the active-bound QPs (a scaled initial error): accuracy only, untimed
-        axi0, alb, aub = (
-            np.asarray(data[k], float) for k in ("active_xi0", "active_lb", "active_ub")
-        )
-        U_active = np.empty((axi0.shape[0], 4 * N))
-        for i in range(axi0.shape[0]):
-            u_min[:] = alb[i].reshape(N, 4).T
-            u_max[:] = aub[i].reshape(N, 4).T
-            solver.set_bound_constraints(x_min, x_max, u_min, u_max)
-            solver.set_x0(np.ascontiguousarray(axi0[i]))
-            solver.solve()
-            U_active[i] = np.asarray(solver.solution.u, float)[:, :N].T.reshape(-1)
-
-    meta = {
-        "solver": "tinympc",
-        "model": "LTI hover-stage error model (TinyMPC takes no time-varying A_k, B_k)",
-        "rho": float(mpc.rho),
-        "abs_pri_tol": float(settings.abs_pri_tol),
-        "abs_dua_tol": float(settings.abs_dua_tol),
-        "max_iter": int(settings.max_iter),
-        "setup_s": setup_s,
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-    }
-    try:
-        from importlib.metadata import version
-
-        meta["tinympc"] = version("tinympc")
-    except Exception:  # noqa: BLE001
-        pass
+    A, B, Q, R = (np.asarray(data[k], float) for k in ("A", "B", "Q", "R"))
+    tp = _Problem(np, tinympc, A, B, Q, R, int(data["N"]))
+    steps = _solve_steps(
+        np,
+        tp,
+        np.asarray(data["xi0"], float),
+        np.asarray(data["lb"], float),
+        np.asarray(data["ub"], float),
+        float(data["budget_s"]),
+    )
+    U_active = _solve_active(np, tp, data)
     np.savez(
         args.output,
-        U=U[:done],
-        time_us=time_us[:done],
-        iterations=iters[:done],
-        solved=solved[:done],
-        meta=json.dumps(meta),
+        **steps,
+        meta=json.dumps(_meta(np, tp)),
         **({"U_active": U_active} if U_active is not None else {}),
     )
     return 0
