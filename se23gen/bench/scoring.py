@@ -17,7 +17,18 @@ between the two where both ran (:func:`reference_solutions`).
 largest excursion outside [lb, ub] relative to the same range.  A row is
 ``wrong`` when max_err > ERR_TOL (1e-6), a bound is violated by more than
 BOUND_TOL (1e-9) of its range, or an answer is not finite; ``wrong_steps``
-counts the steps (:func:`score`).  :func:`scored_row` is a row's JSON entry,
+counts the steps (:func:`score`).
+
+**Active bounds.**  The circle's QPs may have no active bound at all (then
+every exact solver agrees and the accuracy column says little about
+constraint handling).  So ``active_qps`` recorded QPs are also solved,
+untimed, with the initial error scaled until the input bounds are active at
+the optimum (:func:`se23gen.bench.recording.active_bound_set`); every
+QP-level row reports ``active_bounds`` = {qps, max_err, bound_violation,
+wrong, wrong_steps, nonfinite_steps} against the tight reference of those
+QPs, and the table's verdict names both.
+
+:func:`scored_row` is a row's JSON entry,
 :func:`active_bounds_entry` its ``active_bounds`` part, :func:`skipped_row`
 the entry of a row that could not run.
 """
