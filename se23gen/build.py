@@ -15,7 +15,9 @@ committed under ``generated/``, and :mod:`se23gen.runtime` calls
   the compiler and flags;
 * :func:`is_current` / :func:`ensure_built`: a build is current when
   ``build.json`` names the present manifest's sha256 and the same compiler
-  and flags; otherwise it is rebuilt.
+  and flags; otherwise it is rebuilt;
+* :func:`sha256_hex` / :func:`sha256_file`: the one hash of every manifest
+  entry (the generator writes them, the loader and the build check them).
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ __all__ = [
     "library_path",
     "read_manifest",
     "recipe",
+    "sha256_file",
+    "sha256_hex",
     "verify_sources",
 ]
 
@@ -83,8 +87,17 @@ def recipe() -> dict:
     }
 
 
-def _sha256_file(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def sha256_hex(data: bytes) -> str:
+    """The hex sha256 of ``data``: every hash of the manifest (config, templates, files)."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path) -> str:
+    """The hex sha256 of a file's bytes."""
+    return sha256_hex(Path(path).read_bytes())
+
+
+_sha256_file = sha256_file  # used by tests/test_codegen.py; removed once it moves
 
 
 def read_manifest(directory) -> dict:
@@ -117,7 +130,7 @@ def verify_sources(directory) -> dict:
             raise GeneratedCodeError(
                 f"{d}: generated file {name} is missing: run `make codegen` to regenerate"
             )
-        if _sha256_file(path) != digest:
+        if sha256_file(path) != digest:
             raise GeneratedCodeError(
                 f"{d}: {name} does not match its sha256 in {MANIFEST} (edited by hand, or "
                 "half-regenerated): run `make codegen` to regenerate"
@@ -154,7 +167,7 @@ def is_current(directory) -> bool:
     except json.JSONDecodeError:
         return False
     manifest = read_manifest(d)
-    want = _stamp(_sha256_file(d / MANIFEST), _compiler(), _flags(manifest))
+    want = _stamp(sha256_file(d / MANIFEST), _compiler(), _flags(manifest))
     return got == want
 
 
@@ -187,7 +200,7 @@ def build(directory, *, cc: str | None = None, verify: bool = True) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    stamp = _stamp(_sha256_file(d / MANIFEST), cc, flags)
+    stamp = _stamp(sha256_file(d / MANIFEST), cc, flags)
     tmp_stamp = bdir / f".{STAMP}.{os.getpid()}"
     tmp_stamp.write_text(json.dumps(stamp, indent=2, sort_keys=True) + "\n")
     os.replace(tmp_stamp, bdir / STAMP)

@@ -6,12 +6,12 @@ config in ``se23gen/configs/`` into ``generated/NAME/``) writes:
 * ``se23_model.c`` / ``se23_model.h`` -- CasADi-generated C of the model side
   of one control step, built from the very CasADi expressions the Python
   controllers evaluate (:mod:`se23gen.error`, :mod:`se23gen.lie` through
-  :mod:`se23gen.controllers.lqr`):
+  :mod:`se23gen.controllers.common`):
 
   - ``se23_error(x[15], stage[19]) -> (xi[9], dR[9])``: the left-invariant
-    error and its log map (``lqr._error_function``);
+    error and its log map (``common.error_function``);
   - ``se23_stage_model(stage[19]) -> ...``: the reference-dependent
-    discretised model of one window stage (``lqr._stage_model_function``,
+    discretised model of one window stage (``common.stage_model_function``,
     9 or 12 states).  Euler: only the three blocks that vary,
     ``blocks[27] = (h A21, I + h A22, I + h A33)`` row-major (every other block
     of A_d, B_d is proved constant at codegen -- it does not depend on the
@@ -46,25 +46,32 @@ identical.  Then the directory's ``libse23_mpc.so`` is compiled into
 The template context is the canonical JSON of the whole config (``config``)
 plus values derived from it alone (``d``: dimensions, the constants of the
 discretised model, the terminal cost) and ``banner``, ``n`` (QP size).
+
+The configuration itself (:class:`CodegenConfig`, :func:`load_config`, the
+packaged configs and the templates' location) is :mod:`se23gen.codegen_config`,
+re-exported here; the loader of a generated library reads it without this module.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import math
-import re
 import tempfile
-import tomllib
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from se23gen import __version__, build
+from se23gen.codegen_config import (
+    CONFIG_DIR,
+    CodegenConfig,
+    QPSettings,
+    config_from_dict,
+    load_config,
+    packaged_configs,
+    template_dir,
+)
 from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
@@ -85,9 +92,6 @@ __all__ = [
     "template_dir",
 ]
 
-#: The packaged configurations (``se23gen codegen --all``).
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-
 #: Rendered templates: output file -> template file.
 TEMPLATES = {
     "se23_types.h": "se23_types.h.j2",
@@ -104,186 +108,7 @@ CASADI_FILES = ("se23_model.c", "se23_model.h")
 #: Every generated source file (manifest.json lists them with their sha256).
 GENERATED_FILES = tuple(sorted((*TEMPLATES, *CASADI_FILES)))
 
-_NAME_RE = re.compile(r"[a-z][a-z0-9-]{0,63}")  # fullmatch: no trailing newline
 _NU = 4
-
-
-# --------------------------------------------------------------------------------------
-# Configuration
-# --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class QPSettings:
-    """Settings of the generated box-QP solver (``[qp]``).
-
-    Fields:
-        max_iter: active-set iteration cap per control step, integer in [1, 10000].
-    """
-
-    max_iter: int = 100
-
-    def __post_init__(self) -> None:
-        from se23gen import validate
-
-        object.__setattr__(
-            self, "max_iter", validate.integer("qp.max_iter", self.max_iter, 1, 10000)
-        )
-
-    def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-
-@dataclass(frozen=True)
-class CodegenConfig:
-    """One generated controller: name, MPC settings, believed vehicle, QP settings.
-
-    ``mpc`` is a validated :class:`~se23gen.controllers.mpc.MPCConfig`;
-    ``limits`` the :class:`~se23gen.controllers.base.InputLimits` baked into the
-    C's input checks (``[limits]``; default limits when absent);
-    codegen supports ``terminal`` "none" and "dare-hover" (the per-step DARE
-    of ``"dare"`` is not generated).  ``params`` is the
-    :class:`~se23gen.model.QuadrotorParams` the controller believes.
-    """
-
-    name: str
-    mpc: Any  # MPCConfig (imported lazily: se23gen.controllers pulls in clarabel)
-    params: QuadrotorParams = dataclasses.field(default_factory=QuadrotorParams)
-    qp: QPSettings = dataclasses.field(default_factory=QPSettings)
-    limits: Any = None  # InputLimits (default limits when None)
-
-    def __post_init__(self) -> None:
-        from se23gen.controllers.mpc import MPCConfig
-
-        if not isinstance(self.name, str) or not _NAME_RE.fullmatch(self.name):
-            raise ConfigError("name", "lower-case letters, digits and '-', starting a-z", self.name)
-        if not isinstance(self.mpc, MPCConfig):
-            raise ConfigError("mpc", "an MPCConfig", self.mpc)
-        if self.mpc.terminal not in ("none", "dare-hover"):
-            raise ConfigError(
-                "mpc.terminal",
-                "'none' or 'dare-hover' for generated code",
-                self.mpc.terminal,
-                "the per-step DARE of 'dare' is not generated",
-            )
-        if not isinstance(self.params, QuadrotorParams):
-            raise ConfigError("params", "a QuadrotorParams", self.params)
-        if not isinstance(self.qp, QPSettings):
-            raise ConfigError("qp", "a QPSettings", self.qp)
-        from se23gen.controllers.base import InputLimits
-
-        if self.limits is None:
-            object.__setattr__(self, "limits", InputLimits())
-        if not isinstance(self.limits, InputLimits):
-            raise ConfigError("limits", "an InputLimits", self.limits)
-
-    @property
-    def nx(self) -> int:
-        return self.mpc.nx
-
-    def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "mpc": self.mpc.to_dict(),
-            "params": self.params.to_dict(),
-            "qp": self.qp.to_dict(),
-            "limits": self.limits.to_dict(),
-        }
-
-    def to_json(self) -> str:
-        """Canonical JSON (sorted keys, no spaces): the template context and the hash."""
-        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-
-    def sha256(self) -> str:
-        return hashlib.sha256(self.to_json().encode()).hexdigest()
-
-
-_SECTIONS = {"mpc", "params", "qp", "limits"}
-
-
-def config_from_dict(data: dict, *, source: str = "config", default_name: str | None = None):
-    """A :class:`CodegenConfig` from a parsed TOML / JSON mapping (errors name the field)."""
-    from se23gen.controllers.base import InputLimits
-    from se23gen.controllers.mpc import MPCConfig
-
-    if not isinstance(data, dict):
-        raise ConfigError(
-            source, "a table with name, [mpc], [params], [qp], [limits]", type(data).__name__
-        )
-    unknown = sorted(set(data) - _SECTIONS - {"name"})
-    if unknown:
-        raise ConfigError(
-            f"{source}: {unknown[0]}", "one of name, [mpc], [params], [qp], [limits]", unknown
-        )
-    name = data.get("name", default_name)
-    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
-        raise ConfigError("name", "lower-case letters, digits and '-', starting a-z", name)
-    sections = {}
-    for sec, cls in (
-        ("mpc", MPCConfig),
-        ("params", QuadrotorParams),
-        ("qp", QPSettings),
-        ("limits", InputLimits),
-    ):
-        table = data.get(sec, {})
-        if not isinstance(table, dict):
-            raise ConfigError(f"{source}: [{sec}]", "a table", table)
-        known = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(table) - known)
-        if bad:
-            raise ConfigError(
-                f"{source}: {sec}.{bad[0]}", f"a field of [{sec}]: {', '.join(sorted(known))}", bad
-            )
-        args = {k: _tuples(v) for k, v in table.items()}
-        try:
-            sections[sec] = cls(**args)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc.field}", exc.allowed, exc.value) from exc
-    # what the user did not write is named as missing, not as a default's error
-    if not data.get("mpc"):
-        raise ConfigError(
-            f"{source}: [mpc]",
-            "a table of MPCConfig fields (required; at least terminal = 'none' | 'dare-hover')",
-            "missing",
-        )
-    if "terminal" not in data["mpc"]:
-        raise ConfigError(
-            f"{source}: mpc.terminal",
-            "'none' or 'dare-hover' (required: the MPCConfig default 'dare' is not generated)",
-            "missing",
-        )
-    return CodegenConfig(name=name, **sections)
-
-
-def _tuples(v):
-    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
-
-
-def load_config(path) -> CodegenConfig:
-    """Read and validate a codegen TOML file (``name`` defaults to the file stem)."""
-    from se23gen import validate
-
-    path = Path(path)
-    text = validate.read_text(f"--config {path}", path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise Se23genError(f"--config {path}: not valid TOML ({exc})") from exc
-    return config_from_dict(data, source=str(path), default_name=path.stem)
-
-
-def packaged_configs() -> list[Path]:
-    """The packaged configuration files, sorted by name."""
-    return sorted(CONFIG_DIR.glob("*.toml"), key=lambda p: p.stem)
-
-
-def template_dir() -> Path:
-    """``templates/`` of the checkout, or the copy an installed wheel carries."""
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "templates", here / "_templates"):
-        if (cand / "se23_types.h.j2").is_file():
-            return cand
-    raise Se23genError("codegen: no templates/ directory found next to the se23gen package")
 
 
 # --------------------------------------------------------------------------------------
@@ -393,15 +218,15 @@ def _euler_structure(Ad, Bd, s, nx: int) -> dict:
 
 def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     """The CasADi Functions generated into ``se23_model.c`` and the derived constants."""
-    from se23gen.controllers import lqr
+    from se23gen.controllers import common
     from se23gen.controllers.mpc import hover_terminal_cost
 
     mc, params = cfg.mpc, cfg.params
     nx = mc.nx
-    f_error = lqr._error_function()  # se23_error(x, stage) -> (xi, dR row-major)
-    fn = lqr._stage_model_function(mc.integral, mc.c1, mc.step, mc.discretization)
+    f_error = common.error_function()  # se23_error(x, stage) -> (xi, dR row-major)
+    fn = common.stage_model_function(mc.integral, mc.c1, mc.step, mc.discretization)
     s = ca.SX.sym("stage", STAGE_SIZE)
-    D = lqr.model_drag_matrix(params, mc.model_drag)
+    D = common.model_drag_matrix(params, mc.model_drag)
     Ad, Bd = fn(s, params.mass, ca.DM(D))
     derived: dict = {}
     if mc.discretization == "euler":
@@ -441,10 +266,6 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
 # --------------------------------------------------------------------------------------
 # Rendering
 # --------------------------------------------------------------------------------------
-
-
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 def banner(cfg_hash: str, name: str) -> str:
@@ -578,8 +399,8 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
         },
         "config": json.loads(cfg.to_json()),
         "config_sha256": cfg.sha256(),
-        "templates": {t: _sha256((tdir / t).read_bytes()) for t in sorted(set(TEMPLATES.values()))},
-        "files": {f: _sha256(files[f].encode()) for f in GENERATED_FILES},
+        "templates": {t: build.sha256_file(tdir / t) for t in sorted(set(TEMPLATES.values()))},
+        "files": {f: build.sha256_hex(files[f].encode()) for f in GENERATED_FILES},
         "build": build.recipe(),
     }
     text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"

@@ -13,6 +13,8 @@ sha256, generated from the present ``se23gen/configs/NAME.toml`` and
 ``templates/`` (else :class:`~se23gen.build.GeneratedCodeError`: "run ``make
 codegen``"); a build that does not match the manifest (or none) is rebuilt
 automatically; the loaded library must report the manifest's config hash.
+The config and the templates are read through :mod:`se23gen.codegen_config`:
+loading a generated library never imports the generator (:mod:`se23gen.codegen`).
 The controller params passed must equal the ones baked into the config.
 
 Every exported symbol gets its argtypes / restype.  Buffers are preallocated
@@ -33,14 +35,14 @@ status code in a loop would hide).
 from __future__ import annotations
 
 import ctypes
-import math
 from pathlib import Path
 
 import numpy as np
 
-from se23gen import build
+from se23gen import build, codegen_config, validate
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers.base import Status, StepInfo
+from se23gen.controllers.common import check_reference_mass, fallback_input
 from se23gen.controllers.registry import C_CONTROLLERS
 from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
@@ -108,11 +110,9 @@ def _directory(name: str | None, directory) -> tuple[str, Path]:
 
 def _check_fresh(name: str, d: Path, manifest: dict) -> None:
     """Sources generated from the present config and templates, else GeneratedCodeError."""
-    from se23gen import codegen
-
-    cfg_path = codegen.CONFIG_DIR / f"{name}.toml"
+    cfg_path = codegen_config.CONFIG_DIR / f"{name}.toml"
     if cfg_path.is_file():
-        current = codegen.load_config(cfg_path).sha256()
+        current = codegen_config.load_config(cfg_path).sha256()
         if manifest.get("config_sha256") != current:
             raise GeneratedCodeError(
                 f"{d}: generated from another version of {cfg_path.name} (manifest config "
@@ -120,12 +120,12 @@ def _check_fresh(name: str, d: Path, manifest: dict) -> None:
                 f"{current[:12]}..): run `make codegen` to regenerate"
             )
     try:
-        tdir = codegen.template_dir()
+        tdir = codegen_config.template_dir()
     except Se23genError:
         return
     for tname, digest in sorted((manifest.get("templates") or {}).items()):
         path = tdir / tname
-        if path.is_file() and build._sha256_file(path) != digest:
+        if path.is_file() and build.sha256_file(path) != digest:
             raise GeneratedCodeError(
                 f"{d}: templates/{tname} changed since the sources were generated: "
                 "run `make codegen` to regenerate"
@@ -231,13 +231,6 @@ def _as_f8(name: str, x, shape: tuple) -> np.ndarray:
     if x.shape != shape:
         raise InputError(f"{name}: shape {x.shape}, expected {shape}")
     return x
-
-
-def _finite_time(t) -> bool:
-    """t is a finite real number (a bool, a string or None is not)."""
-    if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
-        return False
-    return math.isfinite(float(t))
 
 
 def _check_params(field: str, params, baked: dict) -> None:
@@ -368,8 +361,7 @@ class CMPC(_CWorkspace):
         self.params = QuadrotorParams(**cfg["params"])
         _check_params(f"CMPC({self.name!r}).params", params, cfg["params"])
         if dt is not None:
-            if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-                raise ConfigError(f"CMPC({self.name!r}).dt", "a finite number > 0 s", dt)
+            validate.positive(f"CMPC({self.name!r}).dt", dt, allowed="a finite number > 0 s")
             if abs(float(dt) - self.window_step) > 1e-12:
                 raise ConfigError(
                     f"CMPC({self.name!r}).dt",
@@ -397,8 +389,6 @@ class CMPC(_CWorkspace):
     # -- steps -----------------------------------------------------------------------
 
     def _fallback(self, window) -> np.ndarray:
-        from se23gen.controllers.lqr import fallback_input
-
         return fallback_input(window, self.params)
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
@@ -409,7 +399,7 @@ class CMPC(_CWorkspace):
         dt = self._dt_step
         rates = self._p_rates
         try:
-            if not _finite_time(t):
+            if not validate.is_finite_real(t):
                 raise InputError("t: not a finite number")
             if state.dtype.kind not in "fiu" or window.dtype.kind not in "fiu":
                 raise InputError("state / window: not real numbers")
@@ -447,9 +437,7 @@ class CMPC(_CWorkspace):
             self._x18[15:] = _as_f8("rates", rates, (3,))
             p_rates = self._p_rates
         self._window[:] = _as_f8("window", window, (self.n_stages, STAGE_SIZE))
-        if isinstance(dt, (bool, np.bool_)) or not isinstance(
-            dt, (int, float, np.integer, np.floating)
-        ):
+        if not validate.is_number(dt):
             raise InputError(f"dt: {dt!r} is not a number")
         dt = float(dt)
         status = self._step(ws, self._p_state, p_rates, dt, self._p_window, self._p_u, self._p_info)
@@ -542,8 +530,6 @@ class CLQR(_CWorkspace):
         params: QuadrotorParams | None = None,
         integral_max: float = 2.0,
     ) -> None:
-        from se23gen import validate
-
         self._ws = None
         self.name = name
         try:
@@ -602,7 +588,7 @@ class CLQR(_CWorkspace):
         dt = self.dt  # the control period per step, as TVLQR integrates
         rates = self._p_rates
         try:
-            if not _finite_time(t):
+            if not validate.is_finite_real(t):
                 raise InputError("t: not a finite number")
             t = float(t)
             if state.dtype.kind not in "fiu" or window.dtype.kind not in "fiu":
@@ -622,8 +608,6 @@ class CLQR(_CWorkspace):
             else:
                 raise InputError("window: shape")
         except (AttributeError, TypeError, ValueError):
-            from se23gen.controllers.lqr import fallback_input
-
             return fallback_input(window, self.params), StepInfo(Status.INVALID_INPUT, 0.0, 0)
         status = self._step(ws, t, self._p_state, rates, dt, self._p_stage, self._p_u, self._p_info)
         info = self._info
@@ -658,8 +642,6 @@ def make_c_controller(
     equal ``params``).  ``ref`` must have been built for ``params``' mass
     (ConfigError).  "pid" (and any other name) has no C backend: ConfigError.
     """
-    from se23gen.controllers.lqr import check_reference_mass
-
     if params is not None:
         check_reference_mass(f"make_c_controller({name!r}).ref", ref, params)
     if name in ("mpc", "mpc-paper"):

@@ -37,9 +37,13 @@ __all__ = [
     "choice",
     "interval",
     "integer",
+    "is_finite_real",
+    "is_number",
     "matrix3",
     "number",
+    "one_of",
     "output_path",
+    "positive",
     "read_text",
     "rescue",
     "vector",
@@ -59,10 +63,26 @@ def interval(lo=None, hi=None, *, lo_open: bool = False, hi_open: bool = False, 
     return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}{u}"
 
 
-def _is_number(value: Any) -> bool:
+def is_number(value: Any) -> bool:
+    """``value`` is a real number by the rules above (finite or not; never a bool or a string)."""
     if isinstance(value, (bool, np.bool_)):
         return False
     return isinstance(value, (numbers.Real, np.integer, np.floating))
+
+
+def is_finite_real(value: Any) -> bool:
+    """``value`` is a finite real number by the rules above (never a bool or a string).
+
+    The test, not the error: the real-time path (a controller's ``step``, the
+    ctypes wrappers) turns a refused value into a status instead of raising;
+    :func:`number` is the same rule for a user's input.
+    """
+    if not is_number(value):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:  # an int beyond the float range
+        return False
 
 
 def number(
@@ -83,16 +103,41 @@ def number(
     the range.  ``allowed`` replaces the generated range text of the error.
     """
     text = allowed or interval(lo, hi, lo_open=lo_open, hi_open=hi_open, unit=unit)
-    if not _is_number(value):
+    if not is_number(value):
         raise error(field, text, value, "not a number")
-    x = float(value)
-    if not math.isfinite(x):
+    if not is_finite_real(value):
         raise error(field, text, value)
+    x = float(value)
     if lo is not None and (x <= lo if lo_open else x < lo):
         raise error(field, text, value)
     if hi is not None and (x >= hi if hi_open else x > hi):
         raise error(field, text, value)
     return x
+
+
+def positive(
+    field: str,
+    value: Any,
+    hi: float | None = None,
+    *,
+    hi_open: bool = False,
+    unit: str = "",
+    allowed: str | None = None,
+    error: type[ConfigError] = ConfigError,
+) -> float:
+    """``value`` as a finite float > 0 (and <= ``hi`` when given): :func:`number` with
+    an open lower end at 0, the range of every step, period, length and weight."""
+    return number(
+        field,
+        value,
+        0.0,
+        hi,
+        lo_open=True,
+        hi_open=hi_open,
+        unit=unit,
+        allowed=allowed,
+        error=error,
+    )
 
 
 def integer(
@@ -137,6 +182,15 @@ def choice(field: str, value: Any, options, *, error: type[ConfigError] = Config
     return value
 
 
+def one_of(field: str, value: Any, names, *, error: type[ConfigError] = ConfigError) -> str:
+    """``value`` if it is one of the registry's ``names`` (a name of a controller, scenario,
+    trajectory, backend); the error lists them: "allowed one of a, b, c"."""
+    names = tuple(names)
+    if not isinstance(value, str) or value not in names:
+        raise error(field, f"one of {', '.join(names)}", value)
+    return value
+
+
 def vector(
     field: str,
     value: Any,
@@ -163,7 +217,7 @@ def vector(
         f"{count}finite numbers{f' {unit}' if unit and lo is None and hi is None else ''}"
         + ("" if lo is None and hi is None else f", each in {rng}")
     )
-    if broadcast and _is_number(value):
+    if broadcast and is_number(value):
         value = (value,) * (1 if n is None else n)
     if isinstance(value, np.ndarray):
         if value.ndim != 1:
@@ -177,7 +231,7 @@ def vector(
         raise error(field, text, value, f"{len(items)} values")
     out = []
     for i, x in enumerate(items):
-        if not _is_number(x):
+        if not is_number(x):
             raise error(field, text, value, f"entry {i} is not a number")
         v = float(x)
         if not math.isfinite(v):
@@ -205,7 +259,7 @@ def matrix3(
         value = value.tolist()
     if not isinstance(value, (list, tuple)) or len(value) != 3:
         raise error(field, text, value)
-    if all(_is_number(x) for x in value):
+    if all(is_number(x) for x in value):
         d = vector(field, value, 3, allowed=text, error=error)
         rows = [[d[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
     else:

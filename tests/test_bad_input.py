@@ -28,11 +28,12 @@ from se23gen import build, codegen, reference, runtime
 from se23gen.controllers import RESET_AFTER_FAILS, make_controller
 from se23gen.controllers import mpc as mpc_module
 from se23gen.controllers.base import Status
-from se23gen.controllers.lqr import TVLQR, fallback_input
-from se23gen.controllers.mpc import BoxQPResult
+from se23gen.controllers.common import fallback_input
+from se23gen.controllers.lqr import TVLQR
 from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import QuadrotorParams
+from se23gen.qp_reference import BoxQPResult
 
 P = QuadrotorParams()
 REF = reference.circle(params=P)

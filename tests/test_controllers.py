@@ -1,4 +1,5 @@
-"""se23gen.controllers: DARE, TVLQR, condensing, the box QP, bounds, the controllers.
+"""se23gen.controllers: DARE, TVLQR, condensing, the box QP (se23gen.qp_reference), bounds,
+the controllers.
 
 Every random draw is seeded.  The closed-loop checks integrate the 15-state
 control model (no drag, no rate lag) with RK4 here, not the project's simulator.
@@ -8,11 +9,12 @@ from __future__ import annotations
 
 import json
 
+import mpc_sparse
 import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from se23gen import error, lie, reference
+from se23gen import error, lie, qp_reference, reference
 from se23gen.controllers import (
     CONTROLLERS,
     DARELQR,
@@ -22,13 +24,15 @@ from se23gen.controllers import (
     PIVController,
     PIVGains,
     Status,
+    common,
     default_config,
     make_controller,
     mpc,
     paper_config,
+    riccati,
 )
 from se23gen.controllers import lqr as lqr_mod
-from se23gen.controllers import mpc as mpc_mod
+from se23gen.controllers import mpc_config as mpc_config_mod
 from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams, control_model_function
 
@@ -40,7 +44,7 @@ HOVER_P = np.array([0.0, 0.0, 1.0])
 
 
 def _hover_model(integral=True, params=PARAMS):
-    As, Bs = lqr_mod.stage_models(lqr_mod.hover_stage(params), params, integral=integral)
+    As, Bs = common.stage_models(common.hover_stage(params), params, integral=integral)
     return As[0], Bs[0]
 
 
@@ -70,7 +74,7 @@ def test_stage_models_read_row_major_stages_and_match_error_linearize(model_drag
     D = PARAMS.D if model_drag else np.zeros((3, 3))
     h = 0.004
     for method in ("euler", "zoh"):
-        As, Bs = lqr_mod.stage_models(
+        As, Bs = common.stage_models(
             S, PARAMS, model_drag=model_drag, integral=True, c1=0.3, h=h, method=method
         )
         for k, s in enumerate(S):
@@ -95,7 +99,7 @@ def test_error_and_rotation_match_error_state():
         p, v, p_r, v_r = rng.normal(size=(4, 3))
         stage = np.concatenate([p_r, v_r, R_r.reshape(9), [9.0], rng.normal(size=3)])
         x = np.concatenate([p, v, R.reshape(9)])
-        xi, dR = lqr_mod.error_and_rotation(x, stage)
+        xi, dR = common.error_and_rotation(x, stage)
         np.testing.assert_allclose(xi, error.error_state(R, v, p, R_r, v_r, p_r), atol=1e-13)
         np.testing.assert_allclose(dR, R.T @ R_r, atol=1e-15)
 
@@ -116,7 +120,7 @@ def test_dare_matches_scipy_on_the_paper_hover_model():
     accurate as ours; the 1e-8 comparison is against that.
     """
     A, B = _hover_model()
-    P = lqr_mod.dare(A, B, Q_LQR, R_LQR)
+    P = riccati.dare(A, B, Q_LQR, R_LQR)
     Ps = sla.solve_discrete_are(A, B, Q_LQR, R_LQR)
     np.testing.assert_allclose(P, Ps, rtol=1e-5, atol=1e-5 * np.max(np.abs(Ps)))
     assert _riccati_residual(A, B, Q_LQR, R_LQR, P) < 1e-9 * np.max(np.abs(P))
@@ -126,13 +130,13 @@ def test_dare_matches_scipy_on_the_paper_hover_model():
     P_newton = sla.solve_discrete_lyapunov(Acl.T, Q_LQR + K.T @ R_LQR @ K)
     np.testing.assert_allclose(P, P_newton, rtol=1e-8, atol=1e-8 * np.max(np.abs(P)))
     # and the slow mode is really there
-    rates = -np.log(np.abs(np.linalg.eigvals(A - B @ lqr_mod.lqr_gain(A, B, P, R_LQR)))) / 0.002
+    rates = -np.log(np.abs(np.linalg.eigvals(A - B @ riccati.lqr_gain(A, B, P, R_LQR)))) / 0.002
     assert np.min(rates) == pytest.approx(0.01 * np.sqrt(0.1 / 100.0), rel=1e-3)
 
 
 def test_dare_matches_scipy_on_well_conditioned_problems():
     A, B = _hover_model(integral=False)
-    P = lqr_mod.dare(A, B, Q_LQR[:9, :9], R_LQR)
+    P = riccati.dare(A, B, Q_LQR[:9, :9], R_LQR)
     Ps = sla.solve_discrete_are(A, B, Q_LQR[:9, :9], R_LQR)
     np.testing.assert_allclose(P, Ps, rtol=1e-8, atol=1e-8 * np.max(np.abs(Ps)))
     rng = np.random.default_rng(SEED)
@@ -143,7 +147,7 @@ def test_dare_matches_scipy_on_well_conditioned_problems():
         Q = np.diag(rng.uniform(0.5, 5.0, n))
         R = np.diag(rng.uniform(0.1, 2.0, m))
         np.testing.assert_allclose(
-            lqr_mod.dare(A, B, Q, R), sla.solve_discrete_are(A, B, Q, R), rtol=1e-8, atol=1e-10
+            riccati.dare(A, B, Q, R), sla.solve_discrete_are(A, B, Q, R), rtol=1e-8, atol=1e-10
         )
 
 
@@ -151,7 +155,7 @@ def test_dare_refuses_an_unstabilisable_pair():
     A = np.diag([1.5, 0.5])
     B = np.array([[0.0], [1.0]])
     with pytest.raises(Exception, match="stabilising"):
-        lqr_mod.dare(A, B, np.eye(2), np.eye(1))
+        riccati.dare(A, B, np.eye(2), np.eye(1))
 
 
 def test_tvlqr_on_stationary_hover_keeps_the_dare_gain_and_dare_lqr_equals_it():
@@ -159,7 +163,7 @@ def test_tvlqr_on_stationary_hover_keeps_the_dare_gain_and_dare_lqr_equals_it():
     tv = TVLQR(ref, PARAMS)
     dl = DARELQR(PARAMS)
     A, B = _hover_model()
-    K = lqr_mod.lqr_gain(A, B, lqr_mod.dare(A, B, Q_LQR, R_LQR), R_LQR)
+    K = riccati.lqr_gain(A, B, riccati.dare(A, B, Q_LQR, R_LQR), R_LQR)
     assert tv.gains.shape == (5001, 4, 12)
     np.testing.assert_allclose(dl.gain, K, rtol=0, atol=1e-10 * np.max(np.abs(K)))
     # P_N = DARE is a fixed point of the recursion: every gain is the DARE gain
@@ -266,9 +270,9 @@ def test_condensed_tight_qp_matches_the_sparse_formulation_with_active_bounds():
         lb = -rng.uniform(0.1, 1.0, 4 * N)
         ub = rng.uniform(0.1, 1.0, 4 * N)
         H, g, _, _ = mpc.condense(As, Bs, Q, R, P, x0)
-        res = mpc.solve_box_qp(H, g, lb, ub, tight=True)
+        res = qp_reference.solve_box_qp(H, g, lb, ub, tight=True)
         assert res.usable and res.kkt_certified and res.status in ("Solved", "AlmostSolved")
-        U_star = mpc.sparse_qp(As, Bs, Q, R, P, x0, lb, ub)
+        U_star = mpc_sparse.sparse_qp(As, Bs, Q, R, P, x0, lb, ub)
         span = ub - lb
         assert np.max(np.abs(res.U - U_star) / span) <= 1e-6
         # KKT residuals directly
@@ -282,7 +286,7 @@ def test_condensed_tight_qp_matches_the_sparse_formulation_with_active_bounds():
         assert np.all(grad[at_lo] >= -1e-9 * scale) and np.all(grad[at_up] <= 1e-9 * scale)
         pg = np.max(np.abs(res.U - np.clip(res.U - grad, lb, ub)))
         assert pg <= 1e-9 * scale
-        kkt = mpc.kkt_residuals(H, g, lb, ub, res.U)
+        kkt = qp_reference.kkt_residuals(H, g, lb, ub, res.U)
         assert kkt["complementarity"] <= 1e-9 * scale * np.max(span)
         n_active += int(np.sum(at_lo | at_up))
     assert n_active > 50  # the bounds really were active
@@ -293,12 +297,12 @@ def test_polish_certifies_and_plain_clarabel_is_close():
     As, Bs, Q, R, P, x0 = _random_problem(rng, 10, 12)
     lb, ub = -0.3 * np.ones(40), 0.3 * np.ones(40)
     H, g, _, _ = mpc.condense(As, Bs, Q, R, P, x0)
-    tight = mpc.solve_box_qp(H, g, lb, ub, tight=True)
-    loose = mpc.solve_box_qp(H, g, lb, ub, polish=False)
+    tight = qp_reference.solve_box_qp(H, g, lb, ub, tight=True)
+    loose = qp_reference.solve_box_qp(H, g, lb, ub, polish=False)
     assert tight.kkt_certified and not loose.kkt_certified
     assert np.max(np.abs(tight.U - loose.U)) / 0.6 < 1e-4
     # loose tolerances + polish: the same active set, so the same exact solution
-    assert np.max(np.abs(mpc.solve_box_qp(H, g, lb, ub).U - tight.U)) < 1e-12
+    assert np.max(np.abs(qp_reference.solve_box_qp(H, g, lb, ub).U - tight.U)) < 1e-12
 
 
 def test_qp_bounds_keep_the_applied_input_within_the_limits():
@@ -422,12 +426,12 @@ def test_mpc_nan_state_and_solver_failure_fallbacks(hover_ref, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("injected")
 
-    monkeypatch.setattr(mpc, "_clarabel_solve", boom)
+    monkeypatch.setattr(qp_reference, "clarabel_solve", boom)
     W = _window(hover_ref, c, 0.002)
     u, info = c.step(0.002, x, W)
     assert info.status == Status.SOLVER_FAILED and np.all(np.isfinite(u))
-    _, dR = lqr_mod.error_and_rotation(x, W[0])
-    expected = lqr_mod.saturate(
+    _, dR = common.error_and_rotation(x, W[0])
+    expected = common.saturate(
         error.input_from_error(U_prev[4:8], W[0, 15], W[0, 16:19], dR), PARAMS
     )
     np.testing.assert_allclose(u, expected, rtol=0, atol=1e-12)  # the shifted solution
@@ -441,7 +445,7 @@ def test_default_mpc_reproduces_the_infinite_horizon_lqr_unconstrained(hover_ref
     """With P_N = DARE, N-step MPC = infinite-horizon LQR when no bound is active."""
     x = _hover_state((0.03, -0.02, 0.01), (0.05, 0.0, -0.02), (0.01, -0.02, 0.03))
     m = make_controller("mpc", hover_ref, PARAMS)
-    same = dict(Q=mpc_mod.DEFAULT_MPC_Q, c1=mpc_mod.DEFAULT_MPC_C1)
+    same = dict(Q=mpc_config_mod.DEFAULT_MPC_Q, c1=mpc_config_mod.DEFAULT_MPC_C1)
     d = make_controller("lqr-dare", hover_ref, PARAMS, **same)
     t = make_controller("lqr", hover_ref, PARAMS, **same)
     for k in range(3):  # also with a non-zero integral state
@@ -628,7 +632,7 @@ def test_mpc_conditional_integration_band(hover_ref):
     """The default mpc's integral advances only while |xi_p| <= integral_band."""
     c = make_controller("mpc", hover_ref, PARAMS)
     band = c.config.integral_band
-    assert band == mpc_mod.DEFAULT_MPC_INTEGRAL_BAND > 0
+    assert band == mpc_config_mod.DEFAULT_MPC_INTEGRAL_BAND > 0
     far = _hover_state((band * 1.5, 0.0, 0.0))
     c.step(0.0, far, _window(hover_ref, c))
     assert np.all(c.xi_int == 0)
@@ -636,4 +640,4 @@ def test_mpc_conditional_integration_band(hover_ref):
     c.step(0.002, near, _window(hover_ref, c, 0.002))
     assert np.all(np.isfinite(c.xi_int)) and np.linalg.norm(c.xi_int) > 0
     with pytest.raises(ConfigError, match="integral_band"):
-        mpc_mod.MPCConfig(integral_band=-0.1)
+        mpc_config_mod.MPCConfig(integral_band=-0.1)

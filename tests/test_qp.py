@@ -5,7 +5,7 @@ banner "test"), compiled with ``gcc -O2 -std=c99 -Wall -Wextra -Werror
 -pedantic -fPIC -shared -DSE23_NO_TIMER`` and called through ctypes.  Checks:
 the C code and the twin take the same steps (status and iteration count equal,
 U equal to round-off); both agree with a tight reference (Clarabel at 1e-12,
-polished and KKT-certified, :func:`se23gen.controllers.mpc.solve_box_qp`) and,
+polished and KKT-certified, :func:`se23gen.qp_reference.solve_box_qp`) and,
 for random problems, with the solution they were built around, to
 max |U - U*| / (ub - lb) <= 1e-6; the KKT conditions hold directly; warm starts
 pay; bad input gets the right status and a finite U; the C surface rules
@@ -24,7 +24,8 @@ import pytest
 import qp_harness as hz
 
 from se23gen import qp
-from se23gen.controllers.mpc import default_config, paper_config, solve_box_qp
+from se23gen.controllers.mpc_config import default_config, paper_config
+from se23gen.qp_reference import solve_box_qp
 
 SEED = 20240611
 ACC = 1e-6  # max |U - U*| / (ub - lb)

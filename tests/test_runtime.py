@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from se23gen import build, codegen, reference, runs, runtime
+from se23gen import build, codegen_config, reference, runs, runtime
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers import make_controller
 from se23gen.controllers.base import Status
@@ -53,7 +55,7 @@ def _within_limits(u):
 @pytest.mark.parametrize("name", ["mpc", "mpc-paper"])
 def test_c_step_equals_the_tight_python_mpc(cmpc, name):
     c = cmpc[name]
-    cfg = codegen.load_config(codegen.CONFIG_DIR / f"{name}.toml")
+    cfg = codegen_config.load_config(codegen_config.CONFIG_DIR / f"{name}.toml")
     py = SE23MPC(cfg.mpc.replace(tight=True), PARAMS, 0.002, name=name)
     rng = np.random.default_rng(2024)
     refs = [reference.circle(params=PARAMS), reference.lemniscate(params=PARAMS)]
@@ -143,7 +145,7 @@ def test_conditional_integration_band_follows_the_python_mpc(cmpc):
 def test_step_raw_integrates_over_the_elapsed_time(cmpc):
     """step_raw's dt is the elapsed time: equal to a Python MPC whose period is that dt."""
     c = cmpc["mpc"]
-    cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
+    cfg = codegen_config.load_config(codegen_config.CONFIG_DIR / "mpc.toml")
     py = SE23MPC(cfg.mpc, PARAMS, 0.006)
     ref = reference.circle(params=PARAMS)
     rng = np.random.default_rng(4)
@@ -371,24 +373,39 @@ def test_sources_from_another_config_or_templates_say_run_make_codegen(
     cfg_dir = tmp_path / "configs"
     cfg_dir.mkdir()
     text = (
-        (codegen.CONFIG_DIR / "mpc.toml")
+        (codegen_config.CONFIG_DIR / "mpc.toml")
         .read_text()
         .replace("max_iter = 200\n\n[params]", "max_iter = 201\n\n[params]")
     )
     assert "max_iter = 201" in text
     (cfg_dir / "mpc.toml").write_text(text)
-    monkeypatch.setattr(codegen, "CONFIG_DIR", cfg_dir)
+    monkeypatch.setattr(codegen_config, "CONFIG_DIR", cfg_dir)
     with pytest.raises(GeneratedCodeError, match="another version of mpc.toml.*make codegen"):
         runtime.CMPC("mpc")
-    monkeypatch.setattr(codegen, "CONFIG_DIR", Path(codegen.__file__).parent / "configs")
+    monkeypatch.setattr(
+        codegen_config, "CONFIG_DIR", Path(codegen_config.__file__).parent / "configs"
+    )
     tdir = tmp_path / "templates"
-    shutil.copytree(codegen.template_dir(), tdir)
+    shutil.copytree(codegen_config.template_dir(), tdir)
     (tdir / "se23_mpc.c.j2").write_text((tdir / "se23_mpc.c.j2").read_text() + "\n")
-    monkeypatch.setattr(codegen, "template_dir", lambda: tdir)
+    monkeypatch.setattr(codegen_config, "template_dir", lambda: tdir)
     with pytest.raises(
         GeneratedCodeError, match=r"templates/se23_mpc\.c\.j2 changed.*make codegen"
     ):
         runtime.CMPC("mpc")
+
+
+def test_loading_a_generated_library_never_imports_the_generator():
+    """The loader checks freshness through se23gen.codegen_config, not se23gen.codegen
+    (CasADi's code generator and Jinja2 are the generator's, not the flight's)."""
+    code = (
+        "import sys; from se23gen import runtime; runtime.CMPC('mpc'); "
+        "print(sorted(m for m in ('se23gen.codegen', 'jinja2') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
 def test_params_dt_and_controller_names_are_checked():

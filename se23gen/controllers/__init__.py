@@ -11,6 +11,22 @@
   (:func:`~se23gen.controllers.mpc.paper_config`);
 * ``pid`` -- :class:`~se23gen.controllers.piv.PIVController`, the cascaded PIV
   modelled on the QDrone default.
+
+The modules, one job each:
+
+* ``base`` -- the interface (``step(t, state, window) -> (u, StepInfo)``), the
+  status codes shared with the generated C, :class:`InputLimits`;
+* ``registry`` -- the controllers' names (no implementation imported);
+* ``common`` -- the plumbing every controller shares: input checks, the
+  error state of a measured state, saturation and the safe fallback, the
+  vectorised stage models, weights;
+* ``riccati`` -- the DARE (structured doubling, also in deterministic
+  arithmetic for the generated terminal cost) and the Riccati recursion;
+* ``lqr`` -- the TV-LQR and the DARE-LQR;
+* ``mpc_config`` -- :class:`MPCConfig` and the two presets;
+* ``mpc`` -- the MPC: hover terminal cost, condensing, bounds, the controller
+  (its box QP is :mod:`se23gen.qp_reference`);
+* ``piv`` -- the PIV baseline.
 """
 
 from __future__ import annotations
@@ -18,8 +34,10 @@ from __future__ import annotations
 import dataclasses
 
 from se23gen.controllers.base import RESET_AFTER_FAILS, Controller, InputLimits, Status, StepInfo
-from se23gen.controllers.lqr import DARELQR, TVLQR, check_reference_mass, dare
-from se23gen.controllers.mpc import SE23MPC, MPCConfig, default_config, paper_config
+from se23gen.controllers.common import check_reference_mass
+from se23gen.controllers.lqr import DARELQR, TVLQR, dare
+from se23gen.controllers.mpc import SE23MPC
+from se23gen.controllers.mpc_config import MPCConfig, default_config, paper_config
 from se23gen.controllers.piv import PIVController, PIVGains
 from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
 from se23gen.exceptions import ConfigError

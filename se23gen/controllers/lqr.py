@@ -19,8 +19,8 @@ The paper's Section III: the left-invariant error ``xi = log(X^-1 X_r)^vee``
   ``gains`` (n_steps, 4, 12) is plain numpy data (the C export loads it).
 * :class:`DARELQR` -- infinite-horizon: one constant gain from the DARE of a
   stationary stage (hover by default).
-* :func:`dare` -- the discrete algebraic Riccati equation by the structured
-  doubling algorithm (no scipy at runtime); also the MPC's terminal cost.
+* the DARE and the Riccati recursion live in :mod:`se23gen.controllers.riccati`
+  (:func:`dare` is re-exported here).
 
 Control law of both: ``du = -K_k [xi; xi_int]``, ``u = (f_r - du_f, dR w_r -
 du_w)`` (eq:inputs-quad solved for u), then u is clamped to the vehicle limits
@@ -35,439 +35,55 @@ thrust within the vehicle's limits, R_r a rotation) is INVALID_INPUT and
 changes nothing.  The controllers' model ignores rotor drag unless
 ``model_drag=True`` (the paper's mismatch: drag only in the plant).
 
-This module also holds the plumbing shared by every controller of the package
-(input validation, the error state and dR of a measured state against a stage,
-saturation, the vectorised stage models).
+The plumbing every controller shares (input checks, the error state and dR
+of a measured state against a stage, saturation, the vectorised stage models)
+is :mod:`se23gen.controllers.common`.
 """
 
 from __future__ import annotations
 
-import math
 import time
-from functools import cache
 
-import casadi as ca
 import numpy as np
 
 from se23gen import error, validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
-from se23gen.exceptions import ConfigError, Se23genError
+from se23gen.controllers.common import (
+    PAPER_C1,
+    check_reference_mass,
+    check_step,
+    error_and_rotation,
+    fallback_input,
+    hover_stage,
+    saturate,
+    stage_models,
+    weight_matrix,
+)
+from se23gen.controllers.riccati import dare, lqr_gain, riccati_recursion
+from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
 
 __all__ = [
     "DARELQR",
+    "PAPER_C1",
     "PAPER_LQR_Q",
     "PAPER_LQR_R",
     "TVLQR",
     "dare",
     "error_and_rotation",
     "hover_stage",
+    "lqr_gain",
+    "riccati_recursion",
     "saturate",
     "stage_models",
 ]
 
 #: The paper's LQR weights (Section IV-A): Q = diag(10 I, 10 I, 100 I, 0.1 I)
-#: over (theta, v, p, int) and R = diag(0.05, 2.5, 2.5, 2.5) over (f, w).
+#: over (theta, v, p, int) and R = diag(0.05, 2.5, 2.5, 2.5) over (f, w); the
+#: integral constant c1 = :data:`PAPER_C1` = 0.01.
 PAPER_LQR_Q = (10.0,) * 3 + (10.0,) * 3 + (100.0,) * 3 + (0.1,) * 3
 PAPER_LQR_R = (0.05, 2.5, 2.5, 2.5)
-PAPER_C1 = 0.01
-#: Largest accepted |R^T R - I| entry of a measured attitude.
-ORTHONORMALITY_TOL = 1e-3
-
-
-# --------------------------------------------------------------------------------------
-# Shared plumbing
-# --------------------------------------------------------------------------------------
-
-
-def model_drag_matrix(params: QuadrotorParams, model_drag: bool) -> np.ndarray:
-    """D the controller's model uses: params.D if ``model_drag`` else 0."""
-    return params.D if model_drag else np.zeros((3, 3))
-
-
-def hover_stage(params: QuadrotorParams, position=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """The (19,) stationary hover stage: p, v = 0, R = I, f = m g, w = 0."""
-    s = np.zeros(STAGE_SIZE)
-    s[0:3] = np.asarray(position, float)
-    s[6:15] = np.eye(3).reshape(9)
-    s[15] = params.hover_thrust
-    return s
-
-
-def saturate(u: np.ndarray, params: QuadrotorParams) -> np.ndarray:
-    """u clamped to thrust in [thrust_min, thrust_max] and |w_i| <= rate_max_i."""
-    rm = np.asarray(params.rate_max)
-    out = np.empty(4)
-    out[0] = min(max(float(u[0]), params.thrust_min), params.thrust_max)
-    out[1:4] = np.clip(u[1:4], -rm, rm)
-    return out
-
-
-def fallback_input(window, params: QuadrotorParams) -> np.ndarray:
-    """A safe finite input: the reference's (f_r, w_r) if finite with f_r within
-    [thrust_min, thrust_max] (w_r clamped), else hover (m g, 0)."""
-    try:
-        s = np.asarray(window)
-        if s.dtype.kind in "fiu":
-            s = s.astype(float).reshape(-1, STAGE_SIZE)[0]
-            u = np.concatenate([[s[15]], s[16:19]])
-            if np.all(np.isfinite(u)) and params.thrust_min <= u[0] <= params.thrust_max:
-                return saturate(u, params)
-    except (TypeError, ValueError, IndexError):
-        pass
-    return saturate(np.array([params.hover_thrust, 0.0, 0.0, 0.0]), params)
-
-
-def _is_rotation9(r) -> bool:
-    """The 9 floats (row-major R) of a rotation: max |R^T R - I| <= ORTHONORMALITY_TOL and
-    det R > 0, in plain float arithmetic (a 3x3 through numpy costs ten times more)."""
-    a, b, c, d, e, f, g, h, i = r
-    tol = ORTHONORMALITY_TOL
-    return (
-        abs(a * a + d * d + g * g - 1.0) <= tol
-        and abs(b * b + e * e + h * h - 1.0) <= tol
-        and abs(c * c + f * f + i * i - 1.0) <= tol
-        and abs(a * b + d * e + g * h) <= tol
-        and abs(a * c + d * f + g * i) <= tol
-        and abs(b * c + e * f + h * i) <= tol
-        and a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0.0
-    )
-
-
-def _is_rotation(R: np.ndarray) -> bool:
-    return _is_rotation9(np.asarray(R, dtype=float).reshape(9).tolist())
-
-
-def _all_rotations(Rs: np.ndarray) -> bool:
-    """Every row of Rs (n, 9, row-major) a rotation (vectorised over the stages)."""
-    if Rs.shape[0] == 1:
-        return _is_rotation9(Rs[0].tolist())
-    M = Rs.reshape(-1, 3, 3)
-    G = np.einsum("nki,nkj->nij", M, M)
-    G[:, [0, 1, 2], [0, 1, 2]] -= 1.0
-    return bool(np.max(np.abs(G)) <= ORTHONORMALITY_TOL) and bool(np.all(np.linalg.det(M) > 0))
-
-
-def plausible(x: np.ndarray, w: np.ndarray, params: QuadrotorParams, limits: InputLimits) -> bool:
-    """The plausibility tests of :class:`~se23gen.controllers.base.InputLimits` on a
-    finite state (15+,) and window (n, 19); the generated C makes the same ones."""
-    pm, vm = limits.position_max, limits.speed_max
-    px, py, pz, vx, vy, vz = x[0:6].tolist()
-    if not (abs(px) <= pm and abs(py) <= pm and abs(pz) <= pm):
-        return False
-    if (
-        not (abs(vx) <= vm and abs(vy) <= vm and abs(vz) <= vm)
-        or vx * vx + vy * vy + vz * vz > vm * vm
-    ):
-        return False
-    if w.shape[0] == 1:
-        s = w[0].tolist()
-        if not (abs(s[0]) <= pm and abs(s[1]) <= pm and abs(s[2]) <= pm):
-            return False
-        if not (abs(s[3]) <= vm and abs(s[4]) <= vm and abs(s[5]) <= vm):
-            return False
-        if s[3] * s[3] + s[4] * s[4] + s[5] * s[5] > vm * vm:
-            return False
-        if not (params.thrust_min <= s[15] <= params.thrust_max):
-            return False
-        return _is_rotation9(s[6:15])
-    if (
-        np.max(np.abs(w[:, 0:3])) > pm
-        or np.max(np.abs(w[:, 3:6])) > vm
-        or np.max(np.einsum("ij,ij->i", w[:, 3:6], w[:, 3:6])) > vm * vm
-    ):
-        return False
-    f = w[:, 15]
-    if np.min(f) < params.thrust_min or np.max(f) > params.thrust_max:
-        return False
-    return _all_rotations(w[:, 6:15])
-
-
-def window_mass_plausible(
-    w: np.ndarray, h: float, params: QuadrotorParams, limits: InputLimits
-) -> bool:
-    """A window of n + 1 >= 2 stages at spacing h is flyable by the params' mass
-    (:class:`~se23gen.controllers.base.InputLimits`, ``thrust_mass_tol``)."""
-    n = w.shape[0] - 1
-    if n < 1:
-        return True
-    m, g = params.mass, params.g
-    a = (w[n, 3:6] - w[0, 3:6]) / (n * h)
-    # mean over stages 0..n-1 of f_r R_r e3 (the third column of row-major R_r)
-    fz = np.mean(w[:n, 15:16] * w[:n, [8, 11, 14]], axis=0)
-    r = m * (a + np.array([0.0, 0.0, g])) - fz
-    return float(r @ r) <= (limits.thrust_mass_tol * m * g) ** 2
-
-
-def check_inputs(
-    state,
-    window,
-    n_stages: int,
-    params: QuadrotorParams | None = None,
-    limits: InputLimits | None = None,
-    h: float | None = None,
-):
-    """(state (15+,), window (n_stages, 19)) as float arrays, or None if unusable.
-
-    Unusable: wrong shapes, a dtype that is not real (complex is refused, never
-    truncated), non-finite entries, fewer than ``n_stages`` stages, or an
-    attitude that is not a rotation (|R^T R - I| > 1e-3 or det R <= 0).  With
-    ``params`` and ``limits`` also an implausible state or window
-    (:func:`plausible`; with ``h`` also :func:`window_mass_plausible`).
-    Extra stages beyond ``n_stages`` are ignored.
-    """
-    try:
-        x = np.asarray(state)
-        w = np.asarray(window)
-        if x.dtype.kind not in "fiu" or w.dtype.kind not in "fiu":
-            return None
-        x = x.astype(float).reshape(-1)
-        w = w.astype(float)
-    except (TypeError, ValueError):
-        return None
-    if x.size < 15 or not np.all(np.isfinite(x)):
-        return None
-    if w.ndim == 1 and w.size == STAGE_SIZE:
-        w = w.reshape(1, STAGE_SIZE)
-    if w.ndim != 2 or w.shape[1] != STAGE_SIZE or w.shape[0] < n_stages:
-        return None
-    w = w[:n_stages]
-    if not np.all(np.isfinite(w)):
-        return None
-    if not _is_rotation9(x[6:15].tolist()):
-        return None
-    if params is not None and limits is not None:
-        if not plausible(x, w, params, limits):
-            return None
-        if h is not None and not window_mass_plausible(w, h, params, limits):
-            return None
-    return x[:15], w
-
-
-def check_step(t, state, window, n_stages: int, params=None, limits=None, h=None):
-    """(t, state, window) of a controller step, or None if unusable.
-
-    ``t`` must be a finite real number (a bool or a string is refused); state
-    and window as in :func:`check_inputs`.
-    """
-    if isinstance(t, (bool, np.bool_, str, bytes)) or not isinstance(
-        t, (int, float, np.integer, np.floating)
-    ):
-        return None
-    t = float(t)
-    if not math.isfinite(t):
-        return None
-    checked = check_inputs(state, window, n_stages, params, limits, h)
-    return None if checked is None else (t, *checked)
-
-
-def check_reference_mass(field: str, ref, params: QuadrotorParams) -> None:
-    """ConfigError unless ``ref`` (a Reference, or None) was built for ``params``' hover
-    thrust m g: a reference's f_r is m_ref |a + g e3|, so one built for another mass
-    (``reference.circle()`` defaults to 1 kg) would be flown with a wrong feed-forward."""
-    if ref is None:
-        return
-    rp = getattr(ref, "params", None)
-    if not isinstance(rp, QuadrotorParams):
-        return
-    want, got = params.hover_thrust, rp.hover_thrust
-    if abs(got - want) > 1e-9 * want:
-        raise ConfigError(
-            field,
-            f"a reference built for the controller's vehicle (hover thrust m g = {want:.6g} N, "
-            f"mass {params.mass:g} kg)",
-            f"{ref.name} built for mass {rp.mass:g} kg (m g = {got:.6g} N)",
-            "pass params= to the reference factory",
-        )
-
-
-@cache
-def _error_function() -> ca.Function:
-    """CasADi ``(x[15], stage[19]) -> (xi[9], dR row-major[9])``, from error.error_state."""
-    x = ca.SX.sym("x", 15)
-    s = ca.SX.sym("stage", STAGE_SIZE)
-    R = ca.reshape(x[6:15], 3, 3).T
-    R_r = ca.reshape(s[6:15], 3, 3).T
-    xi = error.error_state_function()(R, x[3:6], x[0:3], R_r, s[3:6], s[0:3])
-    dR = R.T @ R_r
-    return ca.Function(
-        "se23_error", [x, s], [xi, ca.reshape(dR.T, 9, 1)], ["x", "stage"], ["xi", "dR"]
-    )
-
-
-def error_and_rotation(state: np.ndarray, stage: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(xi (9,), dR (3, 3)) of a measured 15-state against one reference stage."""
-    xi, dR = _error_function()(state[:15], stage)
-    return np.asarray(xi).reshape(9), np.asarray(dR).reshape(3, 3)
-
-
-@cache
-def _stage_model_function(integral: bool, c1: float, h: float, method: str) -> ca.Function:
-    """CasADi ``(stage[19], mass, D) -> (A_d, B_d)``: linearise, augment, discretise."""
-    s = ca.SX.sym("stage", STAGE_SIZE)
-    mass = ca.SX.sym("mass")
-    D = ca.SX.sym("D", 3, 3)
-    R_r = ca.reshape(s[6:15], 3, 3).T
-    A, B = error.linearization_function()(R_r, s[3:6], s[15], s[16:19], mass, D)
-    if integral:
-        A, B = error.augment(A, B, c1)
-    Ad, Bd = error.discretize(A, B, h, method)
-    return ca.Function(
-        "se23_stage_model", [s, mass, D], [Ad, Bd], ["stage", "mass", "D"], ["A_d", "B_d"]
-    )
-
-
-_MAPS: dict = {}
-
-
-def _mapped(fn: ca.Function, n: int) -> ca.Function:
-    key = (fn.name(), id(fn), n)
-    m = _MAPS.get(key)
-    if m is None:
-        if len(_MAPS) > 64:
-            _MAPS.clear()
-        m = fn.map(n)
-        _MAPS[key] = m
-    return m
-
-
-def stage_models(
-    stages: np.ndarray,
-    params: QuadrotorParams,
-    *,
-    model_drag: bool = False,
-    integral: bool = True,
-    c1: float = PAPER_C1,
-    h: float = 0.002,
-    method: str = "euler",
-) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete (A_k (n, nx, nx), B_k (n, nx, 4)) of n stages (n, 19), one mapped call.
-
-    nx = 12 with the integral state (eq:error-state-aug), else 9; discretised by
-    ``method`` ("euler", the paper's, or "zoh") with step h.
-    """
-    S = np.asarray(stages, dtype=float).reshape(-1, STAGE_SIZE)
-    n = S.shape[0]
-    nx = error.NXI_AUG if integral else error.NXI
-    h = validate.number("stage_models.h", h, 0.0, lo_open=True, unit="s")
-    if method not in ("euler", "zoh"):
-        raise ConfigError("stage_models.method", "'euler' or 'zoh'", method)
-    fn = _stage_model_function(bool(integral), float(c1), float(h), method)
-    D = model_drag_matrix(params, model_drag)
-    A, B = _mapped(fn, n)(S.T, params.mass, D)
-    As = np.asarray(A).reshape(nx, n, nx).transpose(1, 0, 2)
-    Bs = np.asarray(B).reshape(nx, n, error.NU).transpose(1, 0, 2)
-    return np.ascontiguousarray(As), np.ascontiguousarray(Bs)
-
-
-def _weight(name: str, w, n: int) -> np.ndarray:
-    """A weight given as n diagonal values or an (n, n) symmetric matrix."""
-    a = np.asarray(w, dtype=float)
-    if a.shape == (n,):
-        a = np.diag(a)
-    if a.shape != (n, n) or not np.all(np.isfinite(a)):
-        raise ConfigError(name, f"{n} diagonal values or an ({n}, {n}) matrix", w)
-    if not np.allclose(a, a.T, rtol=0, atol=1e-12 * max(1.0, np.max(np.abs(a)))):
-        raise ConfigError(name, "a symmetric matrix", w)
-    return 0.5 * (a + a.T)
-
-
-def _positive(name: str, x, unit: str) -> float:
-    return validate.number(name, x, 0.0, lo_open=True, unit=unit)
-
-
-# --------------------------------------------------------------------------------------
-# DARE
-# --------------------------------------------------------------------------------------
-
-
-def dare(A, B, Q, R, tol: float = 1e-12, max_iter: int = 100) -> np.ndarray:
-    """Stabilising solution P of P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q.
-
-    Structured doubling algorithm (Chu, Fan, Lin 2005): with G = B R^-1 B'
-    and A_0 = A, G_0 = G, H_0 = Q::
-
-        W_k = I + G_k H_k
-        A_{k+1} = A_k W_k^-1 A_k
-        G_{k+1} = G_k + A_k W_k^-1 G_k A_k'
-        H_{k+1} = H_k + A_k' H_k W_k^-1 A_k      -> P
-
-    Quadratic convergence: each iteration doubles the horizon, so closed-loop
-    poles near the unit circle (small Euler steps) cost only their log2.
-    Stops when ||H_{k+1} - H_k|| <= tol ||H_{k+1}|| (Frobenius), then checks
-    the Riccati residual and that the closed loop A - B K is Schur stable;
-    raises :class:`~se23gen.exceptions.Se23genError` otherwise (unstabilisable
-    (A, B) or undetectable (A, Q)).
-    """
-    A = np.asarray(A, dtype=float)
-    B = np.asarray(B, dtype=float)
-    n = A.shape[0]
-    if A.shape != (n, n) or B.ndim != 2 or B.shape[0] != n:
-        raise ConfigError("dare.A/B", "A (n, n) and B (n, m)", (A.shape, B.shape))
-    m = B.shape[1]
-    Q = _weight("dare.Q", Q, n)
-    R = _weight("dare.R", R, m)
-    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
-        raise ConfigError("dare.A/B", "finite matrices", "non-finite entries")
-    if np.min(np.linalg.eigvalsh(R)) <= 0:
-        raise ConfigError("dare.R", "a positive definite matrix", R)
-    if np.min(np.linalg.eigvalsh(Q)) < -1e-12 * max(1.0, float(np.max(np.abs(Q)))):
-        raise ConfigError("dare.Q", "a positive semidefinite matrix", Q)
-    with np.errstate(over="ignore", invalid="ignore"):
-        P = _sda(A, B, Q, R, float(tol), int(max_iter))
-    if P is None:
-        raise Se23genError(
-            "dare: no stabilising solution found (is (A, B) stabilisable and (A, Q) detectable?)"
-        )
-    return P
-
-
-def _sda(A, B, Q, R, tol: float = 1e-12, max_iter: int = 100):
-    """The doubling iteration of :func:`dare` on validated inputs; None on failure."""
-    n = A.shape[0]
-    Id = np.eye(n)
-    G = B @ np.linalg.solve(R, B.T)
-    G = 0.5 * (G + G.T)
-    H = Q.copy()
-    Ak = A.copy()
-    converged = False
-    for _ in range(max_iter):
-        W = Id + G @ H
-        X = np.linalg.solve(W, np.hstack([Ak, G]))
-        WA, WG = X[:, :n], X[:, n:]
-        H_new = H + Ak.T @ H @ WA
-        G = G + Ak @ WG @ Ak.T
-        Ak = Ak @ WA
-        H_new = 0.5 * (H_new + H_new.T)
-        G = 0.5 * (G + G.T)
-        if not (np.all(np.isfinite(H_new)) and np.all(np.isfinite(G))):
-            break
-        delta = np.linalg.norm(H_new - H)
-        H = H_new
-        if delta <= tol * np.linalg.norm(H):
-            converged = True
-            break
-    if not converged:
-        return None
-    P = H
-    PB = P @ B
-    K = np.linalg.solve(R + B.T @ PB, PB.T @ A)
-    resid = A.T @ P @ A - A.T @ PB @ K + Q - P
-    rho = np.max(np.abs(np.linalg.eigvals(A - B @ K)))
-    if np.linalg.norm(resid) <= 1e-8 * max(1.0, np.linalg.norm(P)) and rho < 1.0:
-        return P
-    return None
-
-
-def lqr_gain(A, B, P, R) -> np.ndarray:
-    """K = (R + B'PB)^-1 B'PA."""
-    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-
-
-# --------------------------------------------------------------------------------------
-# Controllers
-# --------------------------------------------------------------------------------------
 
 
 class _ErrorStateLQR:
@@ -480,20 +96,20 @@ class _ErrorStateLQR:
         if not isinstance(params, QuadrotorParams):
             raise ConfigError(f"{type(self).__name__}.params", "a QuadrotorParams", params)
         self.params = params
-        self.dt = _positive(f"{type(self).__name__}.dt", dt, "s")
+        self.dt = validate.positive(f"{type(self).__name__}.dt", dt, unit="s")
         self.window_step = self.dt
         self.integral = validate.boolean(f"{type(self).__name__}.integral", integral)
         self.nx = error.NXI_AUG if self.integral else error.NXI
-        self.c1 = _positive(f"{type(self).__name__}.c1", c1, "")
-        self.integral_max = validate.number(
-            f"{type(self).__name__}.integral_max", integral_max, 0.0, 1e6, lo_open=True, unit="m"
+        self.c1 = validate.positive(f"{type(self).__name__}.c1", c1)
+        self.integral_max = validate.positive(
+            f"{type(self).__name__}.integral_max", integral_max, 1e6, unit="m"
         )
         self.limits = InputLimits() if limits is None else limits
         if not isinstance(self.limits, InputLimits):
             raise ConfigError(f"{type(self).__name__}.limits", "an InputLimits", limits)
         self.model_drag = validate.boolean(f"{type(self).__name__}.model_drag", model_drag)
-        self.Q = _weight(f"{type(self).__name__}.Q", Q, self.nx)
-        self.R = _weight(f"{type(self).__name__}.R", R, error.NU)
+        self.Q = weight_matrix(f"{type(self).__name__}.Q", Q, self.nx)
+        self.R = weight_matrix(f"{type(self).__name__}.R", R, error.NU)
         if np.min(np.linalg.eigvalsh(self.R)) <= 0:
             raise ConfigError(f"{type(self).__name__}.R", "positive definite", R)
         self.freeze_integral = False
@@ -575,7 +191,11 @@ class TVLQR(_ErrorStateLQR):
     ) -> None:
         super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits)
         check_reference_mass("TVLQR.ref", ref, params)
-        T = ref.duration if duration is None else _positive("TVLQR.duration", duration, "s")
+        T = (
+            ref.duration
+            if duration is None
+            else validate.positive("TVLQR.duration", duration, unit="s")
+        )
         self.t0 = float(ref.start)
         n = int(round(T / self.dt)) + 1
         self.times = self.t0 + self.dt * np.arange(n)
@@ -592,7 +212,7 @@ class TVLQR(_ErrorStateLQR):
         if terminal_cost is None:
             P = dare(As[-1], Bs[-1], self.Q, self.R)
         else:
-            P = _weight("TVLQR.terminal_cost", terminal_cost, self.nx)
+            P = weight_matrix("TVLQR.terminal_cost", terminal_cost, self.nx)
         self.terminal_cost = P
         self.gains = riccati_recursion(As, Bs, self.Q, self.R, P)
 
@@ -600,22 +220,6 @@ class TVLQR(_ErrorStateLQR):
         k = int(round((t - self.t0) / self.dt))
         k = min(max(k, 0), self.gains.shape[0] - 1)
         return self.gains[k]
-
-
-def riccati_recursion(As, Bs, Q, R, P_terminal) -> np.ndarray:
-    """Gains K_k (n, m, nx) of the backward Riccati recursion from P_n = P_terminal."""
-    n, nx, m = Bs.shape
-    gains = np.empty((n, m, nx))
-    P = np.array(P_terminal, dtype=float)
-    for k in range(n - 1, -1, -1):
-        A = As[k]
-        B = Bs[k]
-        PB = P @ B
-        K = np.linalg.solve(R + B.T @ PB, PB.T @ A)
-        P = Q + A.T @ P @ (A - B @ K)
-        P = 0.5 * (P + P.T)
-        gains[k] = K
-    return gains
 
 
 class DARELQR(_ErrorStateLQR):

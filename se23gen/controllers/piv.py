@@ -64,7 +64,7 @@ import numpy as np
 
 from se23gen import validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
-from se23gen.controllers.lqr import check_step, fallback_input, model_drag_matrix, saturate
+from se23gen.controllers.common import check_step, fallback_input, model_drag_matrix, saturate
 from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_vee
 from se23gen.model import QuadrotorParams
@@ -91,8 +91,8 @@ class PIVGains:
     @classmethod
     def from_rate_time_constant(cls, tau: float = 0.03, zeta: float = 1.0) -> PIVGains:
         """The module's bandwidth-separation rule for rate-loop time constant tau."""
-        tau = validate.number("PIVGains.tau", tau, 0.0, 1.0, lo_open=True, unit="s")
-        zeta = validate.number("PIVGains.zeta", zeta, 0.0, 10.0, lo_open=True)
+        tau = validate.positive("PIVGains.tau", tau, 1.0, unit="s")
+        zeta = validate.positive("PIVGains.zeta", zeta, 10.0)
         w_att = (1.0 / tau) / 4.0
         w_n = w_att / 4.0
         kp = w_n**2
@@ -131,7 +131,7 @@ class PIVController:
         self.params = QuadrotorParams() if params is None else params
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("PIVController.params", "a QuadrotorParams", params)
-        self.dt = dt = validate.number("PIVController.dt", dt, 0.0, lo_open=True, unit="s")
+        self.dt = dt = validate.positive("PIVController.dt", dt, unit="s")
         self.window_step = dt
         self.gains = PIVGains.from_rate_time_constant(tau) if gains is None else gains
         if not isinstance(self.gains, PIVGains):

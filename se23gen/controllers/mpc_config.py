@@ -1,0 +1,180 @@
+"""The MPC's configuration: :class:`MPCConfig` (validated, every error names its field)
+and the two presets, :func:`default_config` (the project's ``mpc``) and
+:func:`paper_config` (the paper's, Section IV-A).
+
+The fields set the problem of :mod:`se23gen.controllers.mpc` (eq:mpc-cost,
+eq:mpc-restriction-1): horizon and step, the weights Q and R, the terminal
+cost, the integral state of eq:error-state-aug and its anti-windup, the
+discretisation, and the Clarabel reference solver's tolerances.  A config's
+canonical JSON (:meth:`MPCConfig.to_json`) is part of what codegen hashes, so
+its fields and their defaults are a format.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from se23gen import error, validate
+from se23gen.controllers.lqr import PAPER_C1, PAPER_LQR_Q, PAPER_LQR_R
+
+__all__ = [
+    "DEFAULT_MPC_C1",
+    "DEFAULT_MPC_INTEGRAL_BAND",
+    "DEFAULT_MPC_Q",
+    "TERMINALS",
+    "MPCConfig",
+    "default_config",
+    "paper_config",
+]
+
+
+#: Terminal costs of :class:`MPCConfig` (``terminal``).
+TERMINALS = ("none", "dare", "dare-hover")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Validated configuration of :class:`SE23MPC` (every error names its field).
+
+    Fields:
+        horizon: N, integer in [1, 200].
+        step: h, the prediction step in s (> 0, <= 1); the window's stage spacing.
+        Q: diagonal state weights, 9 values (theta, v, p) or 12 with ``integral``
+            (theta, v, p, int); >= 0, and > 0 with a DARE terminal cost.
+        R: 4 diagonal input weights (f, w), > 0.
+        terminal: "none" (Q_N = Q), "dare" (Q_N = DARE solution of the stage-N
+            model, every step) or "dare-hover" (Q_N = DARE solution of the
+            hover-stage model, constant: :func:`hover_terminal_cost`).
+        integral: use the 12-state integral-augmented model (eq:error-state-aug).
+        c1: the integral-state constant, > 0.
+        integral_band: conditional integration (anti-windup): the integral state
+            advances only while |xi_p| <= integral_band (m); 0 = always.  Without
+            it, a large initial error (Cohen's 1 m / 90 deg Monte-Carlo starts)
+            winds the fast integral up and the recovery overshoots.
+        integral_max: anti-windup clamp: every |xi_int_i| <= integral_max (m),
+            in (0, 1e6]; default 2 (the integral of the project's flights stays
+            below 0.13).
+        discretization: "euler" (the paper's) or "zoh".
+        model_drag: put the params' rotor drag D in A, B (default False: D = 0).
+        tight: Clarabel tolerances tol_gap_abs/rel, tol_feas = 1e-12 (else ``tol``).
+        polish: refine Clarabel's answer on its active set, accepted when the KKT
+            conditions certify it.
+        tol: Clarabel tolerances (gap, feasibility) when not ``tight``, in (0, 1e-3].
+        max_iter: Clarabel iteration cap, integer in [1, 10000].
+    """
+
+    horizon: int = 10
+    step: float = 0.002
+    Q: tuple = PAPER_LQR_Q
+    R: tuple = PAPER_LQR_R
+    terminal: str = "dare"
+    integral: bool = True
+    c1: float = PAPER_C1
+    integral_band: float = 0.0
+    integral_max: float = 2.0
+    discretization: str = "euler"
+    model_drag: bool = False
+    tight: bool = False
+    polish: bool = True
+    tol: float = 1e-8
+    max_iter: int = 200
+
+    def __post_init__(self) -> None:
+        cls = "MPCConfig"
+        s = object.__setattr__
+        for name in ("integral", "model_drag", "tight", "polish"):
+            s(self, name, validate.boolean(f"{cls}.{name}", getattr(self, name)))
+        s(self, "horizon", validate.integer(f"{cls}.horizon", self.horizon, 1, 200))
+        s(self, "step", validate.positive(f"{cls}.step", self.step, 1.0, unit="s"))
+        validate.choice(f"{cls}.terminal", self.terminal, TERMINALS)
+        validate.choice(f"{cls}.discretization", self.discretization, ("euler", "zoh"))
+        nq = self.nx
+        what = "(theta, v, p, int)" if self.integral else "(theta, v, p)"
+        strict = self.terminal != "none"
+        allowed = f"{nq} finite diagonal weights {what} for integral={self.integral}, " + (
+            f"> 0 (terminal={self.terminal!r})" if strict else ">= 0"
+        )
+        s(self, "Q", validate.vector(f"{cls}.Q", self.Q, nq, 0.0, lo_open=strict, allowed=allowed))
+        allowed_r = "4 finite diagonal weights (f, w) > 0"
+        s(self, "R", validate.vector(f"{cls}.R", self.R, 4, 0.0, lo_open=True, allowed=allowed_r))
+        s(self, "c1", validate.positive(f"{cls}.c1", self.c1))
+        s(
+            self,
+            "integral_band",
+            validate.number(f"{cls}.integral_band", self.integral_band, 0.0, unit="m"),
+        )
+        s(
+            self,
+            "integral_max",
+            validate.positive(f"{cls}.integral_max", self.integral_max, 1e6, unit="m"),
+        )
+        s(self, "tol", validate.positive(f"{cls}.tol", self.tol, 1e-3))
+        s(self, "max_iter", validate.integer(f"{cls}.max_iter", self.max_iter, 1, 10000))
+
+    @property
+    def nx(self) -> int:
+        return error.NXI_AUG if self.integral else error.NXI
+
+    def replace(self, **changes: Any) -> MPCConfig:
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def to_json(self) -> str:
+        """Canonical JSON (sorted keys, no spaces): the form hashed by codegen."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+
+def paper_config() -> MPCConfig:
+    """The paper's MPC (Section IV-A): N = 10, h = 0.002 s, 9 states, no terminal cost.
+
+    Q = diag(1e5 I, 5e6 I, 1e9 diag(7, 9, 4)), R = diag(1e3, 10, 10, 10).
+    """
+    return MPCConfig(
+        horizon=10,
+        step=0.002,
+        Q=(1e5,) * 3 + (5e6,) * 3 + (7e9, 9e9, 4e9),
+        R=(1e3, 10.0, 10.0, 10.0),
+        terminal="none",
+        integral=False,
+    )
+
+
+#: The project's ``mpc`` weights: the LQR's, with a 1000x stronger, faster integral.
+DEFAULT_MPC_Q = (10.0,) * 3 + (10.0,) * 3 + (100.0,) * 3 + (100.0,) * 3
+DEFAULT_MPC_C1 = 1.0
+#: Conditional-integration band of the project's ``mpc`` (m).
+DEFAULT_MPC_INTEGRAL_BAND = 0.2
+
+
+def default_config() -> MPCConfig:
+    """The project's ``mpc``: the LQR's weights, an offset-free integral, hover-DARE terminal.
+
+    Q = diag(10 I, 10 I, 100 I, 100 I), R = diag(0.05, 2.5, 2.5, 2.5), c1 = 1,
+    N = 10, h = 0.002 s (= the control period).  Chosen by measurement (30 s
+    circle, seed 0, ``se23gen.runs.run_named``): with the paper's LQR
+    integral (Q_int = 0.1, c1 = 0.01) the integral mode has a time constant of
+    about an hour, so the plant's drag (``paper``) and the unknown +5 % mass
+    (``realistic``) leave 8 mm and 15 mm of steady-state error; with
+    Q_int = 100, c1 = 1 both drop to 2 mm, with no bound violation.
+    Unconstrained, on a stationary hover reference, this is the
+    infinite-horizon LQR of the same weights.
+
+    Terminal cost ``"dare-hover"``: the DARE solution of the hover-stage model,
+    computed once (:func:`hover_terminal_cost`) and baked into the generated C
+    as data.  Measured against the per-step DARE of the stage-N model
+    (``"dare"``) on the same 30 s circle runs: steady-state position error
+    1.9612 vs 1.9612 mm (``paper``) and 1.9977 vs 1.9977 mm (``realistic``),
+    identical maxima, no bound violations, and ~0.7 ms less per Python step.
+    """
+    return MPCConfig(
+        Q=DEFAULT_MPC_Q,
+        c1=DEFAULT_MPC_C1,
+        terminal="dare-hover",
+        integral_band=DEFAULT_MPC_INTEGRAL_BAND,
+    )
