@@ -1,0 +1,202 @@
+"""The named trajectories: hover, circle, lemniscate, helix, and their registry.
+
+Each is a :class:`~se23gen.reference.Reference` built from flat outputs
+written in closed form; the configuration is validated (every error names its
+field) and the result is checked for feasibility.  :data:`TRAJECTORIES` is the
+one registry of the names (the CLI's ``--trajectory`` spelling), :func:`named`
+builds one by name.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from se23gen import validate
+from se23gen.exceptions import TrajectoryError
+from se23gen.model import QuadrotorParams
+from se23gen.reference._trajectory import Reference
+
+__all__ = ["TRAJECTORIES", "circle", "helix", "hover", "lemniscate", "named"]
+
+
+def _yaw_mode(field: str, yaw: Any, modes: tuple[str, ...]):
+    """'constant' -> 0.0, a mode string -> itself, a number -> float."""
+    allowed = " | ".join(f'"{m}"' for m in ("constant", *modes)) + " | a finite angle (rad)"
+    if isinstance(yaw, str):
+        if yaw == "constant":
+            return 0.0
+        if yaw in modes:
+            return yaw
+        raise TrajectoryError(field, allowed, yaw)
+    return validate.number(field, yaw, allowed=allowed, error=TrajectoryError)
+
+
+def hover(
+    position=(0.0, 0.0, 1.0),
+    yaw: float = 0.0,
+    *,
+    duration: float = 30.0,
+    params: QuadrotorParams | None = None,
+    drag_aware: bool = False,
+) -> Reference:
+    """Hold a position and yaw: f_r = m g, R_r = Rz(yaw), w_r = 0."""
+    pos = np.array(validate.vector("hover.position", position, 3, unit="m", error=TrajectoryError))
+    yaw = validate.number("hover.yaw", yaw, unit="rad", error=TrajectoryError)
+    duration = validate.positive("hover.duration", duration, unit="s", error=TrajectoryError)
+    t = ca.SX.sym("t")
+    p = ca.SX(ca.DM(pos)) + 0.0 * t
+    return Reference.from_flat_outputs(
+        "hover",
+        t,
+        p,
+        ca.SX(yaw),
+        duration=duration,
+        params=params,
+        drag_aware=drag_aware,
+        field="hover.position",
+        field_value=tuple(float(x) for x in pos),
+    )
+
+
+def _circle_common(kind: str, radius, period, height, center, phase):
+    r = validate.positive(f"{kind}.radius", radius, unit="m", error=TrajectoryError)
+    T = validate.positive(f"{kind}.period", period, unit="s", error=TrajectoryError)
+    h = validate.number(f"{kind}.height", height, unit="m", error=TrajectoryError)
+    c = np.array(validate.vector(f"{kind}.center", center, 2, unit="m", error=TrajectoryError))
+    ph = validate.number(f"{kind}.phase", phase, unit="rad", error=TrajectoryError)
+    return r, T, h, c, ph
+
+
+def circle(
+    radius: float = 1.0,
+    period: float = 30.0,
+    height: float = 1.0,
+    *,
+    center=(0.0, 0.0),
+    yaw="constant",
+    phase: float = 0.0,
+    params: QuadrotorParams | None = None,
+    drag_aware: bool = False,
+) -> Reference:
+    """Horizontal circle, counter-clockwise: p = c + r (cos th, sin th), z = height,
+    th = 2 pi t / T + phase.
+
+    ``yaw``: "constant" (0), a constant angle in rad, or "tangent" (heading along
+    the velocity, psi = th + pi/2, continuous, not wrapped).  Duration: one period.
+    """
+    r, T, h, c, ph = _circle_common("circle", radius, period, height, center, phase)
+    mode = _yaw_mode("circle.yaw", yaw, ("tangent",))
+    t = ca.SX.sym("t")
+    th = 2.0 * math.pi * t / T + ph
+    p = ca.vertcat(c[0] + r * ca.cos(th), c[1] + r * ca.sin(th), h + 0.0 * t)
+    psi = th + 0.5 * math.pi if mode == "tangent" else ca.SX(mode)
+    return Reference.from_flat_outputs(
+        "circle",
+        t,
+        p,
+        psi,
+        duration=T,
+        params=params,
+        drag_aware=drag_aware,
+        field="circle.period",
+        field_value=T,
+    )
+
+
+def lemniscate(
+    half_width: float = 1.0,
+    period: float = 30.0,
+    height: float = 1.0,
+    *,
+    center=(0.0, 0.0),
+    yaw="constant",
+    params: QuadrotorParams | None = None,
+    drag_aware: bool = False,
+) -> Reference:
+    """Figure-8 (lemniscate of Gerono): x = c_x + a sin(2 pi t / T),
+    y = c_y + (a / 2) sin(4 pi t / T), z = height; half-width a.
+
+    ``yaw``: "constant" (0) or a constant angle in rad.  Duration: one period.
+    """
+    a = validate.positive("lemniscate.half_width", half_width, unit="m", error=TrajectoryError)
+    T = validate.positive("lemniscate.period", period, unit="s", error=TrajectoryError)
+    h = validate.number("lemniscate.height", height, unit="m", error=TrajectoryError)
+    c = np.array(validate.vector("lemniscate.center", center, 2, unit="m", error=TrajectoryError))
+    psi0 = _yaw_mode("lemniscate.yaw", yaw, ())
+    t = ca.SX.sym("t")
+    th = 2.0 * math.pi * t / T
+    p = ca.vertcat(c[0] + a * ca.sin(th), c[1] + 0.5 * a * ca.sin(2.0 * th), h + 0.0 * t)
+    return Reference.from_flat_outputs(
+        "lemniscate",
+        t,
+        p,
+        ca.SX(psi0),
+        duration=T,
+        params=params,
+        drag_aware=drag_aware,
+        field="lemniscate.period",
+        field_value=T,
+    )
+
+
+def helix(
+    radius: float = 1.0,
+    period: float = 30.0,
+    height: float = 1.0,
+    climb_rate: float = 0.05,
+    *,
+    center=(0.0, 0.0),
+    yaw="constant",
+    phase: float = 0.0,
+    duration: float | None = None,
+    params: QuadrotorParams | None = None,
+    drag_aware: bool = False,
+) -> Reference:
+    """The circle of :func:`circle` climbing at ``climb_rate`` m/s from ``height``.
+
+    ``yaw`` as for :func:`circle`; ``duration`` defaults to one period.
+    """
+    r, T, h, c, ph = _circle_common("helix", radius, period, height, center, phase)
+    vz = validate.number("helix.climb_rate", climb_rate, unit="m/s", error=TrajectoryError)
+    dur = (
+        T
+        if duration is None
+        else validate.positive("helix.duration", duration, unit="s", error=TrajectoryError)
+    )
+    mode = _yaw_mode("helix.yaw", yaw, ("tangent",))
+    t = ca.SX.sym("t")
+    th = 2.0 * math.pi * t / T + ph
+    p = ca.vertcat(c[0] + r * ca.cos(th), c[1] + r * ca.sin(th), h + vz * t)
+    psi = th + 0.5 * math.pi if mode == "tangent" else ca.SX(mode)
+    return Reference.from_flat_outputs(
+        "helix",
+        t,
+        p,
+        psi,
+        duration=dur,
+        params=params,
+        drag_aware=drag_aware,
+        field="helix.period",
+        field_value=T,
+    )
+
+
+#: Named periodic / stationary trajectories with keyword-only configuration; the one registry.
+TRAJECTORIES = {"hover": hover, "circle": circle, "lemniscate": lemniscate, "helix": helix}
+#: The named trajectories whose length is set by the run (the others are periodic).
+_TAKES_DURATION = ("hover", "helix")
+
+
+def named(trajectory: str, params=None, duration: float | None = None, **options) -> Reference:
+    """The named trajectory for ``params``; ``duration`` sizes hover and helix.
+
+    ConfigError for an unknown name; ``options`` go to the constructor.
+    """
+    validate.one_of("trajectory", trajectory, TRAJECTORIES)
+    if trajectory in _TAKES_DURATION and duration is not None:
+        options["duration"] = duration
+    return TRAJECTORIES[trajectory](params=params, **options)
