@@ -34,7 +34,7 @@ from functools import cache
 import casadi as ca
 import numpy as np
 
-from se23gen import lie
+from se23gen import lie, validate
 from se23gen.exceptions import ConfigError
 from se23gen.lie import skew
 
@@ -168,8 +168,7 @@ def discretize(A, B, h: float, method: str = "euler"):
     Works on numpy arrays or CasADi matrices; ``zoh`` is exact for piecewise
     constant du: [[A_d, B_d], [0, I]] = exp(h [[A, B], [0, 0]]).
     """
-    if not (isinstance(h, (int, float)) and np.isfinite(h) and h > 0):
-        raise ConfigError("discretize.h", "a finite step > 0 s", h)
+    validate.positive("discretize.h", h, allowed="a finite step > 0 s")
     o = _o(A, B)
     n, m = A.shape[0], B.shape[1]
     if method == "euler":
@@ -273,10 +272,8 @@ def linearize(R_r, v_r, p_r, f_r, omega_r, mass, drag) -> tuple[np.ndarray, np.n
     _vec3("linearize.p_r", p_r)
     w_r = _vec3("linearize.omega_r", omega_r)
     D = _mat3("linearize.drag", drag)
-    if not (np.isfinite(mass) and mass > 0):
-        raise ConfigError("linearize.mass", "a finite mass > 0 kg", mass)
-    if not np.isfinite(f_r):
-        raise ConfigError("linearize.f_r", "a finite thrust (N)", f_r)
+    mass = validate.positive("linearize.mass", mass, allowed="a finite mass > 0 kg")
+    f_r = validate.number("linearize.f_r", f_r, allowed="a finite thrust (N)")
     A, B = linearization_function()(R_r, v_r, float(f_r), w_r, float(mass), D)
     return np.asarray(A), np.asarray(B)
 

@@ -44,15 +44,6 @@ NX_PLANT = 18
 NU = 4
 
 
-def _as_matrix3(name: str, value: Any, *, diagonal_only: bool = False) -> tuple:
-    """Normalise a 3-vector (diagonal) or 3x3 nested sequence to a tuple of 3 tuples."""
-    return validate.matrix3(name, value, diagonal_only=diagonal_only)
-
-
-def _check_range(name: str, value: Any, lo: float, hi: float, unit: str, *, lo_open=True) -> float:
-    return validate.number(name, value, lo, hi, lo_open=lo_open, unit=unit)
-
-
 @dataclass(frozen=True)
 class QuadrotorParams:
     """Physical parameters of a quadrotor, validated at construction.
@@ -96,26 +87,26 @@ class QuadrotorParams:
     def __post_init__(self) -> None:
         cls = "QuadrotorParams"
         s = object.__setattr__
-        s(self, "mass", _check_range(f"{cls}.mass", self.mass, 0.0, 1000.0, "kg"))
-        J = _as_matrix3(f"{cls}.inertia", self.inertia)
+        s(self, "mass", validate.positive(f"{cls}.mass", self.mass, 1000.0, unit="kg"))
+        J = validate.matrix3(f"{cls}.inertia", self.inertia)
         Jn = np.array(J)
         if not np.allclose(Jn, Jn.T, rtol=0, atol=1e-12) or np.min(np.linalg.eigvalsh(Jn)) <= 0:
             raise ConfigError(f"{cls}.inertia", "a symmetric positive definite matrix (kg m^2)", J)
         s(self, "inertia", J)
-        D = _as_matrix3(f"{cls}.drag", self.drag, diagonal_only=True)
+        D = validate.matrix3(f"{cls}.drag", self.drag, diagonal_only=True)
         if min(D[0][0], D[1][1], D[2][2]) < 0:
             raise ConfigError(f"{cls}.drag", "diagonal entries >= 0 N s/m", D)
         s(self, "drag", D)
-        s(self, "rot_drag_E", _as_matrix3(f"{cls}.rot_drag_E", self.rot_drag_E))
-        F = _as_matrix3(f"{cls}.rot_drag_F", self.rot_drag_F)
+        s(self, "rot_drag_E", validate.matrix3(f"{cls}.rot_drag_E", self.rot_drag_E))
+        F = validate.matrix3(f"{cls}.rot_drag_F", self.rot_drag_F)
         Fn = np.array(F)
         if np.min(np.linalg.eigvalsh(0.5 * (Fn + Fn.T))) < 0:
             raise ConfigError(f"{cls}.rot_drag_F", "a positive semidefinite matrix (N m s)", F)
         s(self, "rot_drag_F", F)
-        g = _check_range(f"{cls}.g", self.g, 0.0, 100.0, "m/s^2")
+        g = validate.positive(f"{cls}.g", self.g, 100.0, unit="m/s^2")
         s(self, "g", g)
-        fmin = _check_range(f"{cls}.thrust_min", self.thrust_min, 0.0, 1e6, "N", lo_open=False)
-        fmax = _check_range(f"{cls}.thrust_max", self.thrust_max, 0.0, 1e6, "N")
+        fmin = validate.number(f"{cls}.thrust_min", self.thrust_min, 0.0, 1e6, unit="N")
+        fmax = validate.positive(f"{cls}.thrust_max", self.thrust_max, 1e6, unit="N")
         if not fmin < self.mass * g < fmax:
             raise ConfigError(
                 f"{cls}.thrust_max",
@@ -133,12 +124,12 @@ class QuadrotorParams:
             allowed="3 per-axis limits (or one for all) in (0, 100] rad/s",
         )
         for i, r in enumerate(rm):
-            _check_range(f"{cls}.rate_max[{i}]", r, 0.0, 100.0, "rad/s")
+            validate.positive(f"{cls}.rate_max[{i}]", r, 100.0, unit="rad/s")
         s(self, "rate_max", rm)
         s(
             self,
             "rate_time_constant",
-            _check_range(f"{cls}.rate_time_constant", self.rate_time_constant, 0.0, 1.0, "s"),
+            validate.positive(f"{cls}.rate_time_constant", self.rate_time_constant, 1.0, unit="s"),
         )
 
     # Matrix views (numpy copies; the dataclass itself stays hashable and frozen).

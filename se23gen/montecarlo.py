@@ -121,7 +121,7 @@ def campaign(
     from se23gen import validate
 
     validate.integer("montecarlo.runs", runs, 1)
-    validate.number("montecarlo.duration", duration, 0.0, lo_open=True, unit="s")
+    validate.positive("montecarlo.duration", duration, unit="s")
     specs = [RunSpec(controller, seed + i, duration, trajectory, backend) for i in range(runs)]
     bar = _Progress(runs, f"montecarlo {controller}", enabled=progress)
     records: list[dict] = []

@@ -45,7 +45,8 @@ class Trace:
     att_err_deg: np.ndarray  # (n,) angle of R^T R_r
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,24 +55,32 @@ def _plt():
     return plt
 
 
-def _fmt(value, spec: str) -> str:
+def format_cell(value, spec: str) -> str:
+    """One table cell: ``spec.format(value)``, "n/a" for a non-finite float."""
     if isinstance(value, float) and not np.isfinite(value):
         return "n/a"
     return spec.format(value)
+
+
+# used by cli.py; removed once it moves
+_plt = pyplot
+_fmt = format_cell
 
 
 def markdown_table(runs: list[dict]) -> str:
     head = "| " + " | ".join(label for _, label, _ in TABLE_FIELDS) + " |"
     sep = "|" + "|".join("---" for _ in TABLE_FIELDS) + "|"
     rows = [
-        "| " + " | ".join(_fmt(r.get(k, float("nan")), spec) for k, _, spec in TABLE_FIELDS) + " |"
+        "| "
+        + " | ".join(format_cell(r.get(k, float("nan")), spec) for k, _, spec in TABLE_FIELDS)
+        + " |"
         for r in runs
     ]
     return "\n".join([head, sep, *rows])
 
 
 def plot_run(trace: Trace, out_dir: Path) -> list[Path]:
-    plt = _plt()
+    plt = pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     name = trace.controller
@@ -128,7 +137,7 @@ def plot_run(trace: Trace, out_dir: Path) -> list[Path]:
 
 
 def plot_all_errors(traces: list[Trace], out_dir: Path) -> Path:
-    plt = _plt()
+    plt = pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for tr in traces:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from se23gen import reference, validate
 from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
-from se23gen.exceptions import ConfigError
 from se23gen.sim import scenarios
 
 # The names are the registries' (one home each): controllers and their C
@@ -30,12 +29,10 @@ DEFAULT_SEED = 0
 DEFAULT_BACKEND = "python"
 
 
-def make_scenario(name: str):
-    return scenarios.make(name)
-
-
-def make_reference(trajectory: str, params, duration: float):
-    return reference.named(trajectory, params, duration)
+# used by bench.py, tests/conftest.py and tests/test_bridge_udp.py; removed once they
+# call the registries' own factories
+make_scenario = scenarios.make
+make_reference = reference.named
 
 
 def run_named(
@@ -50,14 +47,12 @@ def run_named(
     from se23gen.controllers import make_controller
     from se23gen.sim import simulate
 
-    if controller not in CONTROLLERS:
-        raise ConfigError("controller", f"one of {', '.join(CONTROLLERS)}", controller)
-    if backend not in BACKENDS:
-        raise ConfigError("backend", f"one of {', '.join(BACKENDS)}", backend)
-    validate.number("duration", duration, 0.0, 1e5, lo_open=True, hi_open=True, unit="s")
-    sc = make_scenario(scenario) if isinstance(scenario, str) else scenario
+    validate.one_of("controller", controller, CONTROLLERS)
+    validate.one_of("backend", backend, BACKENDS)
+    validate.positive("duration", duration, 1e5, hi_open=True, unit="s")
+    sc = scenarios.make(scenario) if isinstance(scenario, str) else scenario
     params = sc.controller_params
-    ref = make_reference(trajectory, params, duration)
+    ref = reference.named(trajectory, params, duration)
     dt = sc.dt
     if backend == "c":
         from se23gen.runtime import make_c_controller
@@ -115,7 +110,7 @@ def compare(
     import concurrent.futures as cf
     import os
 
-    make_scenario(scenario)  # validate before forking
+    scenarios.make(scenario)  # validate before forking
     jobs = [(c, scenario, trajectory, duration, seed, backend) for c in controllers]
     n = min(len(jobs), workers or os.cpu_count() or 1)
     if n <= 1:

@@ -96,10 +96,6 @@ def fd_lowpass_alpha(vel_sigma: float, pos_sigma: float, period: float) -> float
     return (-c + math.sqrt(c * c + 16.0 * c)) / 4.0
 
 
-def _number(field: str, value: Any, allowed: str) -> float:
-    return validate.number(field, value, allowed=allowed)
-
-
 def _nonneg(field: str, value: Any, unit: str) -> float:
     return validate.number(field, value, 0.0, allowed=f">= 0 {unit} (finite)")
 
@@ -184,18 +180,16 @@ class Scenario:
         s = object.__setattr__
         if not isinstance(self.name, str) or not self.name:
             raise ConfigError(f"{_CLS}.name", "a non-empty string", self.name)
-        dt = _number(f"{_CLS}.dt", self.dt, "a control period in (0, 0.1] s")
-        if not 0.0 < dt <= 0.1:
-            raise ConfigError(f"{_CLS}.dt", "a control period in (0, 0.1] s", self.dt)
+        dt = validate.positive(f"{_CLS}.dt", self.dt, 0.1, allowed="a control period in (0, 0.1] s")
         s(self, "dt", dt)
         s(self, "plant", _params(f"{_CLS}.plant", self.plant))
         s(self, "controller_params", _params(f"{_CLS}.controller_params", self.controller_params))
 
         if self.pose_rate_hz is not None:
             allowed = f"None or a rate in (0, 1 / dt = {1.0 / dt:g}] Hz dividing 1 / dt"
-            rate = _number(f"{_CLS}.pose_rate_hz", self.pose_rate_hz, allowed)
-            if not 0.0 < rate <= 1.0 / dt * (1.0 + _TOL):
-                raise ConfigError(f"{_CLS}.pose_rate_hz", allowed, self.pose_rate_hz)
+            rate = validate.positive(
+                f"{_CLS}.pose_rate_hz", self.pose_rate_hz, 1.0 / dt * (1.0 + _TOL), allowed=allowed
+            )
             m = 1.0 / (rate * dt)
             if abs(m - round(m)) > _TOL * m:
                 raise ConfigError(
@@ -234,9 +228,13 @@ class Scenario:
         s(self, "actuation_delay_s", delay)
 
         s(self, "gust_force_n", _vector3(f"{_CLS}.gust_force_n", self.gust_force_n, "N"))
-        frac = _number(f"{_CLS}.gust_start_frac", self.gust_start_frac, "a fraction in [0, 1]")
-        if not 0.0 <= frac <= 1.0:
-            raise ConfigError(f"{_CLS}.gust_start_frac", "a fraction in [0, 1]", frac)
+        frac = validate.number(
+            f"{_CLS}.gust_start_frac",
+            self.gust_start_frac,
+            0.0,
+            1.0,
+            allowed="a fraction in [0, 1]",
+        )
         s(self, "gust_start_frac", frac)
         s(self, "gust_duration_s", _nonneg(f"{_CLS}.gust_duration_s", self.gust_duration_s, "s"))
 
@@ -406,9 +404,7 @@ SCENARIOS = {"paper": paper, "realistic": realistic}
 
 def make(name: str) -> Scenario:
     """The named scenario with its defaults; ConfigError for an unknown name."""
-    if name not in SCENARIOS:
-        raise ConfigError("scenario", f"one of {', '.join(SCENARIOS)}", name)
-    return SCENARIOS[name]()
+    return SCENARIOS[validate.one_of("scenario", name, SCENARIOS)]()
 
 
 #: Ranges of the Monte Carlo draws.
