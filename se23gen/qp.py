@@ -351,24 +351,7 @@ def solve(
         return _safe_point(lb, ub), INVALID_INPUT, 0, ws
     max_iter = int(max_iter)
 
-    # starting point: the (shifted) working set and solution when warm
-    state = np.zeros(n, dtype=np.int8)
-    x = np.empty(n)
-    for i in range(n):
-        st = int(np.sign(ws.state[i])) if ws.warm else 0
-        if lb[i] == ub[i]:
-            st = -1
-        state[i] = st
-        if st < 0:
-            x[i] = lb[i]
-        elif st > 0:
-            x[i] = ub[i]
-        else:
-            u0 = float(ws.U[i]) if ws.warm else 0.0
-            if not np.isfinite(u0):
-                u0 = 0.0
-            x[i] = lb[i] if u0 < lb[i] else (ub[i] if u0 > ub[i] else u0)
-
+    state, x = _start(ws, lb, ub)
     Hdiag = np.diag(H).copy()
     if not np.all(Hdiag > 0):
         return _finish(x, state, SOLVER_FAILED, 0)
@@ -395,14 +378,7 @@ def solve(
             if stationary or stuck:
                 # x minimises over F (or the last Newton step could not move it):
                 # check the multipliers of the working set
-                best, jbest = 0.0, -1
-                for i in range(n):
-                    if abs(int(state[i])) != 1 or lb[i] == ub[i]:
-                        continue  # free, held (+-2) or fixed
-                    gi = (float(_dot(H[i], x)) + g[i]) / d[i]
-                    viol = -gi if state[i] < 0 else gi
-                    if viol > scale * (S + abs(g[i]) / d[i]) and viol > best:
-                        best, jbest = viol, i
+                jbest = _most_violated_bound(H, g, lb, ub, x, d, state, S, scale)
                 if jbest < 0:
                     return _finish(x, state, OK, it)
                 if it >= max_iter:
@@ -421,18 +397,7 @@ def solve(
         p = fac.solve(-r)
         if not np.all(np.isfinite(p)):
             return _finish(x, state, SOLVER_FAILED, it)
-        alpha, kblock, side = 1.0, -1, 0
-        for k in range(m):
-            i = perm[k]
-            xt = x[i] + p[k]
-            if xt < lb[i]:
-                a = (lb[i] - x[i]) / p[k]
-                if a < alpha:
-                    alpha, kblock, side = a, k, -1
-            elif xt > ub[i]:
-                a = (ub[i] - x[i]) / p[k]
-                if a < alpha:
-                    alpha, kblock, side = a, k, 1
+        alpha, kblock, side = _ratio_test(x, p, perm, lb, ub)
         xc = np.minimum(np.maximum(x[perm] + alpha * p, lb[perm]), ub[perm])
         moved = bool(np.any(xc != x[perm]))
         x[perm] = xc
@@ -452,6 +417,62 @@ def solve(
             fresh, stuck = False, False
         else:
             fresh, stuck = True, not moved
+
+
+def _start(ws: WorkspaceState, lb: np.ndarray, ub: np.ndarray):
+    """(state, x) to start from: the (shifted) working set and solution when warm, the
+    bounds of W exactly on the box, the rest clipped; fixed variables (lb == ub) in W."""
+    n = lb.size
+    state = np.zeros(n, dtype=np.int8)
+    x = np.empty(n)
+    for i in range(n):
+        st = int(np.sign(ws.state[i])) if ws.warm else 0
+        if lb[i] == ub[i]:
+            st = -1
+        state[i] = st
+        if st < 0:
+            x[i] = lb[i]
+        elif st > 0:
+            x[i] = ub[i]
+        else:
+            u0 = float(ws.U[i]) if ws.warm else 0.0
+            if not np.isfinite(u0):
+                u0 = 0.0
+            x[i] = lb[i] if u0 < lb[i] else (ub[i] if u0 > ub[i] else u0)
+    return state, x
+
+
+def _most_violated_bound(H, g, lb, ub, x, d, state, S: float, scale: float) -> int:
+    """The bound of W whose multiplier has the wrong sign by the most (Jacobi scaled,
+    beyond tau_i = scale (S + |g_i| / d_i), S = sum_j d_j |x_j|; lowest index on ties),
+    or -1 if none: free, held (+-2) and fixed variables are skipped."""
+    best, jbest = 0.0, -1
+    for i in range(lb.size):
+        if abs(int(state[i])) != 1 or lb[i] == ub[i]:
+            continue  # free, held (+-2) or fixed
+        gi = (float(_dot(H[i], x)) + g[i]) / d[i]
+        viol = -gi if state[i] < 0 else gi
+        if viol > scale * (S + abs(g[i]) / d[i]) and viol > best:
+            best, jbest = viol, i
+    return jbest
+
+
+def _ratio_test(x, p, perm, lb, ub):
+    """(alpha, k, side): the longest step <= 1 along p (factor order) that stays in the box,
+    the first blocking position k in factor order (-1 if none) and its bound (-1 lb, +1 ub)."""
+    alpha, kblock, side = 1.0, -1, 0
+    for k in range(perm.size):
+        i = perm[k]
+        xt = x[i] + p[k]
+        if xt < lb[i]:
+            a = (lb[i] - x[i]) / p[k]
+            if a < alpha:
+                alpha, kblock, side = a, k, -1
+        elif xt > ub[i]:
+            a = (ub[i] - x[i]) / p[k]
+            if a < alpha:
+                alpha, kblock, side = a, k, 1
+    return alpha, kblock, side
 
 
 def _finish(x, state, status: int, it: int):

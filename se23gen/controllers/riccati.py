@@ -141,59 +141,25 @@ def sda_exact(A, B, q_diag, r_diag, tol: float = 1e-13, max_iter: int = 100):
     n, m = A.shape[0], B.shape[1]
     Bm = [[float(x) for x in row] for row in B]
     rinv = [1.0 / float(r) for r in r_diag]
-
-    def mm(X, Y):  # X (a, b) @ Y (b, c), exactly rounded dot products
-        Yt = list(zip(*Y))
-        return [[fsum(x * y for x, y in zip(row, col)) for col in Yt] for row in X]
-
-    def tr(X):
-        return [list(r) for r in zip(*X)]
-
-    def add_sym(X, Y):  # (X + Y + (X + Y)') / 2
-        S = [[a + b for a, b in zip(rx, ry)] for rx, ry in zip(X, Y)]
-        return [[0.5 * (S[i][j] + S[j][i]) for j in range(n)] for i in range(n)]
-
-    def solve(W, RHS):  # W X = RHS by Gaussian elimination with partial pivoting
-        k = len(RHS[0])
-        M = [W[i][:] + RHS[i][:] for i in range(n)]
-        for c in range(n):
-            piv = max(range(c, n), key=lambda i: abs(M[i][c]))
-            if M[piv][c] == 0.0:
-                return None
-            M[c], M[piv] = M[piv], M[c]
-            rowc = M[c]
-            for i in range(c + 1, n):
-                f = M[i][c] / rowc[c]
-                if f != 0.0:
-                    rowi = M[i]
-                    for j in range(c, n + k):
-                        rowi[j] -= f * rowc[j]
-        X = [[0.0] * k for _ in range(n)]
-        for i in range(n - 1, -1, -1):
-            for j in range(k):
-                s = fsum([M[i][n + j]] + [-M[i][l] * X[l][j] for l in range(i + 1, n)])
-                X[i][j] = s / M[i][i]
-        return X
-
     G0 = [
         [fsum(Bm[i][c] * rinv[c] * Bm[j][c] for c in range(m)) for j in range(n)] for i in range(n)
     ]
-    G = add_sym(G0, [[0.0] * n for _ in range(n)])
+    G = _sym_sum(G0, [[0.0] * n for _ in range(n)])
     H = [[float(q_diag[i]) if i == j else 0.0 for j in range(n)] for i in range(n)]
     Ak = [[float(x) for x in row] for row in A]
     converged = False
     for _ in range(max_iter):
-        GH = mm(G, H)
+        GH = _matmul_exact(G, H)
         W = [[(1.0 if i == j else 0.0) + GH[i][j] for j in range(n)] for i in range(n)]
-        X = solve(W, [Ak[i] + G[i] for i in range(n)])
+        X = _solve_exact(W, [Ak[i] + G[i] for i in range(n)])
         if X is None:
             return None
         WA = [row[:n] for row in X]
         WG = [row[n:] for row in X]
-        AkT = tr(Ak)
-        H_new = add_sym(H, mm(mm(AkT, H), WA))
-        G = add_sym(G, mm(mm(Ak, WG), AkT))
-        Ak = mm(Ak, WA)
+        AkT = _transpose(Ak)
+        H_new = _sym_sum(H, _matmul_exact(_matmul_exact(AkT, H), WA))
+        G = _sym_sum(G, _matmul_exact(_matmul_exact(Ak, WG), AkT))
+        Ak = _matmul_exact(Ak, WA)
         if not all(math.isfinite(x) for row in H_new for x in row):
             return None
         delta = math.sqrt(fsum((a - b) ** 2 for r1, r2 in zip(H_new, H) for a, b in zip(r1, r2)))
@@ -208,3 +174,50 @@ def sda_exact(A, B, q_diag, r_diag, tol: float = 1e-13, max_iter: int = 100):
     Qm = np.diag(np.asarray(q_diag, float))
     Rm = np.diag(np.asarray(r_diag, float))
     return P if _stabilising(A, B, Qm, Rm, P) else None
+
+
+# Pure-Python matrix kernels of sda_exact on lists of rows: exactly rounded dot products
+# (math.fsum), the same result on every machine.
+
+
+def _matmul_exact(X, Y):
+    """X (a, b) @ Y (b, c), each entry an exactly rounded dot product."""
+    Yt = list(zip(*Y))
+    return [[math.fsum(x * y for x, y in zip(row, col)) for col in Yt] for row in X]
+
+
+def _transpose(X):
+    return [list(r) for r in zip(*X)]
+
+
+def _sym_sum(X, Y):
+    """(X + Y + (X + Y)') / 2 of two n x n matrices."""
+    n = len(X)
+    S = [[a + b for a, b in zip(rx, ry)] for rx, ry in zip(X, Y)]
+    return [[0.5 * (S[i][j] + S[j][i]) for j in range(n)] for i in range(n)]
+
+
+def _solve_exact(W, RHS):
+    """X with W X = RHS (n x n, n x k) by Gaussian elimination with partial pivoting and
+    exactly rounded back substitution; None for a singular W."""
+    n = len(W)
+    k = len(RHS[0])
+    M = [W[i][:] + RHS[i][:] for i in range(n)]
+    for c in range(n):
+        piv = max(range(c, n), key=lambda i: abs(M[i][c]))
+        if M[piv][c] == 0.0:
+            return None
+        M[c], M[piv] = M[piv], M[c]
+        rowc = M[c]
+        for i in range(c + 1, n):
+            f = M[i][c] / rowc[c]
+            if f != 0.0:
+                rowi = M[i]
+                for j in range(c, n + k):
+                    rowi[j] -= f * rowc[j]
+    X = [[0.0] * k for _ in range(n)]
+    for i in range(n - 1, -1, -1):
+        for j in range(k):
+            s = math.fsum([M[i][n + j]] + [-M[i][l] * X[l][j] for l in range(i + 1, n)])
+            X[i][j] = s / M[i][i]
+    return X

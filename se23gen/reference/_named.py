@@ -62,13 +62,53 @@ def hover(
     )
 
 
-def _circle_common(kind: str, radius, period, height, center, phase):
+def _circular(
+    kind: str,
+    radius,
+    period,
+    height,
+    center,
+    phase,
+    yaw,
+    *,
+    climb_rate,
+    duration,
+    params,
+    drag_aware,
+) -> Reference:
+    """The circle (``climb_rate`` None) or the helix climbing at ``climb_rate`` m/s,
+    its inputs validated under ``kind``'s field names."""
     r = validate.positive(f"{kind}.radius", radius, unit="m", error=TrajectoryError)
     T = validate.positive(f"{kind}.period", period, unit="s", error=TrajectoryError)
     h = validate.number(f"{kind}.height", height, unit="m", error=TrajectoryError)
     c = np.array(validate.vector(f"{kind}.center", center, 2, unit="m", error=TrajectoryError))
     ph = validate.number(f"{kind}.phase", phase, unit="rad", error=TrajectoryError)
-    return r, T, h, c, ph
+    vz = (
+        0.0
+        if climb_rate is None
+        else validate.number(f"{kind}.climb_rate", climb_rate, unit="m/s", error=TrajectoryError)
+    )
+    dur = (
+        T
+        if duration is None
+        else validate.positive(f"{kind}.duration", duration, unit="s", error=TrajectoryError)
+    )
+    mode = _yaw_mode(f"{kind}.yaw", yaw, ("tangent",))
+    t = ca.SX.sym("t")
+    th = 2.0 * math.pi * t / T + ph
+    p = ca.vertcat(c[0] + r * ca.cos(th), c[1] + r * ca.sin(th), h + vz * t)
+    psi = th + 0.5 * math.pi if mode == "tangent" else ca.SX(mode)
+    return Reference.from_flat_outputs(
+        kind,
+        t,
+        p,
+        psi,
+        duration=dur,
+        params=params,
+        drag_aware=drag_aware,
+        field=f"{kind}.period",
+        field_value=T,
+    )
 
 
 def circle(
@@ -88,22 +128,18 @@ def circle(
     ``yaw``: "constant" (0), a constant angle in rad, or "tangent" (heading along
     the velocity, psi = th + pi/2, continuous, not wrapped).  Duration: one period.
     """
-    r, T, h, c, ph = _circle_common("circle", radius, period, height, center, phase)
-    mode = _yaw_mode("circle.yaw", yaw, ("tangent",))
-    t = ca.SX.sym("t")
-    th = 2.0 * math.pi * t / T + ph
-    p = ca.vertcat(c[0] + r * ca.cos(th), c[1] + r * ca.sin(th), h + 0.0 * t)
-    psi = th + 0.5 * math.pi if mode == "tangent" else ca.SX(mode)
-    return Reference.from_flat_outputs(
+    return _circular(
         "circle",
-        t,
-        p,
-        psi,
-        duration=T,
+        radius,
+        period,
+        height,
+        center,
+        phase,
+        yaw,
+        climb_rate=None,
+        duration=None,
         params=params,
         drag_aware=drag_aware,
-        field="circle.period",
-        field_value=T,
     )
 
 
@@ -160,28 +196,18 @@ def helix(
 
     ``yaw`` as for :func:`circle`; ``duration`` defaults to one period.
     """
-    r, T, h, c, ph = _circle_common("helix", radius, period, height, center, phase)
-    vz = validate.number("helix.climb_rate", climb_rate, unit="m/s", error=TrajectoryError)
-    dur = (
-        T
-        if duration is None
-        else validate.positive("helix.duration", duration, unit="s", error=TrajectoryError)
-    )
-    mode = _yaw_mode("helix.yaw", yaw, ("tangent",))
-    t = ca.SX.sym("t")
-    th = 2.0 * math.pi * t / T + ph
-    p = ca.vertcat(c[0] + r * ca.cos(th), c[1] + r * ca.sin(th), h + vz * t)
-    psi = th + 0.5 * math.pi if mode == "tangent" else ca.SX(mode)
-    return Reference.from_flat_outputs(
+    return _circular(
         "helix",
-        t,
-        p,
-        psi,
-        duration=dur,
+        radius,
+        period,
+        height,
+        center,
+        phase,
+        yaw,
+        climb_rate=climb_rate,
+        duration=duration,
         params=params,
         drag_aware=drag_aware,
-        field="helix.period",
-        field_value=T,
     )
 
 

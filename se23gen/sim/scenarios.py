@@ -185,6 +185,47 @@ class Scenario:
         s(self, "plant", _params(f"{_CLS}.plant", self.plant))
         s(self, "controller_params", _params(f"{_CLS}.controller_params", self.controller_params))
 
+        self._validate_sensing(dt)
+
+        delay = _nonneg(f"{_CLS}.actuation_delay_s", self.actuation_delay_s, "s")
+        _multiple_of_dt(f"{_CLS}.actuation_delay_s", delay, dt)
+        s(self, "actuation_delay_s", delay)
+
+        s(self, "gust_force_n", _vector3(f"{_CLS}.gust_force_n", self.gust_force_n, "N"))
+        frac = validate.number(
+            f"{_CLS}.gust_start_frac",
+            self.gust_start_frac,
+            0.0,
+            1.0,
+            allowed="a fraction in [0, 1]",
+        )
+        s(self, "gust_start_frac", frac)
+        s(self, "gust_duration_s", _nonneg(f"{_CLS}.gust_duration_s", self.gust_duration_s, "s"))
+
+        hover = _nonneg(f"{_CLS}.hover_start_s", self.hover_start_s, "s")
+        _multiple_of_dt(f"{_CLS}.hover_start_s", hover, dt)
+        s(self, "hover_start_s", hover)
+
+        s(
+            self,
+            "init_pos_offset_m",
+            _vector3(f"{_CLS}.init_pos_offset_m", self.init_pos_offset_m, "m"),
+        )
+        s(
+            self,
+            "init_vel_offset_mps",
+            _vector3(f"{_CLS}.init_vel_offset_mps", self.init_vel_offset_mps, "m/s"),
+        )
+        att = _vector3(f"{_CLS}.init_att_offset_rad", self.init_att_offset_rad, "rad")
+        if np.linalg.norm(att) > math.pi + _TOL:
+            raise ConfigError(
+                f"{_CLS}.init_att_offset_rad", "a rotation vector of norm <= pi rad", att
+            )
+        s(self, "init_att_offset_rad", att)
+
+    def _validate_sensing(self, dt: float) -> None:
+        """The measurement model's fields (pose rate, noises, velocity estimator)."""
+        s = object.__setattr__
         if self.pose_rate_hz is not None:
             allowed = f"None or a rate in (0, 1 / dt = {1.0 / dt:g}] Hz dividing 1 / dt"
             rate = validate.positive(
@@ -222,42 +263,6 @@ class Scenario:
                     f'for vel_estimator "fd_lowpass" (T = {T:g} s); use "sampled" otherwise',
                     self.vel_noise_mps,
                 )
-
-        delay = _nonneg(f"{_CLS}.actuation_delay_s", self.actuation_delay_s, "s")
-        _multiple_of_dt(f"{_CLS}.actuation_delay_s", delay, dt)
-        s(self, "actuation_delay_s", delay)
-
-        s(self, "gust_force_n", _vector3(f"{_CLS}.gust_force_n", self.gust_force_n, "N"))
-        frac = validate.number(
-            f"{_CLS}.gust_start_frac",
-            self.gust_start_frac,
-            0.0,
-            1.0,
-            allowed="a fraction in [0, 1]",
-        )
-        s(self, "gust_start_frac", frac)
-        s(self, "gust_duration_s", _nonneg(f"{_CLS}.gust_duration_s", self.gust_duration_s, "s"))
-
-        hover = _nonneg(f"{_CLS}.hover_start_s", self.hover_start_s, "s")
-        _multiple_of_dt(f"{_CLS}.hover_start_s", hover, dt)
-        s(self, "hover_start_s", hover)
-
-        s(
-            self,
-            "init_pos_offset_m",
-            _vector3(f"{_CLS}.init_pos_offset_m", self.init_pos_offset_m, "m"),
-        )
-        s(
-            self,
-            "init_vel_offset_mps",
-            _vector3(f"{_CLS}.init_vel_offset_mps", self.init_vel_offset_mps, "m/s"),
-        )
-        att = _vector3(f"{_CLS}.init_att_offset_rad", self.init_att_offset_rad, "rad")
-        if np.linalg.norm(att) > math.pi + _TOL:
-            raise ConfigError(
-                f"{_CLS}.init_att_offset_rad", "a rotation vector of norm <= pi rad", att
-            )
-        s(self, "init_att_offset_rad", att)
 
     # ---- derived quantities --------------------------------------------------------
 
