@@ -17,9 +17,7 @@ import casadi as ca
 import numpy as np
 
 from se23gen import error, lie
-from se23gen.model import QuadrotorParams
-
-E3 = np.array([0.0, 0.0, 1.0])
+from se23gen.model import E3, QuadrotorParams
 
 
 @dataclass(frozen=True)

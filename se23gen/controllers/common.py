@@ -44,6 +44,7 @@ __all__ = [
     "error_function",
     "fallback_input",
     "hover_stage",
+    "input_limits",
     "model_drag_matrix",
     "plausible",
     "saturate",
@@ -198,6 +199,15 @@ def check_step(t, state, window, n_stages: int, params=None, limits=None, h=None
     t = float(t)
     checked = check_inputs(state, window, n_stages, params, limits, h)
     return None if checked is None else (t, *checked)
+
+
+def input_limits(field: str, limits) -> InputLimits:
+    """A controller's ``limits`` argument: default :class:`InputLimits` for None,
+    else it must be one (ConfigError naming ``field``)."""
+    limits = InputLimits() if limits is None else limits
+    if not isinstance(limits, InputLimits):
+        raise ConfigError(field, "an InputLimits", limits)
+    return limits
 
 
 def check_reference_mass(field: str, ref, params: QuadrotorParams) -> None:

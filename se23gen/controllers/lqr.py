@@ -55,6 +55,7 @@ from se23gen.controllers.common import (
     error_and_rotation,
     fallback_input,
     hover_stage,
+    input_limits,
     saturate,
     stage_models,
     weight_matrix,
@@ -104,9 +105,7 @@ class _ErrorStateLQR:
         self.integral_max = validate.positive(
             f"{type(self).__name__}.integral_max", integral_max, 1e6, unit="m"
         )
-        self.limits = InputLimits() if limits is None else limits
-        if not isinstance(self.limits, InputLimits):
-            raise ConfigError(f"{type(self).__name__}.limits", "an InputLimits", limits)
+        self.limits = input_limits(f"{type(self).__name__}.limits", limits)
         self.model_drag = validate.boolean(f"{type(self).__name__}.model_drag", model_drag)
         self.Q = weight_matrix(f"{type(self).__name__}.Q", Q, self.nx)
         self.R = weight_matrix(f"{type(self).__name__}.R", R, error.NU)
@@ -119,6 +118,19 @@ class _ErrorStateLQR:
     def reset(self) -> None:
         self.xi_int = np.zeros(3)
         self.saturated = False
+
+    def _stage_models(self, stages, discretization: str) -> tuple[np.ndarray, np.ndarray]:
+        """(A_k, B_k) of ``stages`` in this controller's model (its integral state, c1,
+        drag and step dt)."""
+        return stage_models(
+            stages,
+            self.params,
+            model_drag=self.model_drag,
+            integral=self.integral,
+            c1=self.c1,
+            h=self.dt,
+            method=discretization,
+        )
 
     def _gain(self, t: float) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -199,16 +211,7 @@ class TVLQR(_ErrorStateLQR):
         self.t0 = float(ref.start)
         n = int(round(T / self.dt)) + 1
         self.times = self.t0 + self.dt * np.arange(n)
-        stages = ref.stages(self.times)
-        As, Bs = stage_models(
-            stages,
-            params,
-            model_drag=self.model_drag,
-            integral=self.integral,
-            c1=self.c1,
-            h=self.dt,
-            method=discretization,
-        )
+        As, Bs = self._stage_models(ref.stages(self.times), discretization)
         if terminal_cost is None:
             P = dare(As[-1], Bs[-1], self.Q, self.R)
         else:
@@ -249,15 +252,7 @@ class DARELQR(_ErrorStateLQR):
     ) -> None:
         super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits)
         s = hover_stage(params) if stage is None else np.asarray(stage, float).reshape(STAGE_SIZE)
-        As, Bs = stage_models(
-            s,
-            params,
-            model_drag=self.model_drag,
-            integral=self.integral,
-            c1=self.c1,
-            h=self.dt,
-            method=discretization,
-        )
+        As, Bs = self._stage_models(s, discretization)
         self.P = dare(As[0], Bs[0], self.Q, self.R)
         self.gain = lqr_gain(As[0], Bs[0], self.P, self.R)
 

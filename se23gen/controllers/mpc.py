@@ -49,6 +49,7 @@ from se23gen.controllers.common import (
     error_and_rotation,
     fallback_input,
     hover_stage,
+    input_limits,
     saturate,
     stage_models,
     weight_matrix,
@@ -313,9 +314,7 @@ class SE23MPC:
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("SE23MPC.params", "a QuadrotorParams", params)
         self.dt = validate.positive("SE23MPC.dt", dt, unit="s")
-        self.limits = InputLimits() if limits is None else limits
-        if not isinstance(self.limits, InputLimits):
-            raise ConfigError("SE23MPC.limits", "an InputLimits", limits)
+        self.limits = input_limits("SE23MPC.limits", limits)
         self.name = name
         c = self.config
         self.N = c.horizon

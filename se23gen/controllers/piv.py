@@ -64,14 +64,18 @@ import numpy as np
 
 from se23gen import validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
-from se23gen.controllers.common import check_step, fallback_input, model_drag_matrix, saturate
+from se23gen.controllers.common import (
+    check_step,
+    fallback_input,
+    input_limits,
+    model_drag_matrix,
+    saturate,
+)
 from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_vee
-from se23gen.model import QuadrotorParams
+from se23gen.model import E3, QuadrotorParams
 
 __all__ = ["PIVController", "PIVGains"]
-
-E3 = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -149,9 +153,7 @@ class PIVController:
         self.integral_limit = validate.number(
             "PIVController.integral_limit", integral_limit, 0.0, unit="m/s^2"
         )
-        self.limits = InputLimits() if limits is None else limits
-        if not isinstance(self.limits, InputLimits):
-            raise ConfigError("PIVController.limits", "an InputLimits", limits)
+        self.limits = input_limits("PIVController.limits", limits)
         self.D = model_drag_matrix(
             self.params, validate.boolean("PIVController.model_drag", model_drag)
         )

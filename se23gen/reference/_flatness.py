@@ -15,10 +15,9 @@ import numpy as np
 
 from se23gen.exceptions import TrajectoryError
 from se23gen.lie import so3_vee
+from se23gen.model import E3
 
 __all__ = ["as_sx_column", "flat_map"]
-
-_E3 = np.array([0.0, 0.0, 1.0])
 
 
 def _dt(expr, t):
@@ -35,7 +34,7 @@ def flat_map(t, p, psi, mass: float, g: float, D: np.ndarray, drag_aware: bool) 
     a = _dt(v, t)
     jerk = _dt(a, t)
     snap = _dt(jerk, t)
-    e3 = ca.DM(_E3)
+    e3 = ca.DM(E3)
     acc = a + g * e3
     yc = ca.vertcat(-ca.sin(psi), ca.cos(psi), 0.0)
     if drag_aware:
