@@ -16,8 +16,10 @@ did not check.  The rules, the same everywhere:
   starts, so a run never ends in an unwritable path: :func:`output_path`.
 
 The modules that take user input (``model``, ``reference``, ``controllers``,
-``sim.scenarios``, ``codegen``, ``cli``, ``firmware_bridge``) call these; no
-module keeps its own "finite number, else ConfigError".
+``error``, ``sim.scenarios``, ``codegen_config``, ``runs``, ``runtime``, ``cli``,
+``firmware_bridge``) call these; no module keeps its own "finite number, else
+ConfigError".  The real-time path, which never raises, asks the same rule as a
+question (:func:`is_finite_real`, :func:`is_number`).
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from se23gen import build, codegen, reference, runtime
+from se23gen import build, codegen, reference, runtime, validate
 from se23gen.controllers import RESET_AFTER_FAILS, make_controller
 from se23gen.controllers import mpc as mpc_module
 from se23gen.controllers.base import Status
@@ -394,3 +394,28 @@ def test_make_c_controller_lqr_takes_another_vehicles_generated_folder(tmp_path)
     m = runtime.make_c_controller("mpc", ref, heavy, dt=0.002, directory=d)
     assert m.params == heavy
     shutil.rmtree(d)
+
+
+@pytest.mark.parametrize("bad", [True, "1", None, 1 + 0j, float("nan"), float("inf"), 10**400])
+def test_validate_is_finite_real_is_the_rule_of_number(bad):
+    """The predicate of the real-time path refuses what validate.number refuses
+    (a huge int too, instead of an OverflowError out of a step)."""
+    assert not validate.is_finite_real(bad)
+    with pytest.raises(ConfigError, match="x"):
+        validate.number("x", bad)
+    assert validate.is_finite_real(np.float32(2.5)) and validate.is_finite_real(3)
+    assert validate.is_number(float("nan")) and not validate.is_number(np.bool_(True))
+
+
+def test_validate_positive_and_one_of_name_the_field_and_the_range():
+    assert validate.positive("dt", 0.1, 0.1) == 0.1
+    with pytest.raises(ConfigError, match=r"dt = 0\.0 is invalid: allowed > 0 s \(finite\)"):
+        validate.positive("dt", 0.0, unit="s")
+    with pytest.raises(ConfigError, match=r"h = 2 is invalid: allowed \(0\.0, 1\] s"):
+        validate.positive("h", 2, 1, unit="s")
+    with pytest.raises(ConfigError, match=r"h = 1 is invalid: allowed \(0\.0, 1\) s"):
+        validate.positive("h", 1, 1, hi_open=True, unit="s")
+    assert validate.one_of("scenario", "paper", ("paper", "realistic")) == "paper"
+    for bad in ("Paper", ["paper"], None):
+        with pytest.raises(ConfigError, match=r"scenario = .* allowed one of paper, realistic"):
+            validate.one_of("scenario", bad, {"paper": 1, "realistic": 2})
