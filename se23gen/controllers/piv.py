@@ -64,14 +64,18 @@ import numpy as np
 
 from se23gen import validate
 from se23gen.controllers.base import InputLimits, Status, StepInfo
-from se23gen.controllers.lqr import check_step, fallback_input, model_drag_matrix, saturate
+from se23gen.controllers.common import (
+    check_step,
+    fallback_input,
+    input_limits,
+    model_drag_matrix,
+    saturate,
+)
 from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_vee
-from se23gen.model import QuadrotorParams
+from se23gen.model import E3, QuadrotorParams
 
 __all__ = ["PIVController", "PIVGains"]
-
-E3 = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -91,8 +95,8 @@ class PIVGains:
     @classmethod
     def from_rate_time_constant(cls, tau: float = 0.03, zeta: float = 1.0) -> PIVGains:
         """The module's bandwidth-separation rule for rate-loop time constant tau."""
-        tau = validate.number("PIVGains.tau", tau, 0.0, 1.0, lo_open=True, unit="s")
-        zeta = validate.number("PIVGains.zeta", zeta, 0.0, 10.0, lo_open=True)
+        tau = validate.positive("PIVGains.tau", tau, 1.0, unit="s")
+        zeta = validate.positive("PIVGains.zeta", zeta, 10.0)
         w_att = (1.0 / tau) / 4.0
         w_n = w_att / 4.0
         kp = w_n**2
@@ -131,7 +135,7 @@ class PIVController:
         self.params = QuadrotorParams() if params is None else params
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("PIVController.params", "a QuadrotorParams", params)
-        self.dt = dt = validate.number("PIVController.dt", dt, 0.0, lo_open=True, unit="s")
+        self.dt = dt = validate.positive("PIVController.dt", dt, unit="s")
         self.window_step = dt
         self.gains = PIVGains.from_rate_time_constant(tau) if gains is None else gains
         if not isinstance(self.gains, PIVGains):
@@ -149,9 +153,7 @@ class PIVController:
         self.integral_limit = validate.number(
             "PIVController.integral_limit", integral_limit, 0.0, unit="m/s^2"
         )
-        self.limits = InputLimits() if limits is None else limits
-        if not isinstance(self.limits, InputLimits):
-            raise ConfigError("PIVController.limits", "an InputLimits", limits)
+        self.limits = input_limits("PIVController.limits", limits)
         self.D = model_drag_matrix(
             self.params, validate.boolean("PIVController.model_drag", model_drag)
         )
