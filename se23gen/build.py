@@ -97,9 +97,6 @@ def sha256_file(path) -> str:
     return sha256_hex(Path(path).read_bytes())
 
 
-_sha256_file = sha256_file  # used by tests/test_codegen.py; removed once it moves
-
-
 def read_manifest(directory) -> dict:
     """The parsed manifest.json of a generated directory (GeneratedCodeError if missing)."""
     d = Path(directory)
@@ -142,7 +139,8 @@ def library_path(directory) -> Path:
     return Path(directory) / BUILD_DIR / LIBRARY
 
 
-def _compiler() -> str:
+def compiler() -> str:
+    """The C compiler: $CC, else gcc."""
     return os.environ.get("CC") or "gcc"
 
 
@@ -167,7 +165,7 @@ def is_current(directory) -> bool:
     except json.JSONDecodeError:
         return False
     manifest = read_manifest(d)
-    want = _stamp(sha256_file(d / MANIFEST), _compiler(), _flags(manifest))
+    want = _stamp(sha256_file(d / MANIFEST), compiler(), _flags(manifest))
     return got == want
 
 
@@ -179,7 +177,7 @@ def build(directory, *, cc: str | None = None, verify: bool = True) -> Path:
     sources = list(rec.get("sources", SOURCES))
     flags = _flags(manifest)
     libs = list(rec.get("libs", LIBS))
-    cc = cc or _compiler()
+    cc = cc or compiler()
     if shutil.which(cc) is None:
         raise GeneratedCodeError(
             f"{d}: the C compiler {cc!r} is not installed (set CC, or install gcc) "

@@ -62,11 +62,6 @@ def format_cell(value, spec: str) -> str:
     return spec.format(value)
 
 
-# used by cli.py; removed once it moves
-_plt = pyplot
-_fmt = format_cell
-
-
 def markdown_table(runs: list[dict]) -> str:
     head = "| " + " | ".join(label for _, label, _ in TABLE_FIELDS) + " |"
     sep = "|" + "|".join("---" for _ in TABLE_FIELDS) + "|"

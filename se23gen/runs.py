@@ -29,12 +29,6 @@ DEFAULT_SEED = 0
 DEFAULT_BACKEND = "python"
 
 
-# used by bench.py, tests/conftest.py and tests/test_bridge_udp.py; removed once they
-# call the registries' own factories
-make_scenario = scenarios.make
-make_reference = reference.named
-
-
 def run_named(
     controller: str,
     trajectory: str = DEFAULT_TRAJECTORY,

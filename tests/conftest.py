@@ -100,13 +100,14 @@ def flight_controller(period: float = 0.002) -> tuple[str, str]:
     """(controller, backend) for a real-time flight test: the generated C MPC when
     it loads (a step of tens of microseconds, so a loaded machine does not make
     the companion's pre-flight timing check refuse it), else the Python LQR."""
-    from se23gen import runs
+    from se23gen import reference
+    from se23gen.sim import scenarios
 
     try:
         from se23gen.runtime import make_c_controller
 
-        params = runs.make_scenario("realistic").controller_params
-        ref = runs.make_reference("circle", params, 30.0)
+        params = scenarios.make("realistic").controller_params
+        ref = reference.named("circle", params, 30.0)
         make_c_controller("mpc", ref, params, dt=period, duration=30.0)
         return "mpc", "c"
     except Exception:  # noqa: BLE001

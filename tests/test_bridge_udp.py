@@ -51,7 +51,8 @@ def _truth(path):
 @pytest.mark.slow
 @pytest.mark.integration
 def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
-    from se23gen import runs
+    from se23gen import reference, runs
+    from se23gen.sim import scenarios
 
     controller, backend = flight_controller(PERIOD)
     duration = 30.0
@@ -160,8 +161,8 @@ def test_circle_over_udp_seen_from_a_ground_station(tmp_path):
     # ground truth against the simulation-only run of the same scenario
     T = _truth(truth)
     sel = (T["t_mono"] >= t0) & (T["t_mono"] < t1)
-    params = runs.make_scenario("realistic").controller_params
-    ref = runs.make_reference("circle", params, duration)
+    params = scenarios.make("realistic").controller_params
+    ref = reference.named("circle", params, duration)
     R = ref.stages(T["t_mono"][sel] - t0)
     P = np.column_stack([T["px"][sel], T["py"][sel], T["pz"][sel]])
     flown = float(np.sqrt(np.mean(np.sum((P - R[:, 0:3]) ** 2, axis=1))))

@@ -36,7 +36,7 @@ def _cache_current(cfg, out: Path) -> bool:
     tmpl = m.get("templates") or {}
     if set(tmpl) != set(codegen.TEMPLATES.values()):
         return False
-    return all(build._sha256_file(tdir / t) == d for t, d in tmpl.items())
+    return all(build.sha256_file(tdir / t) == d for t, d in tmpl.items())
 
 
 def library_dir(config: str, N: int, work: Path) -> tuple[Path, object, str]:

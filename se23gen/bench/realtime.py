@@ -21,12 +21,13 @@ from se23gen.exceptions import Se23genError
 
 def realtime_factor(duration: float, seed: int, work: Path) -> dict:
     """The closed-loop `paper` circle with the C backend: simulated s per wall s."""
-    from se23gen import runs as simmod
+    from se23gen import reference, runs
+    from se23gen.sim import scenarios
 
     t0 = time.perf_counter()
     source = "se23gen.runs.run_named('mpc', 'circle', 'paper', backend='c')"
     try:
-        res = simmod.run_named("mpc", "circle", "paper", duration, seed, "c")
+        res = runs.run_named("mpc", "circle", "paper", duration, seed, "c")
     except Se23genError as exc:
         # The packaged library is missing or stale: the same loop with a fresh generation.
         from se23gen.runtime import CMPC
@@ -35,8 +36,8 @@ def realtime_factor(duration: float, seed: int, work: Path) -> dict:
         d, _cfg, origin = library_dir("mpc", 10, work)
         source = f"the same closed loop with {origin} ({str(exc).splitlines()[0]})"
         t0 = time.perf_counter()
-        sc = simmod.make_scenario("paper")
-        ref = simmod.make_reference("circle", sc.controller_params, duration)
+        sc = scenarios.make("paper")
+        ref = reference.named("circle", sc.controller_params, duration)
         ctrl = CMPC(directory=d, params=sc.controller_params, dt=sc.dt)
         res = simulate(ctrl, ref, sc, duration, seed, None, backend="c", trajectory="circle")
     wall = time.perf_counter() - t0

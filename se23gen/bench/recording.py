@@ -65,14 +65,14 @@ class _Recorder:
 
 def record_closed_loop(lib_dir: Path, steps: int, seed: int = 0) -> Recording:
     """Fly the circle of the ``paper`` scenario with the C controller of ``lib_dir``."""
-    from se23gen import runs as simmod
+    from se23gen import reference
     from se23gen.runtime import CMPC
-    from se23gen.sim import simulate
+    from se23gen.sim import scenarios, simulate
 
-    sc = simmod.make_scenario("paper")
+    sc = scenarios.make("paper")
     params = sc.controller_params
     duration = steps * sc.dt
-    ref = simmod.make_reference("circle", params, duration)
+    ref = reference.named("circle", params, duration)
     ctrl = CMPC(directory=lib_dir, params=params, dt=sc.dt)
     rec = _Recorder(ctrl, steps)
     simulate(rec, ref, sc, duration, seed, None, backend="c", trajectory="circle")

@@ -6,7 +6,8 @@ of the same QP: :func:`se23gen.controllers.mpc.solve_box_qp` with
 certified by the KKT conditions).  Where that takes more than
 ``reference_budget_s`` of wall time (N = 40: about 65 ms a QP), it runs on as
 many steps as fit, spread evenly over the run, and the other steps take the
-same KKT-certified active-set polish (``mpc._polish``) seeded from DAQP's
+same KKT-certified active-set polish
+(:func:`se23gen.qp_reference.active_set_polish`) seeded from DAQP's
 answer; a step whose polish is not certified gets the tight solve too, and the
 JSON reports how many steps took which path and the largest difference
 between the two where both ran (:func:`reference_solutions`).
@@ -66,10 +67,9 @@ def certified_polish(H, g, lb, ub, seed) -> np.ndarray | None:
     """The KKT-certified active-set polish of se23gen.controllers.mpc (as solve_box_qp
     runs it, on the problem scaled by 1 / max diag H), seeded with the active set of
     ``seed``; None when it is not certified (or unavailable)."""
-    from se23gen.controllers import mpc as mpc_mod
+    from se23gen.qp_reference import active_set_polish as polish
 
-    polish = getattr(mpc_mod, "_polish", None)
-    if polish is None or seed is None or not np.all(np.isfinite(seed)):
+    if seed is None or not np.all(np.isfinite(seed)):
         return None
     s = float(np.max(np.abs(np.diag(H))))
     s = s if (math.isfinite(s) and s > 0) else 1.0

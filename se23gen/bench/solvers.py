@@ -266,7 +266,7 @@ def _qrqp_library(fname: str, n: int, d: Path) -> Path:
     cg.generate(str(d) + os.sep)
     lib = d / f"lib{fname}.so"
     stamp = d / "build.json"
-    key = {"casadi": ca.__version__, "source_sha256": build._sha256_file(src), "cc": "gcc -O2"}
+    key = {"casadi": ca.__version__, "source_sha256": build.sha256_file(src), "cc": "gcc -O2"}
     if not (lib.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):
         cmd = ["gcc", "-O2", "-fPIC", "-shared", "-o", str(lib), str(src), "-lm"]
         p = subprocess.run(cmd, capture_output=True, text=True)

@@ -45,7 +45,7 @@ def build_harness(lib_dir: Path, work: Path, tag: str) -> Path:
     exe = d / "se23_bench_harness"
     libdir = build.library_path(lib_dir).parent
     cmd = [
-        build._compiler(),
+        build.compiler(),
         "-O2",
         "-std=c99",
         "-Wall",

@@ -393,9 +393,9 @@ def _tracking_trace(name: str, log, col: dict, meta: dict):
 
 def _plot_send_intervals(intervals, path: Path) -> Path:
     """Histogram of the intervals between SET_ATTITUDE_TARGET sends."""
-    from se23gen.report import _plt
+    from se23gen.report import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.hist(intervals, bins=200, log=True)
     ax.set_xlabel("send interval [ms]")

@@ -44,14 +44,14 @@ def write_plots(args, runs, traces, title: str, command: str, results) -> None:
 
 def print_table(runs: list[dict]) -> None:
     """The metrics of each run, one row per run, in the report's columns."""
-    from se23gen.report import TABLE_FIELDS, _fmt
+    from se23gen.report import TABLE_FIELDS, format_cell
 
     widths = [max(len(label), 9) for _, label, _ in TABLE_FIELDS]
     print("  ".join(label.rjust(w) for (_, label, _), w in zip(TABLE_FIELDS, widths)))
     for r in runs:
         print(
             "  ".join(
-                _fmt(r.get(k, float("nan")), spec).rjust(w)
+                format_cell(r.get(k, float("nan")), spec).rjust(w)
                 for (k, _, spec), w in zip(TABLE_FIELDS, widths)
             )
         )

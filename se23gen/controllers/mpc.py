@@ -70,7 +70,6 @@ from se23gen.qp_reference import (
     SOLVED,
     STOPPED,
     BoxQPResult,
-    active_set_polish,
     kkt_residuals,
     solve_box_qp,
 )
@@ -92,8 +91,6 @@ __all__ = [
     "qp_bounds",
     "solve_box_qp",
 ]
-
-_polish = active_set_polish  # used by bench.py; removed once it moves
 
 
 # --------------------------------------------------------------------------------------
