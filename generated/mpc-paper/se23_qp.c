@@ -324,8 +324,8 @@ static int se23_qp_finish(se23_qp_workspace* ws, se23_real* U, int status, int i
 }
 
 int se23_qp_solve(se23_qp_workspace* ws, const se23_real* H, const se23_real* g,
-                  const se23_real* lb, const se23_real* ub, se23_real* U,
-                  int max_iter, int* iterations)
+                  const se23_real* lb, const se23_real* ub, se23_real* U, int max_iter,
+                  int* iterations)
 {
     const int n = SE23_QP_N;
     const se23_real scale = (se23_real)SE23_QP_TOL_FACTOR * SE23_QP_EPS;

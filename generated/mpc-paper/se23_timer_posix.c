@@ -9,10 +9,13 @@
 #include "se23_types.h"
 
 #ifndef SE23_NO_TIMER
-long long se23_now_ns(void) {
-  struct timespec ts;
-  if (clock_gettime(CLOCK_MONOTONIC, &ts) != 0) return 0;
-  return (long long)ts.tv_sec * 1000000000LL + (long long)ts.tv_nsec;
+long long se23_now_ns(void)
+{
+    struct timespec ts;
+    if (clock_gettime(CLOCK_MONOTONIC, &ts) != 0) {
+        return 0;
+    }
+    return (long long)ts.tv_sec * 1000000000LL + (long long)ts.tv_nsec;
 }
 #else
 typedef int se23_timer_posix_unused; /* ISO C forbids an empty translation unit */

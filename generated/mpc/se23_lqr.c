@@ -20,203 +20,265 @@ static const se23_real se23_lqr_rate_max[3] = {3.84, 3.84, 3.49};
 static se23_lqr_workspace se23_lqr_static_workspace;
 #endif
 
-static int se23_lqr_finite(const se23_real* x, long n) {
-  long i;
-  for (i = 0; i < n; ++i) {
-    if (!isfinite(x[i])) return 0;
-  }
-  return 1;
-}
-
-static se23_real se23_lqr_clamp(se23_real x, se23_real lo, se23_real hi) {
-  return x < lo ? lo : (x > hi ? hi : x);
-}
-
-static int se23_lqr_saturate(se23_real* u) {
-  se23_real v[4];
-  int a, changed = 0;
-  for (a = 0; a < 4; ++a) v[a] = u[a];
-  u[0] = se23_lqr_clamp(u[0], SE23_LQR_THRUST_MIN, SE23_LQR_THRUST_MAX);
-  for (a = 0; a < 3; ++a) u[1 + a] = se23_lqr_clamp(u[1 + a], -se23_lqr_rate_max[a], se23_lqr_rate_max[a]);
-  for (a = 0; a < 4; ++a) changed |= (u[a] != v[a]);
-  return changed;
-}
-
-static int se23_lqr_is_rotation(const se23_real* R) {
-  int i, j, k;
-  se23_real det;
-  for (i = 0; i < 3; ++i) {
-    for (j = 0; j < 3; ++j) {
-      se23_real s = (i == j) ? -1 : 0;
-      for (k = 0; k < 3; ++k) s += R[3 * k + i] * R[3 * k + j];
-      if (!(fabs(s) <= SE23_LQR_ORTHO_TOL)) return 0;
+static int se23_lqr_finite(const se23_real* x, long n)
+{
+    long i;
+    for (i = 0; i < n; ++i) {
+        if (!isfinite(x[i])) {
+            return 0;
+        }
     }
-  }
-  det = R[0] * (R[4] * R[8] - R[5] * R[7]) - R[1] * (R[3] * R[8] - R[5] * R[6]) +
-        R[2] * (R[3] * R[7] - R[4] * R[6]);
-  return det > 0;
+    return 1;
+}
+
+static se23_real se23_lqr_clamp(se23_real x, se23_real lo, se23_real hi)
+{
+    return x < lo ? lo : (x > hi ? hi : x);
+}
+
+static int se23_lqr_saturate(se23_real* u)
+{
+    se23_real v[4];
+    int a, changed = 0;
+    for (a = 0; a < 4; ++a) {
+        v[a] = u[a];
+    }
+    u[0] = se23_lqr_clamp(u[0], SE23_LQR_THRUST_MIN, SE23_LQR_THRUST_MAX);
+    for (a = 0; a < 3; ++a) {
+        u[1 + a] = se23_lqr_clamp(u[1 + a], -se23_lqr_rate_max[a], se23_lqr_rate_max[a]);
+    }
+    for (a = 0; a < 4; ++a) {
+        changed |= (u[a] != v[a]);
+    }
+    return changed;
+}
+
+static int se23_lqr_is_rotation(const se23_real* R)
+{
+    int i, j, k;
+    se23_real det;
+    for (i = 0; i < 3; ++i) {
+        for (j = 0; j < 3; ++j) {
+            se23_real s = (i == j) ? -1 : 0;
+            for (k = 0; k < 3; ++k) {
+                s += R[3 * k + i] * R[3 * k + j];
+            }
+            if (!(fabs(s) <= SE23_LQR_ORTHO_TOL)) {
+                return 0;
+            }
+        }
+    }
+    det = R[0] * (R[4] * R[8] - R[5] * R[7]) - R[1] * (R[3] * R[8] - R[5] * R[6]) +
+          R[2] * (R[3] * R[7] - R[4] * R[6]);
+    return det > 0;
 }
 
 /* The plausibility tests of se23_lqr.h (state and stage already finite). */
-static int se23_lqr_plausible(const se23_real* state, const se23_real* stage) {
-  const se23_real vmax2 = (se23_real)SE23_LQR_SPEED_MAX * (se23_real)SE23_LQR_SPEED_MAX;
-  int k, i;
-  for (k = 0; k < 2; ++k) {
-    const se23_real* x = k == 0 ? state : stage;
-    for (i = 0; i < 3; ++i) {
-      if (!(fabs(x[i]) <= (se23_real)SE23_LQR_POSITION_MAX)) return 0;
+static int se23_lqr_plausible(const se23_real* state, const se23_real* stage)
+{
+    const se23_real vmax2 = (se23_real)SE23_LQR_SPEED_MAX * (se23_real)SE23_LQR_SPEED_MAX;
+    int k, i;
+    for (k = 0; k < 2; ++k) {
+        const se23_real* x = k == 0 ? state : stage;
+        for (i = 0; i < 3; ++i) {
+            if (!(fabs(x[i]) <= (se23_real)SE23_LQR_POSITION_MAX)) {
+                return 0;
+            }
+        }
+        if (!(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2)) {
+            return 0;
+        }
     }
-    if (!(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2)) return 0;
-  }
-  if (!(stage[15] >= SE23_LQR_THRUST_MIN && stage[15] <= SE23_LQR_THRUST_MAX)) return 0;
-  return se23_lqr_is_rotation(stage + 6);
+    if (!(stage[15] >= SE23_LQR_THRUST_MIN && stage[15] <= SE23_LQR_THRUST_MAX)) {
+        return 0;
+    }
+    return se23_lqr_is_rotation(stage + 6);
 }
 
 se23_lqr_workspace* se23_lqr_create(const se23_real* gains, int n_steps, int nx, se23_real t0,
-                                    se23_real dt, se23_real c1, se23_real int_max) {
-  se23_lqr_workspace* ws;
-  if (gains == 0 || n_steps < 1 || (nx != 9 && nx != 12) || !isfinite(t0) || !isfinite(dt) ||
-      !(dt > 0) || !isfinite(c1) || !(c1 > 0) || !isfinite(int_max) || !(int_max > 0) ||
-      !se23_lqr_finite(gains, (long)n_steps * SE23_LQR_NU * nx)) {
-    return 0;
-  }
+                                    se23_real dt, se23_real c1, se23_real int_max)
+{
+    se23_lqr_workspace* ws;
+    if (gains == 0 || n_steps < 1 || (nx != 9 && nx != 12) || !isfinite(t0) || !isfinite(dt) ||
+        !(dt > 0) || !isfinite(c1) || !(c1 > 0) || !isfinite(int_max) || !(int_max > 0) ||
+        !se23_lqr_finite(gains, (long)n_steps * SE23_LQR_NU * nx)) {
+        return 0;
+    }
 #ifdef SE23_STATIC_WORKSPACE
-  if (se23_lqr_static_workspace.in_use) return 0;
-  ws = &se23_lqr_static_workspace;
+    if (se23_lqr_static_workspace.in_use) {
+        return 0;
+    }
+    ws = &se23_lqr_static_workspace;
 #else
-  ws = (se23_lqr_workspace*)malloc(sizeof(se23_lqr_workspace));
-  if (ws == 0) return 0;
+    ws = (se23_lqr_workspace*)malloc(sizeof(se23_lqr_workspace));
+    if (ws == 0) {
+        return 0;
+    }
 #endif
-  memset(ws, 0, sizeof(*ws));
-  ws->gains = gains;
-  ws->n_steps = n_steps;
-  ws->nx = nx;
-  ws->t0 = t0;
-  ws->dt = dt;
-  ws->c1 = c1;
-  ws->int_max = int_max;
-  ws->in_use = 1;
-  se23_lqr_reset(ws);
-  return ws;
+    memset(ws, 0, sizeof(*ws));
+    ws->gains = gains;
+    ws->n_steps = n_steps;
+    ws->nx = nx;
+    ws->t0 = t0;
+    ws->dt = dt;
+    ws->c1 = c1;
+    ws->int_max = int_max;
+    ws->in_use = 1;
+    se23_lqr_reset(ws);
+    return ws;
 }
 
-void se23_lqr_free(se23_lqr_workspace* ws) {
-  if (ws == 0) return;
-  ws->in_use = 0;
+void se23_lqr_free(se23_lqr_workspace* ws)
+{
+    if (ws == 0) {
+        return;
+    }
+    ws->in_use = 0;
 #ifndef SE23_STATIC_WORKSPACE
-  free(ws);
+    free(ws);
 #endif
 }
 
-void se23_lqr_reset(se23_lqr_workspace* ws) {
-  int k;
-  if (ws == 0) return;
-  for (k = 0; k < 3; ++k) {
-    ws->xi_int[k] = 0;
-    ws->int_rate[k] = 0;
-  }
-  ws->has_prev = 0;
+void se23_lqr_reset(se23_lqr_workspace* ws)
+{
+    int k;
+    if (ws == 0) {
+        return;
+    }
+    for (k = 0; k < 3; ++k) {
+        ws->xi_int[k] = 0;
+        ws->int_rate[k] = 0;
+    }
+    ws->has_prev = 0;
 }
 
-void se23_lqr_set_integral_frozen(se23_lqr_workspace* ws, int frozen) {
-  if (ws != 0) ws->frozen = frozen != 0;
+void se23_lqr_set_integral_frozen(se23_lqr_workspace* ws, int frozen)
+{
+    if (ws != 0) {
+        ws->frozen = frozen != 0;
+    }
 }
 
-int se23_lqr_get_integral(const se23_lqr_workspace* ws, se23_real* xi_int) {
-  int k;
-  if (ws == 0 || xi_int == 0) return SE23_INVALID_INPUT;
-  for (k = 0; k < 3; ++k) xi_int[k] = ws->xi_int[k];
-  return SE23_OK;
+int se23_lqr_get_integral(const se23_lqr_workspace* ws, se23_real* xi_int)
+{
+    int k;
+    if (ws == 0 || xi_int == 0) {
+        return SE23_INVALID_INPUT;
+    }
+    for (k = 0; k < 3; ++k) {
+        xi_int[k] = ws->xi_int[k];
+    }
+    return SE23_OK;
 }
 
-static int se23_lqr_finish(se23_lqr_info* info, int status, int row, int saturated, long long t0) {
-  if (info != 0) {
-    info->status = status;
-    info->row = row;
-    info->saturated = saturated;
+static int se23_lqr_finish(se23_lqr_info* info, int status, int row, int saturated, long long t0)
+{
+    if (info != 0) {
+        info->status = status;
+        info->row = row;
+        info->saturated = saturated;
 #ifndef SE23_NO_TIMER
-    info->solve_time_ns = se23_now_ns() - t0;
+        info->solve_time_ns = se23_now_ns() - t0;
 #else
-    info->solve_time_ns = 0;
-    (void)t0;
+        info->solve_time_ns = 0;
+        (void)t0;
 #endif
-  }
-  return status;
+    }
+    return status;
 }
 
 int se23_lqr_step(se23_lqr_workspace* ws, se23_real t, const se23_real* state,
                   const se23_real* rates, se23_real dt, const se23_real* stage, se23_real* u,
-                  se23_lqr_info* info) {
-  const se23_real* arg[2];
-  se23_real* res[2];
-  int iw[SE23_LQR_CW_IW];
-  se23_real w[SE23_LQR_CW_W];
-  se23_real xi[9], dR[9], z[12], du[4];
-  const se23_real* K;
-  se23_real pos;
-  int k, a, row, saturated;
-  long long t0 = 0;
+                  se23_lqr_info* info)
+{
+    const se23_real* arg[2];
+    se23_real* res[2];
+    int iw[SE23_LQR_CW_IW];
+    se23_real w[SE23_LQR_CW_W];
+    se23_real xi[9], dR[9], z[12], du[4];
+    const se23_real* K;
+    se23_real pos;
+    int k, a, row, saturated;
+    long long t0 = 0;
 #ifndef SE23_NO_TIMER
-  t0 = se23_now_ns();
+    t0 = se23_now_ns();
 #endif
-  if (ws == 0 || u == 0) return se23_lqr_finish(info, SE23_INVALID_INPUT, -1, 0, t0);
-  if (state == 0 || stage == 0 || !isfinite(t) || !se23_lqr_finite(state, SE23_LQR_NSTATE) ||
-      (rates != 0 && !se23_lqr_finite(rates, 3)) || !se23_lqr_finite(stage, SE23_LQR_NSTAGE) ||
-      (ws->has_prev && (!isfinite(dt) || dt < 0 || dt > SE23_LQR_MAX_ELAPSED)) ||
-      !se23_lqr_is_rotation(state + 6) || !se23_lqr_plausible(state, stage)) {
-    if (stage != 0 && se23_lqr_finite(stage + 15, 4) && stage[15] >= SE23_LQR_THRUST_MIN &&
-        stage[15] <= SE23_LQR_THRUST_MAX) {
-      for (a = 0; a < 4; ++a) u[a] = stage[15 + a];
-    } else {
-      u[0] = SE23_LQR_HOVER_THRUST;
-      u[1] = 0;
-      u[2] = 0;
-      u[3] = 0;
+    if (ws == 0 || u == 0) {
+        return se23_lqr_finish(info, SE23_INVALID_INPUT, -1, 0, t0);
     }
-    se23_lqr_saturate(u);
-    return se23_lqr_finish(info, SE23_INVALID_INPUT, -1, 0, t0);
-  }
-  if (ws->has_prev && ws->nx == 12) {
+    if (state == 0 || stage == 0 || !isfinite(t) || !se23_lqr_finite(state, SE23_LQR_NSTATE) ||
+        (rates != 0 && !se23_lqr_finite(rates, 3)) || !se23_lqr_finite(stage, SE23_LQR_NSTAGE) ||
+        (ws->has_prev && (!isfinite(dt) || dt < 0 || dt > SE23_LQR_MAX_ELAPSED)) ||
+        !se23_lqr_is_rotation(state + 6) || !se23_lqr_plausible(state, stage)) {
+        if (stage != 0 && se23_lqr_finite(stage + 15, 4) && stage[15] >= SE23_LQR_THRUST_MIN &&
+            stage[15] <= SE23_LQR_THRUST_MAX) {
+            for (a = 0; a < 4; ++a) {
+                u[a] = stage[15 + a];
+            }
+        } else {
+            u[0] = SE23_LQR_HOVER_THRUST;
+            u[1] = 0;
+            u[2] = 0;
+            u[3] = 0;
+        }
+        se23_lqr_saturate(u);
+        return se23_lqr_finish(info, SE23_INVALID_INPUT, -1, 0, t0);
+    }
+    if (ws->has_prev && ws->nx == 12) {
+        for (k = 0; k < 3; ++k) {
+            ws->xi_int[k] =
+                se23_lqr_clamp(ws->xi_int[k] + dt * ws->int_rate[k], -ws->int_max, ws->int_max);
+        }
+    }
+    arg[0] = state;
+    arg[1] = stage;
+    res[0] = xi;
+    res[1] = dR;
+    se23_error(arg, res, iw, w, 0);
+    for (k = 0; k < 9; ++k) {
+        z[k] = xi[k];
+    }
     for (k = 0; k < 3; ++k) {
-      ws->xi_int[k] = se23_lqr_clamp(ws->xi_int[k] + dt * ws->int_rate[k], -ws->int_max, ws->int_max);
+        z[9 + k] = ws->xi_int[k];
     }
-  }
-  arg[0] = state;
-  arg[1] = stage;
-  res[0] = xi;
-  res[1] = dR;
-  se23_error(arg, res, iw, w, 0);
-  for (k = 0; k < 9; ++k) z[k] = xi[k];
-  for (k = 0; k < 3; ++k) z[9 + k] = ws->xi_int[k];
 
-  /* The row nearest to (t - t0) / dt, held at the table's ends. */
-  pos = (t - ws->t0) / ws->dt;
-  if (!(pos > 0)) {
-    row = 0;
-  } else if (pos >= (se23_real)(ws->n_steps - 1)) {
-    row = ws->n_steps - 1;
-  } else {
-    row = (int)floor(pos + 0.5);
-  }
-  K = ws->gains + (long)row * SE23_LQR_NU * ws->nx;
-  for (a = 0; a < SE23_LQR_NU; ++a) {
-    se23_real s = 0;
-    for (k = 0; k < ws->nx; ++k) s += K[a * ws->nx + k] * z[k];
-    du[a] = -s;
-  }
-  u[0] = stage[15] - du[0];
-  for (a = 0; a < 3; ++a) {
-    u[1 + a] = dR[3 * a] * stage[16] + dR[3 * a + 1] * stage[17] + dR[3 * a + 2] * stage[18] - du[1 + a];
-  }
-  saturated = se23_lqr_saturate(u);
-  if (!se23_lqr_finite(u, 4)) {
-    for (a = 0; a < 4; ++a) u[a] = stage[15 + a];
-    se23_lqr_saturate(u);
-    for (k = 0; k < 3; ++k) ws->int_rate[k] = 0; /* no integration over a failed step */
+    /* The row nearest to (t - t0) / dt, held at the table's ends. */
+    pos = (t - ws->t0) / ws->dt;
+    if (!(pos > 0)) {
+        row = 0;
+    } else if (pos >= (se23_real)(ws->n_steps - 1)) {
+        row = ws->n_steps - 1;
+    } else {
+        row = (int)floor(pos + 0.5);
+    }
+    K = ws->gains + (long)row * SE23_LQR_NU * ws->nx;
+    for (a = 0; a < SE23_LQR_NU; ++a) {
+        se23_real s = 0;
+        for (k = 0; k < ws->nx; ++k) {
+            s += K[a * ws->nx + k] * z[k];
+        }
+        du[a] = -s;
+    }
+    u[0] = stage[15] - du[0];
+    for (a = 0; a < 3; ++a) {
+        u[1 + a] = dR[3 * a] * stage[16] + dR[3 * a + 1] * stage[17] + dR[3 * a + 2] * stage[18] -
+                   du[1 + a];
+    }
+    saturated = se23_lqr_saturate(u);
+    if (!se23_lqr_finite(u, 4)) {
+        for (a = 0; a < 4; ++a) {
+            u[a] = stage[15 + a];
+        }
+        se23_lqr_saturate(u);
+        for (k = 0; k < 3; ++k) {
+            ws->int_rate[k] = 0; /* no integration over a failed step */
+        }
+        ws->has_prev = 1;
+        return se23_lqr_finish(info, SE23_SOLVER_FAILED, row, 1, t0);
+    }
+    for (k = 0; k < 3; ++k) {
+        ws->int_rate[k] = ws->frozen ? 0 : ws->c1 * xi[6 + k] + xi[3 + k];
+    }
     ws->has_prev = 1;
-    return se23_lqr_finish(info, SE23_SOLVER_FAILED, row, 1, t0);
-  }
-  for (k = 0; k < 3; ++k) ws->int_rate[k] = ws->frozen ? 0 : ws->c1 * xi[6 + k] + xi[3 + k];
-  ws->has_prev = 1;
-  return se23_lqr_finish(info, SE23_OK, row, saturated, t0);
+    return se23_lqr_finish(info, SE23_OK, row, saturated, t0);
 }

@@ -46,25 +46,25 @@ extern "C" {
 #endif
 
 typedef struct se23_lqr_info {
-  int status;              /* SE23_OK or SE23_INVALID_INPUT */
-  int row;                 /* gain-table row used; -1 when none */
-  int saturated;           /* 1 when u was clamped */
-  long long solve_time_ns; /* wall time of the step (0 with SE23_NO_TIMER) */
+    int status;              /* SE23_OK or SE23_INVALID_INPUT */
+    int row;                 /* gain-table row used; -1 when none */
+    int saturated;           /* 1 when u was clamped */
+    long long solve_time_ns; /* wall time of the step (0 with SE23_NO_TIMER) */
 } se23_lqr_info;
 
 typedef struct se23_lqr_workspace {
-  const se23_real* gains; /* (n_steps, 4, nx) gain table K_k, row-major, caller-owned */
-  int n_steps;            /* rows of the table */
-  int nx;                 /* 12 (xi, xi_int) or 9 (xi) */
-  se23_real t0;           /* s, time of row 0 */
-  se23_real dt;           /* s, time between rows */
-  se23_real c1;           /* integral constant: xi_int' = c1 xi_p + xi_v */
-  se23_real int_max;      /* anti-windup clamp of every |xi_int_i| */
-  se23_real xi_int[3];    /* (3) integral state */
-  se23_real int_rate[3];  /* (3) c1 xi_p + xi_v of the last step (0 if frozen then) */
-  int has_prev;           /* a step succeeded since create/reset */
-  int frozen;             /* integral frozen */
-  int in_use;             /* SE23_STATIC_WORKSPACE: the instance is taken */
+    const se23_real* gains; /* (n_steps, 4, nx) gain table K_k, row-major, caller-owned */
+    int n_steps;            /* rows of the table */
+    int nx;                 /* 12 (xi, xi_int) or 9 (xi) */
+    se23_real t0;           /* s, time of row 0 */
+    se23_real dt;           /* s, time between rows */
+    se23_real c1;           /* integral constant: xi_int' = c1 xi_p + xi_v */
+    se23_real int_max;      /* anti-windup clamp of every |xi_int_i| */
+    se23_real xi_int[3];    /* (3) integral state */
+    se23_real int_rate[3];  /* (3) c1 xi_p + xi_v of the last step (0 if frozen then) */
+    int has_prev;           /* a step succeeded since create/reset */
+    int frozen;             /* integral frozen */
+    int in_use;             /* SE23_STATIC_WORKSPACE: the instance is taken */
 } se23_lqr_workspace;
 
 /* A workspace over the table; NULL for a NULL or non-finite table, n_steps < 1,

@@ -35,9 +35,31 @@
 #define NM SE23_MPC_NMODEL
 
 /* Weights (diagonal Q, R) and limits, from the config. */
-static const se23_real se23_mpc_Q[NX] = {10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 100.0, 100.0, 100.0, 100.0, 100.0, 100.0};
-static const se23_real se23_mpc_R[NU] = {0.05, 2.5, 2.5, 2.5};
-static const se23_real se23_mpc_rate_max[3] = {3.84, 3.84, 3.49};
+static const se23_real se23_mpc_Q[NX] = {
+    /* theta_x */ 10.0,
+    /* theta_y */ 10.0,
+    /* theta_z */ 10.0,
+    /* v_x */ 10.0,
+    /* v_y */ 10.0,
+    /* v_z */ 10.0,
+    /* p_x */ 100.0,
+    /* p_y */ 100.0,
+    /* p_z */ 100.0,
+    /* int_x */ 100.0,
+    /* int_y */ 100.0,
+    /* int_z */ 100.0,
+};
+static const se23_real se23_mpc_R[NU] = {
+    /* f */ 0.05,
+    /* w_x */ 2.5,
+    /* w_y */ 2.5,
+    /* w_z */ 2.5,
+};
+static const se23_real se23_mpc_rate_max[3] = {
+    /* w_x */ 3.84,
+    /* w_y */ 3.84,
+    /* w_z */ 3.49,
+};
 #define SE23_MPC_THRUST_MIN ((se23_real)0.5)
 #define SE23_MPC_THRUST_MAX ((se23_real)24.0)
 #define SE23_MPC_HOVER_THRUST ((se23_real)9.81)
@@ -54,8 +76,10 @@ static const se23_real se23_mpc_rate_max[3] = {3.84, 3.84, 3.49};
 #define A_IP ((se23_real)0.002)
 
 /* Work arrays of the CasADi-generated functions (at least one entry each). */
-#define SE23_MPC_CW_IW (1 + se23_error_SZ_IW + se23_stage_model_SZ_IW + se23_bounds_SZ_IW + se23_terminal_cost_SZ_IW)
-#define SE23_MPC_CW_W (1 + se23_error_SZ_W + se23_stage_model_SZ_W + se23_bounds_SZ_W + se23_terminal_cost_SZ_W)
+#define SE23_MPC_CW_IW \
+    (1 + se23_error_SZ_IW + se23_stage_model_SZ_IW + se23_bounds_SZ_IW + se23_terminal_cost_SZ_IW)
+#define SE23_MPC_CW_W \
+    (1 + se23_error_SZ_W + se23_stage_model_SZ_W + se23_bounds_SZ_W + se23_terminal_cost_SZ_W)
 
 const char* se23_mpc_config_sha256(void) { return SE23_MPC_CONFIG_SHA256; }
 
@@ -65,224 +89,264 @@ const char* se23_mpc_config_sha256(void) { return SE23_MPC_CONFIG_SHA256; }
 
 /* All n entries finite: x * 0 is 0 for a finite x and NaN for an infinite or NaN
  * one, so the sum is 0 exactly when every entry is finite (branch-free). */
-static int se23_mpc_finite(const se23_real* x, int n) {
-  se23_real s0 = 0, s1 = 0;
-  int i = 0;
-  for (; i + 2 <= n; i += 2) {
-    s0 += x[i] * 0;
-    s1 += x[i + 1] * 0;
-  }
-  for (; i < n; ++i) s0 += x[i] * 0;
-  return (s0 + s1) == 0;
+static int se23_mpc_finite(const se23_real* x, int n)
+{
+    se23_real s0 = 0, s1 = 0;
+    int i = 0;
+    for (; i + 2 <= n; i += 2) {
+        s0 += x[i] * 0;
+        s1 += x[i + 1] * 0;
+    }
+    for (; i < n; ++i) {
+        s0 += x[i] * 0;
+    }
+    return (s0 + s1) == 0;
 }
 
-static se23_real se23_mpc_clamp(se23_real x, se23_real lo, se23_real hi) {
-  return x < lo ? lo : (x > hi ? hi : x);
+static se23_real se23_mpc_clamp(se23_real x, se23_real lo, se23_real hi)
+{
+    return x < lo ? lo : (x > hi ? hi : x);
 }
 
 /* u clamped to thrust in [thrust_min, thrust_max], |w_i| <= rate_max_i. */
-static void se23_mpc_saturate(se23_real* u) {
-  int a;
-  u[0] = se23_mpc_clamp(u[0], SE23_MPC_THRUST_MIN, SE23_MPC_THRUST_MAX);
-  for (a = 0; a < 3; ++a) u[1 + a] = se23_mpc_clamp(u[1 + a], -se23_mpc_rate_max[a], se23_mpc_rate_max[a]);
+static void se23_mpc_saturate(se23_real* u)
+{
+    int a;
+    u[0] = se23_mpc_clamp(u[0], SE23_MPC_THRUST_MIN, SE23_MPC_THRUST_MAX);
+    for (a = 0; a < 3; ++a) {
+        u[1 + a] = se23_mpc_clamp(u[1 + a], -se23_mpc_rate_max[a], se23_mpc_rate_max[a]);
+    }
 }
 
 /* The safe input of an invalid step: stage 0's (f_r, w_r) if finite with f_r within the
  * thrust limits (w_r clamped), else hover (m g, 0). */
-static void se23_mpc_fallback_input(const se23_real* window, se23_real* u) {
-  if (window != 0 && se23_mpc_finite(window + 15, 4) && window[15] >= SE23_MPC_THRUST_MIN &&
-      window[15] <= SE23_MPC_THRUST_MAX) {
-    u[0] = window[15];
-    u[1] = window[16];
-    u[2] = window[17];
-    u[3] = window[18];
-  } else {
-    u[0] = SE23_MPC_HOVER_THRUST;
-    u[1] = 0;
-    u[2] = 0;
-    u[3] = 0;
-  }
-  se23_mpc_saturate(u);
+static void se23_mpc_fallback_input(const se23_real* window, se23_real* u)
+{
+    if (window != 0 && se23_mpc_finite(window + 15, 4) && window[15] >= SE23_MPC_THRUST_MIN &&
+        window[15] <= SE23_MPC_THRUST_MAX) {
+        u[0] = window[15];
+        u[1] = window[16];
+        u[2] = window[17];
+        u[3] = window[18];
+    } else {
+        u[0] = SE23_MPC_HOVER_THRUST;
+        u[1] = 0;
+        u[2] = 0;
+        u[3] = 0;
+    }
+    se23_mpc_saturate(u);
 }
 
 /* R (row-major) is a rotation: max |R^T R - I| <= SE23_MPC_ORTHO_TOL and det R > 0. */
-static int se23_mpc_is_rotation(const se23_real* R) {
-  int i, j, k;
-  se23_real det;
-  for (i = 0; i < 3; ++i) {
-    for (j = 0; j < 3; ++j) {
-      se23_real s = (i == j) ? -1 : 0;
-      for (k = 0; k < 3; ++k) s += R[3 * k + i] * R[3 * k + j];
-      if (!(fabs(s) <= SE23_MPC_ORTHO_TOL)) return 0;
+static int se23_mpc_is_rotation(const se23_real* R)
+{
+    int i, j, k;
+    se23_real det;
+    for (i = 0; i < 3; ++i) {
+        for (j = 0; j < 3; ++j) {
+            se23_real s = (i == j) ? -1 : 0;
+            for (k = 0; k < 3; ++k) {
+                s += R[3 * k + i] * R[3 * k + j];
+            }
+            if (!(fabs(s) <= SE23_MPC_ORTHO_TOL)) {
+                return 0;
+            }
+        }
     }
-  }
-  det = R[0] * (R[4] * R[8] - R[5] * R[7]) - R[1] * (R[3] * R[8] - R[5] * R[6]) +
-        R[2] * (R[3] * R[7] - R[4] * R[6]);
-  return det > 0;
+    det = R[0] * (R[4] * R[8] - R[5] * R[7]) - R[1] * (R[3] * R[8] - R[5] * R[6]) +
+          R[2] * (R[3] * R[7] - R[4] * R[6]);
+    return det > 0;
 }
 
 /* The input plausibility tests of se23_mpc.h (state and window already finite). */
-static int se23_mpc_plausible(const se23_real* state, const se23_real* window) {
-  const se23_real vmax2 = (se23_real)SE23_MPC_SPEED_MAX * (se23_real)SE23_MPC_SPEED_MAX;
-  const se23_real pmax = (se23_real)SE23_MPC_POSITION_MAX;
-  const se23_real* last = window + NN * SE23_MPC_NSTAGE;
-  se23_real fz[3] = {0, 0, 0}, r[3], tol;
-  int k, i;
-  for (k = -1; k <= NN; ++k) {
-    const se23_real* x = k < 0 ? state : window + k * SE23_MPC_NSTAGE;
+static int se23_mpc_plausible(const se23_real* state, const se23_real* window)
+{
+    const se23_real vmax2 = (se23_real)SE23_MPC_SPEED_MAX * (se23_real)SE23_MPC_SPEED_MAX;
+    const se23_real pmax = (se23_real)SE23_MPC_POSITION_MAX;
+    const se23_real* last = window + NN * SE23_MPC_NSTAGE;
+    se23_real fz[3] = {0, 0, 0}, r[3], tol;
+    int k, i;
+    for (k = -1; k <= NN; ++k) {
+        const se23_real* x = k < 0 ? state : window + k * SE23_MPC_NSTAGE;
+        for (i = 0; i < 3; ++i) {
+            if (!(fabs(x[i]) <= pmax)) {
+                return 0;
+            }
+        }
+        if (!(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2)) {
+            return 0;
+        }
+        if (k < 0) {
+            continue;
+        }
+        if (!(x[15] >= SE23_MPC_THRUST_MIN && x[15] <= SE23_MPC_THRUST_MAX)) {
+            return 0;
+        }
+        if (!se23_mpc_is_rotation(x + 6)) {
+            return 0;
+        }
+        if (k < NN) {
+            for (i = 0; i < 3; ++i) {
+                fz[i] += x[15] * x[6 + 3 * i + 2];
+            }
+        }
+    }
+    /* the window's thrust against the baked mass (mean acceleration over the window) */
     for (i = 0; i < 3; ++i) {
-      if (!(fabs(x[i]) <= pmax)) return 0;
+        const se23_real a = (last[3 + i] - window[3 + i]) / ((se23_real)NN * SE23_MPC_STEP);
+        r[i] = SE23_MPC_MASS * (a + (i == 2 ? SE23_MPC_G : 0)) - fz[i] / (se23_real)NN;
     }
-    if (!(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2)) return 0;
-    if (k < 0) continue;
-    if (!(x[15] >= SE23_MPC_THRUST_MIN && x[15] <= SE23_MPC_THRUST_MAX)) return 0;
-    if (!se23_mpc_is_rotation(x + 6)) return 0;
-    if (k < NN) {
-      for (i = 0; i < 3; ++i) fz[i] += x[15] * x[6 + 3 * i + 2];
-    }
-  }
-  /* the window's thrust against the baked mass (mean acceleration over the window) */
-  for (i = 0; i < 3; ++i) {
-    const se23_real a = (last[3 + i] - window[3 + i]) / ((se23_real)NN * SE23_MPC_STEP);
-    r[i] = SE23_MPC_MASS * (a + (i == 2 ? SE23_MPC_G : 0)) - fz[i] / (se23_real)NN;
-  }
-  tol = (se23_real)SE23_MPC_THRUST_MASS_TOL * SE23_MPC_MASS * SE23_MPC_G;
-  return r[0] * r[0] + r[1] * r[1] + r[2] * r[2] <= tol * tol;
+    tol = (se23_real)SE23_MPC_THRUST_MASS_TOL * SE23_MPC_MASS * SE23_MPC_G;
+    return r[0] * r[0] + r[1] * r[1] + r[2] * r[2] <= tol * tol;
 }
 
 /* The products of the condensing.  Matrices are row-major; E is kept transposed
  * (Et = E', NX x NU), so that every product is a combination of contiguous
  * rows ("Y = A_d' X" row operations), which the compiler vectorises. */
 
-
 /* Y (NX x NU) = A_d' X (NX x NU) of one stage (m: its model values). */
-static void se23_mpc_At_x4(const se23_real* restrict X, se23_real* restrict Y, const se23_real* restrict m) {
-  const se23_real* a21 = m;
-  const se23_real* a22 = m + 9;
-  const se23_real* a33 = m + 18;
-  int j, c;
-  for (j = 0; j < 3; ++j) {
-    const se23_real t0 = a21[j], t1 = a21[3 + j], t2 = a21[6 + j];
-    const se23_real v0 = a22[j], v1 = a22[3 + j], v2 = a22[6 + j];
-    const se23_real p0 = a33[j], p1 = a33[3 + j], p2 = a33[6 + j];
-    const se23_real* xt = X + j * NU;
-    const se23_real* xp = X + (6 + j) * NU;
-    const se23_real* xi = X + (9 + j) * NU;
-    se23_real* yt = Y + j * NU;
-    se23_real* yv = Y + (3 + j) * NU;
-    se23_real* yp = Y + (6 + j) * NU;
-    for (c = 0; c < NU; ++c) {
-      const se23_real xv0 = X[3 * NU + c], xv1 = X[4 * NU + c], xv2 = X[5 * NU + c];
-      yt[c] = xt[c] + t0 * xv0 + t1 * xv1 + t2 * xv2;
-      yv[c] = v0 * xv0 + v1 * xv1 + v2 * xv2 + A_PV * xp[c] + A_IV * xi[c];
-      yp[c] = p0 * X[6 * NU + c] + p1 * X[7 * NU + c] + p2 * X[8 * NU + c] + A_IP * xi[c];
+static void se23_mpc_At_x4(const se23_real* restrict X, se23_real* restrict Y,
+                           const se23_real* restrict m)
+{
+    const se23_real* a21 = m;
+    const se23_real* a22 = m + 9;
+    const se23_real* a33 = m + 18;
+    int j, c;
+    for (j = 0; j < 3; ++j) {
+        const se23_real t0 = a21[j], t1 = a21[3 + j], t2 = a21[6 + j];
+        const se23_real v0 = a22[j], v1 = a22[3 + j], v2 = a22[6 + j];
+        const se23_real p0 = a33[j], p1 = a33[3 + j], p2 = a33[6 + j];
+        const se23_real* xt = X + j * NU;
+        const se23_real* xp = X + (6 + j) * NU;
+        const se23_real* xi = X + (9 + j) * NU;
+        se23_real* yt = Y + j * NU;
+        se23_real* yv = Y + (3 + j) * NU;
+        se23_real* yp = Y + (6 + j) * NU;
+        for (c = 0; c < NU; ++c) {
+            const se23_real xv0 = X[3 * NU + c], xv1 = X[4 * NU + c], xv2 = X[5 * NU + c];
+            yt[c] = xt[c] + t0 * xv0 + t1 * xv1 + t2 * xv2;
+            yv[c] = v0 * xv0 + v1 * xv1 + v2 * xv2 + A_PV * xp[c] + A_IV * xi[c];
+            yp[c] = p0 * X[6 * NU + c] + p1 * X[7 * NU + c] + p2 * X[8 * NU + c] + A_IP * xi[c];
+        }
+        for (c = 0; c < NU; ++c) {
+            Y[(9 + j) * NU + c] = xi[c];
+        }
     }
-    for (c = 0; c < NU; ++c) Y[(9 + j) * NU + c] = xi[c];
-  }
 }
-
 
 /* Y (NX x NX) = A_d' X (NX x NX) of one stage (m: its model values). */
-static void se23_mpc_At_xn(const se23_real* restrict X, se23_real* restrict Y, const se23_real* restrict m) {
-  const se23_real* a21 = m;
-  const se23_real* a22 = m + 9;
-  const se23_real* a33 = m + 18;
-  int j, c;
-  for (j = 0; j < 3; ++j) {
-    const se23_real t0 = a21[j], t1 = a21[3 + j], t2 = a21[6 + j];
-    const se23_real v0 = a22[j], v1 = a22[3 + j], v2 = a22[6 + j];
-    const se23_real p0 = a33[j], p1 = a33[3 + j], p2 = a33[6 + j];
-    const se23_real* xt = X + j * NX;
-    const se23_real* xp = X + (6 + j) * NX;
-    const se23_real* xi = X + (9 + j) * NX;
-    se23_real* yt = Y + j * NX;
-    se23_real* yv = Y + (3 + j) * NX;
-    se23_real* yp = Y + (6 + j) * NX;
-    for (c = 0; c < NX; ++c) {
-      const se23_real xv0 = X[3 * NX + c], xv1 = X[4 * NX + c], xv2 = X[5 * NX + c];
-      yt[c] = xt[c] + t0 * xv0 + t1 * xv1 + t2 * xv2;
-      yv[c] = v0 * xv0 + v1 * xv1 + v2 * xv2 + A_PV * xp[c] + A_IV * xi[c];
-      yp[c] = p0 * X[6 * NX + c] + p1 * X[7 * NX + c] + p2 * X[8 * NX + c] + A_IP * xi[c];
+static void se23_mpc_At_xn(const se23_real* restrict X, se23_real* restrict Y,
+                           const se23_real* restrict m)
+{
+    const se23_real* a21 = m;
+    const se23_real* a22 = m + 9;
+    const se23_real* a33 = m + 18;
+    int j, c;
+    for (j = 0; j < 3; ++j) {
+        const se23_real t0 = a21[j], t1 = a21[3 + j], t2 = a21[6 + j];
+        const se23_real v0 = a22[j], v1 = a22[3 + j], v2 = a22[6 + j];
+        const se23_real p0 = a33[j], p1 = a33[3 + j], p2 = a33[6 + j];
+        const se23_real* xt = X + j * NX;
+        const se23_real* xp = X + (6 + j) * NX;
+        const se23_real* xi = X + (9 + j) * NX;
+        se23_real* yt = Y + j * NX;
+        se23_real* yv = Y + (3 + j) * NX;
+        se23_real* yp = Y + (6 + j) * NX;
+        for (c = 0; c < NX; ++c) {
+            const se23_real xv0 = X[3 * NX + c], xv1 = X[4 * NX + c], xv2 = X[5 * NX + c];
+            yt[c] = xt[c] + t0 * xv0 + t1 * xv1 + t2 * xv2;
+            yv[c] = v0 * xv0 + v1 * xv1 + v2 * xv2 + A_PV * xp[c] + A_IV * xi[c];
+            yp[c] = p0 * X[6 * NX + c] + p1 * X[7 * NX + c] + p2 * X[8 * NX + c] + A_IP * xi[c];
+        }
+        for (c = 0; c < NX; ++c) {
+            Y[(9 + j) * NX + c] = xi[c];
+        }
     }
-    for (c = 0; c < NX; ++c) Y[(9 + j) * NX + c] = xi[c];
-  }
 }
 
-
 /* Y (NX x 1) = A_d' X (NX x 1) of one stage (m: its model values). */
-static void se23_mpc_At_x1(const se23_real* restrict X, se23_real* restrict Y, const se23_real* restrict m) {
-  const se23_real* a21 = m;
-  const se23_real* a22 = m + 9;
-  const se23_real* a33 = m + 18;
-  int j, c;
-  for (j = 0; j < 3; ++j) {
-    const se23_real t0 = a21[j], t1 = a21[3 + j], t2 = a21[6 + j];
-    const se23_real v0 = a22[j], v1 = a22[3 + j], v2 = a22[6 + j];
-    const se23_real p0 = a33[j], p1 = a33[3 + j], p2 = a33[6 + j];
-    const se23_real* xt = X + j * 1;
-    const se23_real* xp = X + (6 + j) * 1;
-    const se23_real* xi = X + (9 + j) * 1;
-    se23_real* yt = Y + j * 1;
-    se23_real* yv = Y + (3 + j) * 1;
-    se23_real* yp = Y + (6 + j) * 1;
-    for (c = 0; c < 1; ++c) {
-      const se23_real xv0 = X[3 * 1 + c], xv1 = X[4 * 1 + c], xv2 = X[5 * 1 + c];
-      yt[c] = xt[c] + t0 * xv0 + t1 * xv1 + t2 * xv2;
-      yv[c] = v0 * xv0 + v1 * xv1 + v2 * xv2 + A_PV * xp[c] + A_IV * xi[c];
-      yp[c] = p0 * X[6 * 1 + c] + p1 * X[7 * 1 + c] + p2 * X[8 * 1 + c] + A_IP * xi[c];
+static void se23_mpc_At_x1(const se23_real* restrict X, se23_real* restrict Y,
+                           const se23_real* restrict m)
+{
+    const se23_real* a21 = m;
+    const se23_real* a22 = m + 9;
+    const se23_real* a33 = m + 18;
+    int j, c;
+    for (j = 0; j < 3; ++j) {
+        const se23_real t0 = a21[j], t1 = a21[3 + j], t2 = a21[6 + j];
+        const se23_real v0 = a22[j], v1 = a22[3 + j], v2 = a22[6 + j];
+        const se23_real p0 = a33[j], p1 = a33[3 + j], p2 = a33[6 + j];
+        const se23_real* xt = X + j * 1;
+        const se23_real* xp = X + (6 + j) * 1;
+        const se23_real* xi = X + (9 + j) * 1;
+        se23_real* yt = Y + j * 1;
+        se23_real* yv = Y + (3 + j) * 1;
+        se23_real* yp = Y + (6 + j) * 1;
+        for (c = 0; c < 1; ++c) {
+            const se23_real xv0 = X[3 * 1 + c], xv1 = X[4 * 1 + c], xv2 = X[5 * 1 + c];
+            yt[c] = xt[c] + t0 * xv0 + t1 * xv1 + t2 * xv2;
+            yv[c] = v0 * xv0 + v1 * xv1 + v2 * xv2 + A_PV * xp[c] + A_IV * xi[c];
+            yp[c] = p0 * X[6 * 1 + c] + p1 * X[7 * 1 + c] + p2 * X[8 * 1 + c] + A_IP * xi[c];
+        }
+        for (c = 0; c < 1; ++c) {
+            Y[(9 + j) * 1 + c] = xi[c];
+        }
     }
-    for (c = 0; c < 1; ++c) Y[(9 + j) * 1 + c] = xi[c];
-  }
 }
 
 /* y (NX) = A_d x (NX). */
-static void se23_mpc_A_vec(const se23_real* x, se23_real* y, const se23_real* m) {
-  const se23_real* a21 = m;
-  const se23_real* a22 = m + 9;
-  const se23_real* a33 = m + 18;
-  int i;
-  for (i = 0; i < 3; ++i) {
-    y[i] = x[i];
-    y[3 + i] = a21[3 * i] * x[0] + a21[3 * i + 1] * x[1] + a21[3 * i + 2] * x[2] +
-               a22[3 * i] * x[3] + a22[3 * i + 1] * x[4] + a22[3 * i + 2] * x[5];
-    y[6 + i] = A_PV * x[3 + i] + a33[3 * i] * x[6] + a33[3 * i + 1] * x[7] + a33[3 * i + 2] * x[8];
-    y[9 + i] = A_IV * x[3 + i] + A_IP * x[6 + i] + x[9 + i];
-  }
+static void se23_mpc_A_vec(const se23_real* x, se23_real* y, const se23_real* m)
+{
+    const se23_real* a21 = m;
+    const se23_real* a22 = m + 9;
+    const se23_real* a33 = m + 18;
+    int i;
+    for (i = 0; i < 3; ++i) {
+        y[i] = x[i];
+        y[3 + i] = a21[3 * i] * x[0] + a21[3 * i + 1] * x[1] + a21[3 * i + 2] * x[2] +
+                   a22[3 * i] * x[3] + a22[3 * i + 1] * x[4] + a22[3 * i + 2] * x[5];
+        y[6 + i] =
+            A_PV * x[3 + i] + a33[3 * i] * x[6] + a33[3 * i + 1] * x[7] + a33[3 * i + 2] * x[8];
+        y[9 + i] = A_IV * x[3 + i] + A_IP * x[6 + i] + x[9 + i];
+    }
 }
 
 /* Et (NX x NU) = L B_d for a symmetric L (NX x NX). */
-static void se23_mpc_L_B(const se23_real* L, se23_real* Et, const se23_real* m) {
-  int r;
-  (void)m;
-  for (r = 0; r < NX; ++r) {
-    const se23_real* l = L + r * NX;
-    se23_real* e = Et + r * NU;
-    e[0] = B_F * l[5];
-    e[1] = B_W * l[0];
-    e[2] = B_W * l[1];
-    e[3] = B_W * l[2];
-  }
+static void se23_mpc_L_B(const se23_real* L, se23_real* Et, const se23_real* m)
+{
+    int r;
+    (void)m;
+    for (r = 0; r < NX; ++r) {
+        const se23_real* l = L + r * NX;
+        se23_real* e = Et + r * NU;
+        e[0] = B_F * l[5];
+        e[1] = B_W * l[0];
+        e[2] = B_W * l[1];
+        e[3] = B_W * l[2];
+    }
 }
 
 /* Z (NU x NU) = Et' B_d. */
-static void se23_mpc_Et_B(const se23_real* Et, se23_real* Z, const se23_real* m) {
-  int a;
-  (void)m;
-  for (a = 0; a < NU; ++a) {
-    Z[a * NU + 0] = B_F * Et[5 * NU + a];
-    Z[a * NU + 1] = B_W * Et[0 * NU + a];
-    Z[a * NU + 2] = B_W * Et[1 * NU + a];
-    Z[a * NU + 3] = B_W * Et[2 * NU + a];
-  }
+static void se23_mpc_Et_B(const se23_real* Et, se23_real* Z, const se23_real* m)
+{
+    int a;
+    (void)m;
+    for (a = 0; a < NU; ++a) {
+        Z[a * NU + 0] = B_F * Et[5 * NU + a];
+        Z[a * NU + 1] = B_W * Et[0 * NU + a];
+        Z[a * NU + 2] = B_W * Et[1 * NU + a];
+        Z[a * NU + 3] = B_W * Et[2 * NU + a];
+    }
 }
 
 /* b (NU) = B_d' y (NX). */
-static void se23_mpc_Bt_vec(const se23_real* y, se23_real* b, const se23_real* m) {
-  (void)m;
-  b[0] = B_F * y[5];
-  b[1] = B_W * y[0];
-  b[2] = B_W * y[1];
-  b[3] = B_W * y[2];
+static void se23_mpc_Bt_vec(const se23_real* y, se23_real* b, const se23_real* m)
+{
+    (void)m;
+    b[0] = B_F * y[5];
+    b[1] = B_W * y[0];
+    b[2] = B_W * y[1];
+    b[3] = B_W * y[2];
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -290,83 +354,103 @@ static void se23_mpc_Bt_vec(const se23_real* y, se23_real* b, const se23_real* m
 /* ------------------------------------------------------------------------------------ */
 
 static void se23_mpc_condense_into(se23_mpc_workspace* ws, const se23_real* model,
-                                   const se23_real* xi0, se23_real* H, se23_real* g) {
-  se23_real* L = ws->L;
-  se23_real* T = ws->T;
-  se23_real* S = ws->S;
-  se23_real* Et = ws->E;
-  se23_real* Et2 = ws->E2;
-  se23_real Z[NU * NU];
-  int i, j, a, b, k;
+                                   const se23_real* xi0, se23_real* H, se23_real* g)
+{
+    se23_real* L = ws->L;
+    se23_real* T = ws->T;
+    se23_real* S = ws->S;
+    se23_real* Et = ws->E;
+    se23_real* Et2 = ws->E2;
+    se23_real Z[NU * NU];
+    int i, j, a, b, k;
 
-  /* Hessian: backward over block rows i with the cost-to-go L = L_{i+1}. */
-  memcpy(L, ws->P, sizeof(ws->P));
-  for (i = NN - 1; i >= 0; --i) {
-    const se23_real* mi = model + i * NM;
-    se23_mpc_L_B(L, Et, mi);    /* Et = (B_i' L_{i+1})' */
-    se23_mpc_Et_B(Et, Z, mi);   /* Z = B_i' L_{i+1} B_i */
-    for (a = 0; a < NU; ++a) {
-      for (b = 0; b < NU; ++b) {
-        se23_real v = Z[a * NU + b] + Z[b * NU + a];
-        if (a == b) v += 2 * se23_mpc_R[a];
-        H[(i * NU + a) * NV + i * NU + b] = v;
-      }
-    }
-    for (j = i - 1; j >= 0; --j) {
-      se23_real* tmp;
-      se23_mpc_At_x4(Et, Et2, model + (j + 1) * NM); /* E_ij = E_i,j+1 A_{j+1} */
-      tmp = Et;
-      Et = Et2;
-      Et2 = tmp;
-      se23_mpc_Et_B(Et, Z, model + j * NM);          /* Z = E_ij B_j */
-      for (a = 0; a < NU; ++a) {
-        for (b = 0; b < NU; ++b) {
-          const se23_real v = 2 * Z[a * NU + b];
-          H[(i * NU + a) * NV + j * NU + b] = v;
-          H[(j * NU + b) * NV + i * NU + a] = v;
+    /* Hessian: backward over block rows i with the cost-to-go L = L_{i+1}. */
+    memcpy(L, ws->P, sizeof(ws->P));
+    for (i = NN - 1; i >= 0; --i) {
+        const se23_real* mi = model + i * NM;
+        se23_mpc_L_B(L, Et, mi);  /* Et = (B_i' L_{i+1})' */
+        se23_mpc_Et_B(Et, Z, mi); /* Z = B_i' L_{i+1} B_i */
+        for (a = 0; a < NU; ++a) {
+            for (b = 0; b < NU; ++b) {
+                se23_real v = Z[a * NU + b] + Z[b * NU + a];
+                if (a == b) {
+                    v += 2 * se23_mpc_R[a];
+                }
+                H[(i * NU + a) * NV + i * NU + b] = v;
+            }
         }
-      }
+        for (j = i - 1; j >= 0; --j) {
+            se23_real* tmp;
+            se23_mpc_At_x4(Et, Et2, model + (j + 1) * NM); /* E_ij = E_i,j+1 A_{j+1} */
+            tmp = Et;
+            Et = Et2;
+            Et2 = tmp;
+            se23_mpc_Et_B(Et, Z, model + j * NM); /* Z = E_ij B_j */
+            for (a = 0; a < NU; ++a) {
+                for (b = 0; b < NU; ++b) {
+                    const se23_real v = 2 * Z[a * NU + b];
+                    H[(i * NU + a) * NV + j * NU + b] = v;
+                    H[(j * NU + b) * NV + i * NU + a] = v;
+                }
+            }
+        }
+        if (i >= 1) {
+            /* L_i = Q + A_i' L_{i+1} A_i:  S = A_i' L, T = S' = L A_i, L = A_i' T. */
+            se23_mpc_At_xn(L, S, mi);
+            for (a = 0; a < NX; ++a) {
+                for (b = 0; b < NX; ++b) {
+                    T[a * NX + b] = S[b * NX + a];
+                }
+            }
+            se23_mpc_At_xn(T, L, mi);
+            for (k = 0; k < NX; ++k) {
+                L[k * NX + k] += se23_mpc_Q[k];
+            }
+        }
     }
-    if (i >= 1) {
-      /* L_i = Q + A_i' L_{i+1} A_i:  S = A_i' L, T = S' = L A_i, L = A_i' T. */
-      se23_mpc_At_xn(L, S, mi);
-      for (a = 0; a < NX; ++a) {
-        for (b = 0; b < NX; ++b) T[a * NX + b] = S[b * NX + a];
-      }
-      se23_mpc_At_xn(T, L, mi);
-      for (k = 0; k < NX; ++k) L[k * NX + k] += se23_mpc_Q[k];
-    }
-  }
 
-  /* Gradient: free response forward, adjoint backward. */
-  se23_mpc_A_vec(xi0, ws->xfree, model);
-  for (k = 1; k < NN; ++k) se23_mpc_A_vec(ws->xfree + (k - 1) * NX, ws->xfree + k * NX, model + k * NM);
-  {
-    const se23_real* xN = ws->xfree + (NN - 1) * NX;
-    se23_real bv[NU];
-    for (i = 0; i < NX; ++i) {
-      se23_real s = 0;
-      for (k = 0; k < NX; ++k) s += ws->P[i * NX + k] * xN[k];
-      ws->lam[i] = s;
+    /* Gradient: free response forward, adjoint backward. */
+    se23_mpc_A_vec(xi0, ws->xfree, model);
+    for (k = 1; k < NN; ++k) {
+        se23_mpc_A_vec(ws->xfree + (k - 1) * NX, ws->xfree + k * NX, model + k * NM);
     }
-    se23_mpc_Bt_vec(ws->lam, bv, model + (NN - 1) * NM);
-    for (a = 0; a < NU; ++a) g[(NN - 1) * NU + a] = 2 * bv[a];
-    for (j = NN - 2; j >= 0; --j) {
-      /* lambda_{j+1} = Q x_{j+1} + A_{j+1}' lambda_{j+2} */
-      const se23_real* x = ws->xfree + j * NX;
-      se23_mpc_At_x1(ws->lam, ws->lam2, model + (j + 1) * NM);
-      for (k = 0; k < NX; ++k) ws->lam[k] = se23_mpc_Q[k] * x[k] + ws->lam2[k];
-      se23_mpc_Bt_vec(ws->lam, bv, model + j * NM);
-      for (a = 0; a < NU; ++a) g[j * NU + a] = 2 * bv[a];
+    {
+        const se23_real* xN = ws->xfree + (NN - 1) * NX;
+        se23_real bv[NU];
+        for (i = 0; i < NX; ++i) {
+            se23_real s = 0;
+            for (k = 0; k < NX; ++k) {
+                s += ws->P[i * NX + k] * xN[k];
+            }
+            ws->lam[i] = s;
+        }
+        se23_mpc_Bt_vec(ws->lam, bv, model + (NN - 1) * NM);
+        for (a = 0; a < NU; ++a) {
+            g[(NN - 1) * NU + a] = 2 * bv[a];
+        }
+        for (j = NN - 2; j >= 0; --j) {
+            /* lambda_{j+1} = Q x_{j+1} + A_{j+1}' lambda_{j+2} */
+            const se23_real* x = ws->xfree + j * NX;
+            se23_mpc_At_x1(ws->lam, ws->lam2, model + (j + 1) * NM);
+            for (k = 0; k < NX; ++k) {
+                ws->lam[k] = se23_mpc_Q[k] * x[k] + ws->lam2[k];
+            }
+            se23_mpc_Bt_vec(ws->lam, bv, model + j * NM);
+            for (a = 0; a < NU; ++a) {
+                g[j * NU + a] = 2 * bv[a];
+            }
+        }
     }
-  }
 }
 
 int se23_mpc_condense(se23_mpc_workspace* ws, const se23_real* model, const se23_real* xi0,
-                      se23_real* H, se23_real* g) {
-  if (ws == 0 || model == 0 || xi0 == 0 || H == 0 || g == 0) return SE23_INVALID_INPUT;
-  se23_mpc_condense_into(ws, model, xi0, H, g);
-  return SE23_OK;
+                      se23_real* H, se23_real* g)
+{
+    if (ws == 0 || model == 0 || xi0 == 0 || H == 0 || g == 0) {
+        return SE23_INVALID_INPUT;
+    }
+    se23_mpc_condense_into(ws, model, xi0, H, g);
+    return SE23_OK;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -377,75 +461,110 @@ int se23_mpc_condense(se23_mpc_workspace* ws, const se23_real* model, const se23
 static se23_mpc_workspace se23_mpc_static_workspace;
 #endif
 
-static void se23_mpc_load_terminal(se23_mpc_workspace* ws) {
-  const se23_real* arg[1 + se23_terminal_cost_SZ_ARG];
-  se23_real* res[1 + se23_terminal_cost_SZ_RES];
-  int iw[SE23_MPC_CW_IW];
-  se23_real w[SE23_MPC_CW_W];
-  res[0] = ws->P;
-  arg[0] = 0;
-  se23_terminal_cost(arg, res, iw, w, 0);
+static void se23_mpc_load_terminal(se23_mpc_workspace* ws)
+{
+    const se23_real* arg[1 + se23_terminal_cost_SZ_ARG];
+    se23_real* res[1 + se23_terminal_cost_SZ_RES];
+    int iw[SE23_MPC_CW_IW];
+    se23_real w[SE23_MPC_CW_W];
+    res[0] = ws->P;
+    arg[0] = 0;
+    se23_terminal_cost(arg, res, iw, w, 0);
 }
 
-se23_mpc_workspace* se23_mpc_create(void) {
-  se23_mpc_workspace* ws;
+se23_mpc_workspace* se23_mpc_create(void)
+{
+    se23_mpc_workspace* ws;
 #ifdef SE23_STATIC_WORKSPACE
-  if (se23_mpc_static_workspace.in_use) return 0;
-  ws = &se23_mpc_static_workspace;
+    if (se23_mpc_static_workspace.in_use) {
+        return 0;
+    }
+    ws = &se23_mpc_static_workspace;
 #else
-  ws = (se23_mpc_workspace*)malloc(sizeof(se23_mpc_workspace));
-  if (ws == 0) return 0;
+    ws = (se23_mpc_workspace*)malloc(sizeof(se23_mpc_workspace));
+    if (ws == 0) {
+        return 0;
+    }
 #endif
-  memset(ws, 0, sizeof(*ws));
-  ws->in_use = 1;
-  se23_mpc_load_terminal(ws);
-  se23_mpc_reset(ws);
-  return ws;
+    memset(ws, 0, sizeof(*ws));
+    ws->in_use = 1;
+    se23_mpc_load_terminal(ws);
+    se23_mpc_reset(ws);
+    return ws;
 }
 
-void se23_mpc_free(se23_mpc_workspace* ws) {
-  if (ws == 0) return;
-  ws->in_use = 0;
+void se23_mpc_free(se23_mpc_workspace* ws)
+{
+    if (ws == 0) {
+        return;
+    }
+    ws->in_use = 0;
 #ifndef SE23_STATIC_WORKSPACE
-  free(ws);
+    free(ws);
 #endif
 }
 
-void se23_mpc_reset(se23_mpc_workspace* ws) {
-  int k;
-  if (ws == 0) return;
-  se23_qp_init(&ws->qp);
-  for (k = 0; k < 3; ++k) {
-    ws->xi_int[k] = 0;
-    ws->int_rate[k] = 0;
-  }
-  for (k = 0; k < NV; ++k) ws->U_prev[k] = 0;
-  ws->since_U = 0;
-  ws->has_prev = 0;
-  ws->has_U = 0;
-  ws->fails = 0;
+void se23_mpc_reset(se23_mpc_workspace* ws)
+{
+    int k;
+    if (ws == 0) {
+        return;
+    }
+    se23_qp_init(&ws->qp);
+    for (k = 0; k < 3; ++k) {
+        ws->xi_int[k] = 0;
+        ws->int_rate[k] = 0;
+    }
+    for (k = 0; k < NV; ++k) {
+        ws->U_prev[k] = 0;
+    }
+    ws->since_U = 0;
+    ws->has_prev = 0;
+    ws->has_U = 0;
+    ws->fails = 0;
 }
 
-void se23_mpc_set_integral_frozen(se23_mpc_workspace* ws, int frozen) {
-  if (ws != 0) ws->frozen = frozen != 0;
+void se23_mpc_set_integral_frozen(se23_mpc_workspace* ws, int frozen)
+{
+    if (ws != 0) {
+        ws->frozen = frozen != 0;
+    }
 }
 
-int se23_mpc_get_integral(const se23_mpc_workspace* ws, se23_real* xi_int) {
-  int k;
-  if (ws == 0 || xi_int == 0) return SE23_INVALID_INPUT;
-  for (k = 0; k < 3; ++k) xi_int[k] = ws->xi_int[k];
-  return SE23_OK;
+int se23_mpc_get_integral(const se23_mpc_workspace* ws, se23_real* xi_int)
+{
+    int k;
+    if (ws == 0 || xi_int == 0) {
+        return SE23_INVALID_INPUT;
+    }
+    for (k = 0; k < 3; ++k) {
+        xi_int[k] = ws->xi_int[k];
+    }
+    return SE23_OK;
 }
 
 int se23_mpc_get_qp(const se23_mpc_workspace* ws, se23_real* H, se23_real* g, se23_real* lb,
-                    se23_real* ub, se23_real* xi0) {
-  if (ws == 0 || !ws->has_prev) return SE23_INVALID_INPUT;
-  if (H != 0) memcpy(H, ws->H, sizeof(ws->H));
-  if (g != 0) memcpy(g, ws->g, sizeof(ws->g));
-  if (lb != 0) memcpy(lb, ws->lb, sizeof(ws->lb));
-  if (ub != 0) memcpy(ub, ws->ub, sizeof(ws->ub));
-  if (xi0 != 0) memcpy(xi0, ws->xi0, sizeof(ws->xi0));
-  return SE23_OK;
+                    se23_real* ub, se23_real* xi0)
+{
+    if (ws == 0 || !ws->has_prev) {
+        return SE23_INVALID_INPUT;
+    }
+    if (H != 0) {
+        memcpy(H, ws->H, sizeof(ws->H));
+    }
+    if (g != 0) {
+        memcpy(g, ws->g, sizeof(ws->g));
+    }
+    if (lb != 0) {
+        memcpy(lb, ws->lb, sizeof(ws->lb));
+    }
+    if (ub != 0) {
+        memcpy(ub, ws->ub, sizeof(ws->ub));
+    }
+    if (xi0 != 0) {
+        memcpy(xi0, ws->xi0, sizeof(ws->xi0));
+    }
+    return SE23_OK;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -453,138 +572,155 @@ int se23_mpc_get_qp(const se23_mpc_workspace* ws, se23_real* H, se23_real* g, se
 /* ------------------------------------------------------------------------------------ */
 
 static int se23_mpc_finish(se23_mpc_info* info, int status, int qp_status, int iterations,
-                           int saturated, long long t0) {
-  if (info != 0) {
-    info->status = status;
-    info->qp_status = qp_status;
-    info->iterations = iterations;
-    info->saturated = saturated;
+                           int saturated, long long t0)
+{
+    if (info != 0) {
+        info->status = status;
+        info->qp_status = qp_status;
+        info->iterations = iterations;
+        info->saturated = saturated;
 #ifndef SE23_NO_TIMER
-    info->solve_time_ns = se23_now_ns() - t0;
+        info->solve_time_ns = se23_now_ns() - t0;
 #else
-    info->solve_time_ns = 0;
-    (void)t0;
+        info->solve_time_ns = 0;
+        (void)t0;
 #endif
-  }
-  return status;
+    }
+    return status;
 }
 
 int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_real* rates,
-                  se23_real dt, const se23_real* window, se23_real* u, se23_mpc_info* info) {
-  const se23_real* arg[4];
-  se23_real* res[4];
-  int iw[SE23_MPC_CW_IW];
-  se23_real w[SE23_MPC_CW_W];
-  se23_real xi[9];
-  int k, a, status, qp_status, iterations = 0, saturated = 0;
-  long long t0 = 0;
+                  se23_real dt, const se23_real* window, se23_real* u, se23_mpc_info* info)
+{
+    const se23_real* arg[4];
+    se23_real* res[4];
+    int iw[SE23_MPC_CW_IW];
+    se23_real w[SE23_MPC_CW_W];
+    se23_real xi[9];
+    int k, a, status, qp_status, iterations = 0, saturated = 0;
+    long long t0 = 0;
 #ifndef SE23_NO_TIMER
-  t0 = se23_now_ns();
+    t0 = se23_now_ns();
 #endif
-  if (ws == 0 || u == 0) return se23_mpc_finish(info, SE23_INVALID_INPUT, -1, 0, 0, t0);
+    if (ws == 0 || u == 0) {
+        return se23_mpc_finish(info, SE23_INVALID_INPUT, -1, 0, 0, t0);
+    }
 
-  /* Input checks: nothing in the workspace changes on invalid input. */
-  if (state == 0 || window == 0 || !se23_mpc_finite(state, SE23_MPC_NSTATE) ||
-      (rates != 0 && !se23_mpc_finite(rates, SE23_MPC_NRATES)) ||
-      !se23_mpc_finite(window, SE23_MPC_NWINDOW) ||
-      (ws->has_prev && (!isfinite(dt) || dt < 0 || dt > SE23_MPC_MAX_ELAPSED)) ||
-      !se23_mpc_is_rotation(state + 6) || !se23_mpc_plausible(state, window)) {
-    se23_mpc_fallback_input(window, u);
-    return se23_mpc_finish(info, SE23_INVALID_INPUT, -1, 0, 0, t0);
-  }
+    /* Input checks: nothing in the workspace changes on invalid input. */
+    if (state == 0 || window == 0 || !se23_mpc_finite(state, SE23_MPC_NSTATE) ||
+        (rates != 0 && !se23_mpc_finite(rates, SE23_MPC_NRATES)) ||
+        !se23_mpc_finite(window, SE23_MPC_NWINDOW) ||
+        (ws->has_prev && (!isfinite(dt) || dt < 0 || dt > SE23_MPC_MAX_ELAPSED)) ||
+        !se23_mpc_is_rotation(state + 6) || !se23_mpc_plausible(state, window)) {
+        se23_mpc_fallback_input(window, u);
+        return se23_mpc_finish(info, SE23_INVALID_INPUT, -1, 0, 0, t0);
+    }
 
-  /* Integral state: the previous step's rate over the elapsed time. */
-  if (ws->has_prev) {
-    ws->since_U += dt;
+    /* Integral state: the previous step's rate over the elapsed time. */
+    if (ws->has_prev) {
+        ws->since_U += dt;
+#if SE23_MPC_INTEGRAL
+        for (k = 0; k < 3; ++k) {
+            ws->xi_int[k] =
+                se23_mpc_clamp(ws->xi_int[k] + dt * ws->int_rate[k], -(se23_real)SE23_MPC_INT_MAX,
+                               (se23_real)SE23_MPC_INT_MAX);
+        }
+#endif
+    }
+
+    /* Error and dR of stage 0. */
+    arg[0] = state;
+    arg[1] = window;
+    res[0] = xi;
+    res[1] = ws->dR;
+    se23_error(arg, res, iw, w, 0);
+    for (k = 0; k < 9; ++k) {
+        ws->xi0[k] = xi[k];
+    }
 #if SE23_MPC_INTEGRAL
     for (k = 0; k < 3; ++k) {
-      ws->xi_int[k] = se23_mpc_clamp(ws->xi_int[k] + dt * ws->int_rate[k],
-                                     -(se23_real)SE23_MPC_INT_MAX, (se23_real)SE23_MPC_INT_MAX);
+        ws->xi0[9 + k] = ws->xi_int[k];
     }
 #endif
-  }
 
-  /* Error and dR of stage 0. */
-  arg[0] = state;
-  arg[1] = window;
-  res[0] = xi;
-  res[1] = ws->dR;
-  se23_error(arg, res, iw, w, 0);
-  for (k = 0; k < 9; ++k) ws->xi0[k] = xi[k];
-#if SE23_MPC_INTEGRAL
-  for (k = 0; k < 3; ++k) ws->xi0[9 + k] = ws->xi_int[k];
-#endif
-
-  /* Model of stages 0..N-1 and the box. */
-  for (k = 0; k < NN; ++k) {
-    arg[0] = window + k * SE23_MPC_NSTAGE;
-    res[0] = ws->model + k * NM;
-    se23_stage_model(arg, res, iw, w, 0);
-  }
-  arg[0] = window;
-  arg[1] = ws->dR;
-  res[0] = ws->lb;
-  res[1] = ws->ub;
-  se23_bounds(arg, res, iw, w, 0);
-
-  se23_mpc_condense_into(ws, ws->model, ws->xi0, ws->H, ws->g);
-
-  /* The QP, warm-started from the previous step's solution shifted one stage. */
-  if (ws->has_prev) se23_qp_shift(&ws->qp, NU);
-  qp_status = se23_qp_solve(&ws->qp, ws->H, ws->g, ws->lb, ws->ub, ws->U, SE23_MPC_QP_MAX_ITER,
-                            &iterations);
-  {
-    const se23_real* stage = window;
-    se23_real dRw[3];
-    const se23_real* du;
-    for (a = 0; a < 3; ++a) {
-      dRw[a] = ws->dR[3 * a] * stage[16] + ws->dR[3 * a + 1] * stage[17] + ws->dR[3 * a + 2] * stage[18];
+    /* Model of stages 0..N-1 and the box. */
+    for (k = 0; k < NN; ++k) {
+        arg[0] = window + k * SE23_MPC_NSTAGE;
+        res[0] = ws->model + k * NM;
+        se23_stage_model(arg, res, iw, w, 0);
     }
-    if ((qp_status == SE23_OK || qp_status == SE23_MAX_ITER) && se23_mpc_finite(ws->U, NV)) {
-      status = qp_status;
-      du = ws->U;
-      for (a = 0; a < NU; ++a) {
-        se23_real span = ws->ub[a] - ws->lb[a];
-        if (du[a] <= ws->lb[a] + 1e-9 * span || du[a] >= ws->ub[a] - 1e-9 * span) saturated = 1;
-      }
-      memcpy(ws->U_prev, ws->U, sizeof(ws->U));
-      ws->has_U = 1;
-      ws->since_U = 0;
+    arg[0] = window;
+    arg[1] = ws->dR;
+    res[0] = ws->lb;
+    res[1] = ws->ub;
+    se23_bounds(arg, res, iw, w, 0);
+
+    se23_mpc_condense_into(ws, ws->model, ws->xi0, ws->H, ws->g);
+
+    /* The QP, warm-started from the previous step's solution shifted one stage. */
+    if (ws->has_prev) {
+        se23_qp_shift(&ws->qp, NU);
+    }
+    qp_status = se23_qp_solve(&ws->qp, ws->H, ws->g, ws->lb, ws->ub, ws->U, SE23_MPC_QP_MAX_ITER,
+                              &iterations);
+    {
+        const se23_real* stage = window;
+        se23_real dRw[3];
+        const se23_real* du;
+        for (a = 0; a < 3; ++a) {
+            dRw[a] = ws->dR[3 * a] * stage[16] + ws->dR[3 * a + 1] * stage[17] +
+                     ws->dR[3 * a + 2] * stage[18];
+        }
+        if ((qp_status == SE23_OK || qp_status == SE23_MAX_ITER) && se23_mpc_finite(ws->U, NV)) {
+            status = qp_status;
+            du = ws->U;
+            for (a = 0; a < NU; ++a) {
+                se23_real span = ws->ub[a] - ws->lb[a];
+                if (du[a] <= ws->lb[a] + 1e-9 * span || du[a] >= ws->ub[a] - 1e-9 * span) {
+                    saturated = 1;
+                }
+            }
+            memcpy(ws->U_prev, ws->U, sizeof(ws->U));
+            ws->has_U = 1;
+            ws->since_U = 0;
+        } else {
+            /* Fallback: the previous solution shifted by the elapsed stages, else du = 0. */
+            static const se23_real zero[NU] = {0, 0, 0, 0};
+            int j = (int)floor(ws->since_U / SE23_MPC_STEP + 0.5);
+            status = SE23_SOLVER_FAILED;
+            du = (ws->has_U && j >= 0 && j < NN) ? ws->U_prev + j * NU : zero;
+        }
+        u[0] = stage[15] - du[0];
+        for (a = 0; a < 3; ++a) {
+            u[1 + a] = dRw[a] - du[1 + a];
+        }
+    }
+    se23_mpc_saturate(u);
+    if (!se23_mpc_finite(u, NU)) {
+        se23_mpc_fallback_input(window, u);
+        status = SE23_SOLVER_FAILED;
+    }
+
+    /* This step's integral rate, applied over the next step's elapsed time (none after
+     * a failed step). */
+    {
+        const se23_real xp2 = xi[6] * xi[6] + xi[7] * xi[7] + xi[8] * xi[8];
+        const int integrating =
+            !ws->frozen && status != SE23_SOLVER_FAILED &&
+            (SE23_MPC_INT_BAND == 0 || xp2 <= SE23_MPC_INT_BAND * SE23_MPC_INT_BAND);
+        for (k = 0; k < 3; ++k) {
+            ws->int_rate[k] = integrating ? SE23_MPC_C1 * xi[6 + k] + xi[3 + k] : 0;
+        }
+    }
+    ws->has_prev = 1;
+    if (status == SE23_SOLVER_FAILED) {
+        /* Recovery rule: too many failures in a row reset the workspace (se23_mpc.h). */
+        if (++ws->fails >= SE23_MPC_RESET_AFTER_FAILS) {
+            se23_mpc_reset(ws);
+            ws->auto_resets += 1;
+        }
     } else {
-      /* Fallback: the previous solution shifted by the elapsed stages, else du = 0. */
-      static const se23_real zero[NU] = {0, 0, 0, 0};
-      int j = (int)floor(ws->since_U / SE23_MPC_STEP + 0.5);
-      status = SE23_SOLVER_FAILED;
-      du = (ws->has_U && j >= 0 && j < NN) ? ws->U_prev + j * NU : zero;
+        ws->fails = 0;
     }
-    u[0] = stage[15] - du[0];
-    for (a = 0; a < 3; ++a) u[1 + a] = dRw[a] - du[1 + a];
-  }
-  se23_mpc_saturate(u);
-  if (!se23_mpc_finite(u, NU)) {
-    se23_mpc_fallback_input(window, u);
-    status = SE23_SOLVER_FAILED;
-  }
-
-  /* This step's integral rate, applied over the next step's elapsed time (none after
-   * a failed step). */
-  {
-    const se23_real xp2 = xi[6] * xi[6] + xi[7] * xi[7] + xi[8] * xi[8];
-    const int integrating = !ws->frozen && status != SE23_SOLVER_FAILED &&
-        (SE23_MPC_INT_BAND == 0 || xp2 <= SE23_MPC_INT_BAND * SE23_MPC_INT_BAND);
-    for (k = 0; k < 3; ++k) {
-      ws->int_rate[k] = integrating ? SE23_MPC_C1 * xi[6 + k] + xi[3 + k] : 0;
-    }
-  }
-  ws->has_prev = 1;
-  if (status == SE23_SOLVER_FAILED) {
-    /* Recovery rule: too many failures in a row reset the workspace (se23_mpc.h). */
-    if (++ws->fails >= SE23_MPC_RESET_AFTER_FAILS) {
-      se23_mpc_reset(ws);
-      ws->auto_resets += 1;
-    }
-  } else {
-    ws->fails = 0;
-  }
-  return se23_mpc_finish(info, status, qp_status, iterations, saturated, t0);
+    return se23_mpc_finish(info, status, qp_status, iterations, saturated, t0);
 }

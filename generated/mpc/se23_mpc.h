@@ -31,22 +31,23 @@
 extern "C" {
 #endif
 
-/* Dimensions. */
-#define SE23_MPC_N 10                 /* horizon N */
-#define SE23_MPC_NX 12                /* error state: xi (9) and xi_int (3) */
-#define SE23_MPC_NU 4                 /* inputs (f, w) */
+/* Dimensions: the horizon N and the error state xi (9) and xi_int (3). */
+#define SE23_MPC_N 10
+#define SE23_MPC_NX 12
+#define SE23_MPC_NU 4                          /* inputs (f, w) */
 #define SE23_MPC_NV (SE23_MPC_N * SE23_MPC_NU) /* QP variables U */
-#define SE23_MPC_NSTATE 15            /* [p, v, R] */
-#define SE23_MPC_NRATES 3             /* measured body rates */
-#define SE23_MPC_NSTAGE 19            /* one reference stage */
+#define SE23_MPC_NSTATE 15                     /* [p, v, R] */
+#define SE23_MPC_NRATES 3                      /* measured body rates */
+#define SE23_MPC_NSTAGE 19                     /* one reference stage */
 #define SE23_MPC_NSTAGES (SE23_MPC_N + 1)
 #define SE23_MPC_NWINDOW (SE23_MPC_NSTAGES * SE23_MPC_NSTAGE)
 /* Per-stage model values: Euler, the blocks (h A21, I + h A22, I + h A33), 3 x 9 row-major. */
 #define SE23_MPC_NMODEL 27
 #define SE23_MPC_INTEGRAL 1
 #define SE23_MPC_EULER 1
-#define SE23_MPC_STEP 0.002        /* prediction step h = stage spacing, s */
-#define SE23_MPC_QP_MAX_ITER 200  /* QP iterations per step */
+/* The prediction step h = the stage spacing (s) and the QP iterations per step. */
+#define SE23_MPC_STEP 0.002
+#define SE23_MPC_QP_MAX_ITER 200
 #define SE23_MPC_CONFIG_SHA256 "7436b4bfc310d39256c608cdd93142f020372f8bac6149ed6b7c4f8e47ccef37"
 
 /* Input checks of se23_mpc_step (override with -D).  The attitude R must be a
@@ -89,43 +90,43 @@ extern "C" {
 
 /* What one step reports (besides its returned status). */
 typedef struct se23_mpc_info {
-  int status;              /* SE23_OK, SE23_MAX_ITER, SE23_INVALID_INPUT or SE23_SOLVER_FAILED */
-  int qp_status;           /* the QP solver's own status; -1 when no QP was solved */
-  int iterations;          /* QP iterations */
-  int saturated;           /* 1 when a bound on du_0 is active (u sits at a limit) */
-  long long solve_time_ns; /* wall time of the whole step (0 with SE23_NO_TIMER) */
+    int status;              /* SE23_OK, SE23_MAX_ITER, SE23_INVALID_INPUT or SE23_SOLVER_FAILED */
+    int qp_status;           /* the QP solver's own status; -1 when no QP was solved */
+    int iterations;          /* QP iterations */
+    int saturated;           /* 1 when a bound on du_0 is active (u sits at a limit) */
+    long long solve_time_ns; /* wall time of the whole step (0 with SE23_NO_TIMER) */
 } se23_mpc_info;
 
 /* The workspace: every buffer a step needs (shapes in comments, row-major). */
 typedef struct se23_mpc_workspace {
-  se23_qp_workspace qp;                          /* QP solver state: warm start across steps */
-  se23_real P[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) terminal weight Q_N */
-  se23_real model[SE23_MPC_N * SE23_MPC_NMODEL]; /* (N, NMODEL) discretised model of stages 0..N-1 */
-  se23_real xi0[SE23_MPC_NX];                    /* (NX) initial error state of the QP: xi, xi_int */
-  se23_real dR[9];                               /* (3, 3) dR = R^T R_r of stage 0 */
-  se23_real H[SE23_MPC_NV * SE23_MPC_NV];        /* (NV, NV) condensed Hessian 2 (Bbar'Qbar Bbar + Rbar) */
-  se23_real g[SE23_MPC_NV];                      /* (NV) condensed gradient 2 Bbar'Qbar Abar xi0 */
-  se23_real lb[SE23_MPC_NV];                     /* (NV) lower bounds on U */
-  se23_real ub[SE23_MPC_NV];                     /* (NV) upper bounds on U */
-  se23_real U[SE23_MPC_NV];                      /* (NV) QP solution (du_0, .., du_{N-1}) */
-  se23_real U_prev[SE23_MPC_NV];                 /* (NV) last usable solution: the fallback */
-  se23_real xfree[SE23_MPC_N * SE23_MPC_NX];     /* (N, NX) free response x_1 .. x_N */
-  se23_real lam[SE23_MPC_NX];                    /* (NX) adjoint lambda_k of the gradient recursion */
-  se23_real lam2[SE23_MPC_NX];                   /* (NX) scratch of the same */
-  se23_real L[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) cost-to-go L_k of the Hessian recursion */
-  se23_real S[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) scratch A_k' L_{k+1} */
-  se23_real T[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) scratch L_{k+1} A_k */
-  se23_real E[SE23_MPC_NX * SE23_MPC_NU];        /* (NX, NU) E_ij' = (B_i' L_{i+1} Phi(i+1, j+1))' */
-  se23_real E2[SE23_MPC_NX * SE23_MPC_NU];       /* (NX, NU) scratch of the same */
-  se23_real xi_int[3];                           /* (3) integral state, integral of (c1 xi_p + xi_v) dt */
-  se23_real int_rate[3];                         /* (3) c1 xi_p + xi_v of the last step (0 if frozen then) */
-  se23_real since_U;                             /* s elapsed since U_prev was computed */
-  int has_prev;                                  /* a step succeeded since create/reset */
-  int fails;                                     /* consecutive SE23_SOLVER_FAILED steps */
-  int auto_resets;                               /* resets by the recovery rule since create */
-  int has_U;                                     /* U_prev holds a solution */
-  int frozen;                                    /* integral frozen (se23_mpc_set_integral_frozen) */
-  int in_use;                                    /* SE23_STATIC_WORKSPACE: the instance is taken */
+    se23_qp_workspace qp;                          /* QP solver state: warm start across steps */
+    se23_real P[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) terminal weight Q_N */
+    se23_real model[SE23_MPC_N * SE23_MPC_NMODEL]; /* (N, NMODEL) the model of stages 0..N-1 */
+    se23_real xi0[SE23_MPC_NX];                    /* (NX) the QP's initial state: xi, xi_int */
+    se23_real dR[9];                               /* (3, 3) dR = R^T R_r of stage 0 */
+    se23_real H[SE23_MPC_NV * SE23_MPC_NV];        /* (NV, NV) Hessian 2 (Bbar'Qbar Bbar + Rbar) */
+    se23_real g[SE23_MPC_NV];                      /* (NV) gradient 2 Bbar'Qbar Abar xi0 */
+    se23_real lb[SE23_MPC_NV];                     /* (NV) lower bounds on U */
+    se23_real ub[SE23_MPC_NV];                     /* (NV) upper bounds on U */
+    se23_real U[SE23_MPC_NV];                      /* (NV) QP solution (du_0, .., du_{N-1}) */
+    se23_real U_prev[SE23_MPC_NV];                 /* (NV) last usable solution: the fallback */
+    se23_real xfree[SE23_MPC_N * SE23_MPC_NX];     /* (N, NX) free response x_1 .. x_N */
+    se23_real lam[SE23_MPC_NX];                    /* (NX) adjoint lambda_k of the gradient */
+    se23_real lam2[SE23_MPC_NX];                   /* (NX) scratch of the same */
+    se23_real L[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) cost-to-go L_k of the Hessian */
+    se23_real S[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) scratch A_k' L_{k+1} */
+    se23_real T[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) scratch L_{k+1} A_k */
+    se23_real E[SE23_MPC_NX * SE23_MPC_NU];        /* (NX, NU) E_ij' of the Hessian recursion */
+    se23_real E2[SE23_MPC_NX * SE23_MPC_NU];       /* (NX, NU) scratch of the same */
+    se23_real xi_int[3];                           /* (3) integral of (c1 xi_p + xi_v) dt */
+    se23_real int_rate[3];                         /* (3) last step's c1 xi_p + xi_v (0: frozen) */
+    se23_real since_U;                             /* s elapsed since U_prev was computed */
+    int has_prev;                                  /* a step succeeded since create/reset */
+    int fails;                                     /* consecutive SE23_SOLVER_FAILED steps */
+    int auto_resets;                               /* resets by the recovery rule since create */
+    int has_U;                                     /* U_prev holds a solution */
+    int frozen;                                    /* integral frozen (set_integral_frozen) */
+    int in_use;                                    /* SE23_STATIC_WORKSPACE: instance taken */
 } se23_mpc_workspace;
 
 /* A workspace, reset; NULL when out of memory (or, static, already taken). */

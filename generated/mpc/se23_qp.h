@@ -88,7 +88,7 @@ void se23_qp_shift(se23_qp_workspace* ws, int block);
  * the workspace turns cold).  U is always finite, and within [lb, ub] for
  * every status but SE23_INVALID_INPUT with lb_i > ub_i. */
 int se23_qp_solve(se23_qp_workspace* ws, const se23_real* H, const se23_real* g,
-                  const se23_real* lb, const se23_real* ub, se23_real* U,
-                  int max_iter, int* iterations);
+                  const se23_real* lb, const se23_real* ub, se23_real* U, int max_iter,
+                  int* iterations);
 
 #endif /* SE23_QP_H */
