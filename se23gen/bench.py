@@ -251,7 +251,7 @@ def _cache_current(cfg, out: Path) -> bool:
         return False
     tdir = codegen.template_dir()
     tmpl = m.get("templates") or {}
-    if set(tmpl) != set(codegen.TEMPLATES.values()):
+    if set(tmpl) != set(codegen.TEMPLATE_FILES):
         return False
     return all(_sha256_file(tdir / t) == d for t, d in tmpl.items())
 

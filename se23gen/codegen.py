@@ -73,6 +73,7 @@ __all__ = [
     "CONFIG_DIR",
     "GENERATED_FILES",
     "TEMPLATES",
+    "TEMPLATE_FILES",
     "CodegenConfig",
     "QPSettings",
     "bounds_function",
@@ -99,6 +100,9 @@ TEMPLATES = {
     "se23_lqr.c": "se23_lqr.c.j2",
     "se23_timer_posix.c": "se23_timer_posix.c.j2",
 }
+#: Every template file read: the rendered ones and the Jinja2 macro file they import
+#: (the kernels and workspace lifecycle the C files share); manifest.json hashes each.
+TEMPLATE_FILES = tuple(sorted({*TEMPLATES.values(), "se23_kernels.j2"}))
 #: CasADi-generated files.
 CASADI_FILES = ("se23_model.c", "se23_model.h")
 #: Every generated source file (manifest.json lists them with their sha256).
@@ -578,7 +582,7 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
         },
         "config": json.loads(cfg.to_json()),
         "config_sha256": cfg.sha256(),
-        "templates": {t: _sha256((tdir / t).read_bytes()) for t in sorted(set(TEMPLATES.values()))},
+        "templates": {t: _sha256((tdir / t).read_bytes()) for t in TEMPLATE_FILES},
         "files": {f: _sha256(files[f].encode()) for f in GENERATED_FILES},
         "build": build.recipe(),
     }

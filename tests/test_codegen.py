@@ -160,7 +160,8 @@ def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(varian
     assert manifest["config"] == json.loads(cfg.to_json())
     assert manifest["versions"]["casadi"] == ca.__version__
     assert set(manifest["versions"]) == {"se23gen", "casadi", "jinja2"}
-    assert set(manifest["templates"]) == set(codegen.TEMPLATES.values())
+    assert set(manifest["templates"]) == set(codegen.TEMPLATE_FILES)
+    assert "se23_kernels.j2" in manifest["templates"]  # the imported macro file too
     stamp = re.compile(r"\d{4}-\d{2}-\d{2}|\d{2}:\d{2}:\d{2}")
     for name in codegen.GENERATED_FILES:
         text = (d / name).read_text()

@@ -9,26 +9,38 @@
 #include <stdlib.h>
 #endif
 
-static const se23_real se23_lqr_rate_max[3] = {3.84, 3.84, 3.49};
+/* The vehicle's input limits (the config's params): thrust in [THRUST_MIN, THRUST_MAX] N,
+ * |w_i| <= rate_max_i rad/s; hover is (m g, 0). */
+static const se23_real se23_lqr_rate_max[3] = {
+    /* w_x */ 3.84,
+    /* w_y */ 3.84,
+    /* w_z */ 3.49,
+};
 #define SE23_LQR_THRUST_MIN ((se23_real)0.5)
 #define SE23_LQR_THRUST_MAX ((se23_real)24.0)
 #define SE23_LQR_HOVER_THRUST ((se23_real)9.81)
 #define SE23_LQR_CW_IW (1 + se23_error_SZ_IW)
 #define SE23_LQR_CW_W (1 + se23_error_SZ_W)
 
-#ifdef SE23_STATIC_WORKSPACE
-static se23_lqr_workspace se23_lqr_static_workspace;
-#endif
-
-static int se23_lqr_finite(const se23_real* x, long n)
+/* 1 if all n entries of x are finite: x * 0 is 0 for a finite x and NaN for an
+ * infinity or a NaN, and a sum of zeros cannot overflow (branch-free, four
+ * independent sums).  Compile without -ffast-math / -ffinite-math-only, which
+ * would fold it away. */
+static int se23_lqr_all_finite(const se23_real* x, long n)
 {
-    long i;
-    for (i = 0; i < n; ++i) {
-        if (!isfinite(x[i])) {
-            return 0;
-        }
+    const long n4 = n - n % 4;
+    se23_real s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+    long k;
+    for (k = 0; k < n4; k += 4) {
+        s0 += x[k] * 0;
+        s1 += x[k + 1] * 0;
+        s2 += x[k + 2] * 0;
+        s3 += x[k + 3] * 0;
     }
-    return 1;
+    for (k = n4; k < n; ++k) {
+        s0 += x[k] * 0;
+    }
+    return ((s0 + s1) + (s2 + s3)) == 0;
 }
 
 static se23_real se23_lqr_clamp(se23_real x, se23_real lo, se23_real hi)
@@ -36,6 +48,8 @@ static se23_real se23_lqr_clamp(se23_real x, se23_real lo, se23_real hi)
     return x < lo ? lo : (x > hi ? hi : x);
 }
 
+/* u clamped to the input limits: thrust in [THRUST_MIN, THRUST_MAX], |w_i| <= rate_max_i;
+ * 1 when that changed u. */
 static int se23_lqr_saturate(se23_real* u)
 {
     se23_real v[4];
@@ -53,6 +67,26 @@ static int se23_lqr_saturate(se23_real* u)
     return changed;
 }
 
+/* The safe input of an invalid or failed step: the stage's (f_r, w_r) if finite with f_r
+ * within the thrust limits (w_r clamped), else hover (m g, 0); stage may be NULL. */
+static void se23_lqr_fallback_input(const se23_real* stage, se23_real* u)
+{
+    if (stage != 0 && se23_lqr_all_finite(stage + 15, 4) && stage[15] >= SE23_LQR_THRUST_MIN &&
+        stage[15] <= SE23_LQR_THRUST_MAX) {
+        u[0] = stage[15];
+        u[1] = stage[16];
+        u[2] = stage[17];
+        u[3] = stage[18];
+    } else {
+        u[0] = SE23_LQR_HOVER_THRUST;
+        u[1] = 0;
+        u[2] = 0;
+        u[3] = 0;
+    }
+    se23_lqr_saturate(u);
+}
+
+/* R (row-major) is a rotation: max |R^T R - I| <= SE23_LQR_ORTHO_TOL and det R > 0. */
 static int se23_lqr_is_rotation(const se23_real* R)
 {
     int i, j, k;
@@ -73,37 +107,47 @@ static int se23_lqr_is_rotation(const se23_real* R)
     return det > 0;
 }
 
-/* The plausibility tests of se23_lqr.h (state and stage already finite). */
-static int se23_lqr_plausible(const se23_real* state, const se23_real* stage)
+/* The position and speed of x (a state or a stage, finite) within the plausibility limits
+ * of the header: every |p_i| <= SE23_LQR_POSITION_MAX, |v| <= SE23_LQR_SPEED_MAX. */
+static int se23_lqr_plausible_motion(const se23_real* x)
 {
     const se23_real vmax2 = (se23_real)SE23_LQR_SPEED_MAX * (se23_real)SE23_LQR_SPEED_MAX;
-    int k, i;
-    for (k = 0; k < 2; ++k) {
-        const se23_real* x = k == 0 ? state : stage;
-        for (i = 0; i < 3; ++i) {
-            if (!(fabs(x[i]) <= (se23_real)SE23_LQR_POSITION_MAX)) {
-                return 0;
-            }
-        }
-        if (!(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2)) {
+    int i;
+    for (i = 0; i < 3; ++i) {
+        if (!(fabs(x[i]) <= (se23_real)SE23_LQR_POSITION_MAX)) {
             return 0;
         }
     }
-    if (!(stage[15] >= SE23_LQR_THRUST_MIN && stage[15] <= SE23_LQR_THRUST_MAX)) {
-        return 0;
-    }
-    return se23_lqr_is_rotation(stage + 6);
+    return x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2;
 }
 
-se23_lqr_workspace* se23_lqr_create(const se23_real* gains, int n_steps, int nx, se23_real t0,
-                                    se23_real dt, se23_real c1, se23_real int_max)
+/* A reference stage (finite) within the plausibility limits: its position and speed, f_r
+ * within the thrust limits and R_r a rotation. */
+static int se23_lqr_plausible_stage(const se23_real* stage)
+{
+    return se23_lqr_plausible_motion(stage) && stage[15] >= SE23_LQR_THRUST_MIN &&
+           stage[15] <= SE23_LQR_THRUST_MAX && se23_lqr_is_rotation(stage + 6);
+}
+
+/* The clock of the solve times: se23_now_ns() of se23_types.h, 0 with SE23_NO_TIMER. */
+static long long se23_lqr_clock_ns(void)
+{
+#ifndef SE23_NO_TIMER
+    return se23_now_ns();
+#else
+    return 0;
+#endif
+}
+
+#ifdef SE23_STATIC_WORKSPACE
+static se23_lqr_workspace se23_lqr_static_workspace;
+#endif
+
+/* A zeroed workspace marked in use: with SE23_STATIC_WORKSPACE the one static instance
+ * (NULL while it is taken), else one malloc (NULL when out of memory). */
+static se23_lqr_workspace* se23_lqr_acquire(void)
 {
     se23_lqr_workspace* ws;
-    if (gains == 0 || n_steps < 1 || (nx != 9 && nx != 12) || !isfinite(t0) || !isfinite(dt) ||
-        !(dt > 0) || !isfinite(c1) || !(c1 > 0) || !isfinite(int_max) || !(int_max > 0) ||
-        !se23_lqr_finite(gains, (long)n_steps * SE23_LQR_NU * nx)) {
-        return 0;
-    }
 #ifdef SE23_STATIC_WORKSPACE
     if (se23_lqr_static_workspace.in_use) {
         return 0;
@@ -116,15 +160,7 @@ se23_lqr_workspace* se23_lqr_create(const se23_real* gains, int n_steps, int nx,
     }
 #endif
     memset(ws, 0, sizeof(*ws));
-    ws->gains = gains;
-    ws->n_steps = n_steps;
-    ws->nx = nx;
-    ws->t0 = t0;
-    ws->dt = dt;
-    ws->c1 = c1;
-    ws->int_max = int_max;
     ws->in_use = 1;
-    se23_lqr_reset(ws);
     return ws;
 }
 
@@ -137,6 +173,30 @@ void se23_lqr_free(se23_lqr_workspace* ws)
 #ifndef SE23_STATIC_WORKSPACE
     free(ws);
 #endif
+}
+
+se23_lqr_workspace* se23_lqr_create(const se23_real* gains, int n_steps, int nx, se23_real t0,
+                                    se23_real dt, se23_real c1, se23_real int_max)
+{
+    se23_lqr_workspace* ws;
+    if (gains == 0 || n_steps < 1 || (nx != 9 && nx != 12) || !isfinite(t0) || !isfinite(dt) ||
+        !(dt > 0) || !isfinite(c1) || !(c1 > 0) || !isfinite(int_max) || !(int_max > 0) ||
+        !se23_lqr_all_finite(gains, (long)n_steps * SE23_LQR_NU * nx)) {
+        return 0;
+    }
+    ws = se23_lqr_acquire();
+    if (ws == 0) {
+        return 0;
+    }
+    ws->gains = gains;
+    ws->n_steps = n_steps;
+    ws->nx = nx;
+    ws->t0 = t0;
+    ws->dt = dt;
+    ws->c1 = c1;
+    ws->int_max = int_max;
+    se23_lqr_reset(ws);
+    return ws;
 }
 
 void se23_lqr_reset(se23_lqr_workspace* ws)
@@ -177,12 +237,7 @@ static int se23_lqr_finish(se23_lqr_info* info, int status, int row, int saturat
         info->status = status;
         info->row = row;
         info->saturated = saturated;
-#ifndef SE23_NO_TIMER
-        info->solve_time_ns = se23_now_ns() - t0;
-#else
-        info->solve_time_ns = 0;
-        (void)t0;
-#endif
+        info->solve_time_ns = se23_lqr_clock_ns() - t0;
     }
     return status;
 }
@@ -199,29 +254,17 @@ int se23_lqr_step(se23_lqr_workspace* ws, se23_real t, const se23_real* state,
     const se23_real* K;
     se23_real pos;
     int k, a, row, saturated;
-    long long t0 = 0;
-#ifndef SE23_NO_TIMER
-    t0 = se23_now_ns();
-#endif
+    const long long t0 = se23_lqr_clock_ns();
     if (ws == 0 || u == 0) {
         return se23_lqr_finish(info, SE23_INVALID_INPUT, -1, 0, t0);
     }
-    if (state == 0 || stage == 0 || !isfinite(t) || !se23_lqr_finite(state, SE23_LQR_NSTATE) ||
-        (rates != 0 && !se23_lqr_finite(rates, 3)) || !se23_lqr_finite(stage, SE23_LQR_NSTAGE) ||
+    if (state == 0 || stage == 0 || !isfinite(t) || !se23_lqr_all_finite(state, SE23_LQR_NSTATE) ||
+        (rates != 0 && !se23_lqr_all_finite(rates, 3)) ||
+        !se23_lqr_all_finite(stage, SE23_LQR_NSTAGE) ||
         (ws->has_prev && (!isfinite(dt) || dt < 0 || dt > SE23_LQR_MAX_ELAPSED)) ||
-        !se23_lqr_is_rotation(state + 6) || !se23_lqr_plausible(state, stage)) {
-        if (stage != 0 && se23_lqr_finite(stage + 15, 4) && stage[15] >= SE23_LQR_THRUST_MIN &&
-            stage[15] <= SE23_LQR_THRUST_MAX) {
-            for (a = 0; a < 4; ++a) {
-                u[a] = stage[15 + a];
-            }
-        } else {
-            u[0] = SE23_LQR_HOVER_THRUST;
-            u[1] = 0;
-            u[2] = 0;
-            u[3] = 0;
-        }
-        se23_lqr_saturate(u);
+        !se23_lqr_is_rotation(state + 6) || !se23_lqr_plausible_motion(state) ||
+        !se23_lqr_plausible_stage(stage)) {
+        se23_lqr_fallback_input(stage, u);
         return se23_lqr_finish(info, SE23_INVALID_INPUT, -1, 0, t0);
     }
     if (ws->has_prev && ws->nx == 12) {
@@ -265,11 +308,8 @@ int se23_lqr_step(se23_lqr_workspace* ws, se23_real t, const se23_real* state,
                    du[1 + a];
     }
     saturated = se23_lqr_saturate(u);
-    if (!se23_lqr_finite(u, 4)) {
-        for (a = 0; a < 4; ++a) {
-            u[a] = stage[15 + a];
-        }
-        se23_lqr_saturate(u);
+    if (!se23_lqr_all_finite(u, 4)) {
+        se23_lqr_fallback_input(stage, u); /* the stage's (f_r, w_r): it passed the checks */
         for (k = 0; k < 3; ++k) {
             ws->int_rate[k] = 0; /* no integration over a failed step */
         }

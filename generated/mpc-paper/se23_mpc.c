@@ -34,7 +34,7 @@
 #define NN SE23_MPC_N
 #define NM SE23_MPC_NMODEL
 
-/* Weights (diagonal Q, R) and limits, from the config. */
+/* Weights (diagonal Q, R), from the config. */
 static const se23_real se23_mpc_Q[NX] = {
     /* theta_x */ 100000.0,
     /* theta_y */ 100000.0,
@@ -52,6 +52,9 @@ static const se23_real se23_mpc_R[NU] = {
     /* w_y */ 10.0,
     /* w_z */ 10.0,
 };
+
+/* The vehicle's input limits (the config's params): thrust in [THRUST_MIN, THRUST_MAX] N,
+ * |w_i| <= rate_max_i rad/s; hover is (m g, 0). */
 static const se23_real se23_mpc_rate_max[3] = {
     /* w_x */ 3.84,
     /* w_y */ 3.84,
@@ -82,20 +85,25 @@ const char* se23_mpc_config_sha256(void) { return SE23_MPC_CONFIG_SHA256; }
 /* Small kernels                                                                         */
 /* ------------------------------------------------------------------------------------ */
 
-/* All n entries finite: x * 0 is 0 for a finite x and NaN for an infinite or NaN
- * one, so the sum is 0 exactly when every entry is finite (branch-free). */
-static int se23_mpc_finite(const se23_real* x, int n)
+/* 1 if all n entries of x are finite: x * 0 is 0 for a finite x and NaN for an
+ * infinity or a NaN, and a sum of zeros cannot overflow (branch-free, four
+ * independent sums).  Compile without -ffast-math / -ffinite-math-only, which
+ * would fold it away. */
+static int se23_mpc_all_finite(const se23_real* x, long n)
 {
-    se23_real s0 = 0, s1 = 0;
-    int i = 0;
-    for (; i + 2 <= n; i += 2) {
-        s0 += x[i] * 0;
-        s1 += x[i + 1] * 0;
+    const long n4 = n - n % 4;
+    se23_real s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+    long k;
+    for (k = 0; k < n4; k += 4) {
+        s0 += x[k] * 0;
+        s1 += x[k + 1] * 0;
+        s2 += x[k + 2] * 0;
+        s3 += x[k + 3] * 0;
     }
-    for (; i < n; ++i) {
-        s0 += x[i] * 0;
+    for (k = n4; k < n; ++k) {
+        s0 += x[k] * 0;
     }
-    return (s0 + s1) == 0;
+    return ((s0 + s1) + (s2 + s3)) == 0;
 }
 
 static se23_real se23_mpc_clamp(se23_real x, se23_real lo, se23_real hi)
@@ -103,26 +111,35 @@ static se23_real se23_mpc_clamp(se23_real x, se23_real lo, se23_real hi)
     return x < lo ? lo : (x > hi ? hi : x);
 }
 
-/* u clamped to thrust in [thrust_min, thrust_max], |w_i| <= rate_max_i. */
-static void se23_mpc_saturate(se23_real* u)
+/* u clamped to the input limits: thrust in [THRUST_MIN, THRUST_MAX], |w_i| <= rate_max_i;
+ * 1 when that changed u. */
+static int se23_mpc_saturate(se23_real* u)
 {
-    int a;
+    se23_real v[4];
+    int a, changed = 0;
+    for (a = 0; a < 4; ++a) {
+        v[a] = u[a];
+    }
     u[0] = se23_mpc_clamp(u[0], SE23_MPC_THRUST_MIN, SE23_MPC_THRUST_MAX);
     for (a = 0; a < 3; ++a) {
         u[1 + a] = se23_mpc_clamp(u[1 + a], -se23_mpc_rate_max[a], se23_mpc_rate_max[a]);
     }
+    for (a = 0; a < 4; ++a) {
+        changed |= (u[a] != v[a]);
+    }
+    return changed;
 }
 
-/* The safe input of an invalid step: stage 0's (f_r, w_r) if finite with f_r within the
- * thrust limits (w_r clamped), else hover (m g, 0). */
-static void se23_mpc_fallback_input(const se23_real* window, se23_real* u)
+/* The safe input of an invalid or failed step: the stage's (f_r, w_r) if finite with f_r
+ * within the thrust limits (w_r clamped), else hover (m g, 0); stage may be NULL. */
+static void se23_mpc_fallback_input(const se23_real* stage, se23_real* u)
 {
-    if (window != 0 && se23_mpc_finite(window + 15, 4) && window[15] >= SE23_MPC_THRUST_MIN &&
-        window[15] <= SE23_MPC_THRUST_MAX) {
-        u[0] = window[15];
-        u[1] = window[16];
-        u[2] = window[17];
-        u[3] = window[18];
+    if (stage != 0 && se23_mpc_all_finite(stage + 15, 4) && stage[15] >= SE23_MPC_THRUST_MIN &&
+        stage[15] <= SE23_MPC_THRUST_MAX) {
+        u[0] = stage[15];
+        u[1] = stage[16];
+        u[2] = stage[17];
+        u[3] = stage[18];
     } else {
         u[0] = SE23_MPC_HOVER_THRUST;
         u[1] = 0;
@@ -153,31 +170,51 @@ static int se23_mpc_is_rotation(const se23_real* R)
     return det > 0;
 }
 
-/* The input plausibility tests of se23_mpc.h (state and window already finite). */
-static int se23_mpc_plausible(const se23_real* state, const se23_real* window)
+/* The position and speed of x (a state or a stage, finite) within the plausibility limits
+ * of the header: every |p_i| <= SE23_MPC_POSITION_MAX, |v| <= SE23_MPC_SPEED_MAX. */
+static int se23_mpc_plausible_motion(const se23_real* x)
 {
     const se23_real vmax2 = (se23_real)SE23_MPC_SPEED_MAX * (se23_real)SE23_MPC_SPEED_MAX;
-    const se23_real pmax = (se23_real)SE23_MPC_POSITION_MAX;
+    int i;
+    for (i = 0; i < 3; ++i) {
+        if (!(fabs(x[i]) <= (se23_real)SE23_MPC_POSITION_MAX)) {
+            return 0;
+        }
+    }
+    return x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2;
+}
+
+/* A reference stage (finite) within the plausibility limits: its position and speed, f_r
+ * within the thrust limits and R_r a rotation. */
+static int se23_mpc_plausible_stage(const se23_real* stage)
+{
+    return se23_mpc_plausible_motion(stage) && stage[15] >= SE23_MPC_THRUST_MIN &&
+           stage[15] <= SE23_MPC_THRUST_MAX && se23_mpc_is_rotation(stage + 6);
+}
+
+/* The clock of the solve times: se23_now_ns() of se23_types.h, 0 with SE23_NO_TIMER. */
+static long long se23_mpc_clock_ns(void)
+{
+#ifndef SE23_NO_TIMER
+    return se23_now_ns();
+#else
+    return 0;
+#endif
+}
+
+/* The input plausibility tests of se23_mpc.h (state and window already finite): the
+ * state's position and speed, every stage, and the window's thrust against the baked mass. */
+static int se23_mpc_plausible(const se23_real* state, const se23_real* window)
+{
     const se23_real* last = window + NN * SE23_MPC_NSTAGE;
     se23_real fz[3] = {0, 0, 0}, r[3], tol;
     int k, i;
-    for (k = -1; k <= NN; ++k) {
-        const se23_real* x = k < 0 ? state : window + k * SE23_MPC_NSTAGE;
-        for (i = 0; i < 3; ++i) {
-            if (!(fabs(x[i]) <= pmax)) {
-                return 0;
-            }
-        }
-        if (!(x[3] * x[3] + x[4] * x[4] + x[5] * x[5] <= vmax2)) {
-            return 0;
-        }
-        if (k < 0) {
-            continue;
-        }
-        if (!(x[15] >= SE23_MPC_THRUST_MIN && x[15] <= SE23_MPC_THRUST_MAX)) {
-            return 0;
-        }
-        if (!se23_mpc_is_rotation(x + 6)) {
+    if (!se23_mpc_plausible_motion(state)) {
+        return 0;
+    }
+    for (k = 0; k <= NN; ++k) {
+        const se23_real* x = window + k * SE23_MPC_NSTAGE;
+        if (!se23_mpc_plausible_stage(x)) {
             return 0;
         }
         if (k < NN) {
@@ -443,18 +480,9 @@ int se23_mpc_condense(se23_mpc_workspace* ws, const se23_real* model, const se23
 static se23_mpc_workspace se23_mpc_static_workspace;
 #endif
 
-static void se23_mpc_load_terminal(se23_mpc_workspace* ws)
-{
-    const se23_real* arg[1 + se23_terminal_cost_SZ_ARG];
-    se23_real* res[1 + se23_terminal_cost_SZ_RES];
-    int iw[SE23_MPC_CW_IW];
-    se23_real w[SE23_MPC_CW_W];
-    res[0] = ws->P;
-    arg[0] = 0;
-    se23_terminal_cost(arg, res, iw, w, 0);
-}
-
-se23_mpc_workspace* se23_mpc_create(void)
+/* A zeroed workspace marked in use: with SE23_STATIC_WORKSPACE the one static instance
+ * (NULL while it is taken), else one malloc (NULL when out of memory). */
+static se23_mpc_workspace* se23_mpc_acquire(void)
 {
     se23_mpc_workspace* ws;
 #ifdef SE23_STATIC_WORKSPACE
@@ -470,8 +498,6 @@ se23_mpc_workspace* se23_mpc_create(void)
 #endif
     memset(ws, 0, sizeof(*ws));
     ws->in_use = 1;
-    se23_mpc_load_terminal(ws);
-    se23_mpc_reset(ws);
     return ws;
 }
 
@@ -484,6 +510,28 @@ void se23_mpc_free(se23_mpc_workspace* ws)
 #ifndef SE23_STATIC_WORKSPACE
     free(ws);
 #endif
+}
+
+static void se23_mpc_load_terminal(se23_mpc_workspace* ws)
+{
+    const se23_real* arg[1 + se23_terminal_cost_SZ_ARG];
+    se23_real* res[1 + se23_terminal_cost_SZ_RES];
+    int iw[SE23_MPC_CW_IW];
+    se23_real w[SE23_MPC_CW_W];
+    res[0] = ws->P;
+    arg[0] = 0;
+    se23_terminal_cost(arg, res, iw, w, 0);
+}
+
+se23_mpc_workspace* se23_mpc_create(void)
+{
+    se23_mpc_workspace* ws = se23_mpc_acquire();
+    if (ws == 0) {
+        return 0;
+    }
+    se23_mpc_load_terminal(ws);
+    se23_mpc_reset(ws);
+    return ws;
 }
 
 void se23_mpc_reset(se23_mpc_workspace* ws)
@@ -561,12 +609,7 @@ static int se23_mpc_finish(se23_mpc_info* info, int status, int qp_status, int i
         info->qp_status = qp_status;
         info->iterations = iterations;
         info->saturated = saturated;
-#ifndef SE23_NO_TIMER
-        info->solve_time_ns = se23_now_ns() - t0;
-#else
-        info->solve_time_ns = 0;
-        (void)t0;
-#endif
+        info->solve_time_ns = se23_mpc_clock_ns() - t0;
     }
     return status;
 }
@@ -580,18 +623,15 @@ int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_rea
     se23_real w[SE23_MPC_CW_W];
     se23_real xi[9];
     int k, a, status, qp_status, iterations = 0, saturated = 0;
-    long long t0 = 0;
-#ifndef SE23_NO_TIMER
-    t0 = se23_now_ns();
-#endif
+    const long long t0 = se23_mpc_clock_ns();
     if (ws == 0 || u == 0) {
         return se23_mpc_finish(info, SE23_INVALID_INPUT, -1, 0, 0, t0);
     }
 
     /* Input checks: nothing in the workspace changes on invalid input. */
-    if (state == 0 || window == 0 || !se23_mpc_finite(state, SE23_MPC_NSTATE) ||
-        (rates != 0 && !se23_mpc_finite(rates, SE23_MPC_NRATES)) ||
-        !se23_mpc_finite(window, SE23_MPC_NWINDOW) ||
+    if (state == 0 || window == 0 || !se23_mpc_all_finite(state, SE23_MPC_NSTATE) ||
+        (rates != 0 && !se23_mpc_all_finite(rates, SE23_MPC_NRATES)) ||
+        !se23_mpc_all_finite(window, SE23_MPC_NWINDOW) ||
         (ws->has_prev && (!isfinite(dt) || dt < 0 || dt > SE23_MPC_MAX_ELAPSED)) ||
         !se23_mpc_is_rotation(state + 6) || !se23_mpc_plausible(state, window)) {
         se23_mpc_fallback_input(window, u);
@@ -653,7 +693,8 @@ int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_rea
             dRw[a] = ws->dR[3 * a] * stage[16] + ws->dR[3 * a + 1] * stage[17] +
                      ws->dR[3 * a + 2] * stage[18];
         }
-        if ((qp_status == SE23_OK || qp_status == SE23_MAX_ITER) && se23_mpc_finite(ws->U, NV)) {
+        if ((qp_status == SE23_OK || qp_status == SE23_MAX_ITER) &&
+            se23_mpc_all_finite(ws->U, NV)) {
             status = qp_status;
             du = ws->U;
             for (a = 0; a < NU; ++a) {
@@ -678,7 +719,7 @@ int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_rea
         }
     }
     se23_mpc_saturate(u);
-    if (!se23_mpc_finite(u, NU)) {
+    if (!se23_mpc_all_finite(u, NU)) {
         se23_mpc_fallback_input(window, u);
         status = SE23_SOLVER_FAILED;
     }

@@ -99,22 +99,23 @@ static void se23_qp_dot4(const se23_real* a0, const se23_real* a1, const se23_re
     out[3] = s3;
 }
 
-/* 1 if every one of len entries is finite: x * 0 is 0 for finite x and NaN
- * for an infinity or a NaN, and a sum of zeros cannot overflow.  (Compile
- * without -ffast-math / -ffinite-math-only, which would fold it away.) */
-static int se23_qp_all_finite(const se23_real* a, int len)
+/* 1 if all n entries of x are finite: x * 0 is 0 for a finite x and NaN for an
+ * infinity or a NaN, and a sum of zeros cannot overflow (branch-free, four
+ * independent sums).  Compile without -ffast-math / -ffinite-math-only, which
+ * would fold it away. */
+static int se23_qp_all_finite(const se23_real* x, long n)
 {
-    const int len4 = len - len % 4;
+    const long n4 = n - n % 4;
     se23_real s0 = 0, s1 = 0, s2 = 0, s3 = 0;
-    int k;
-    for (k = 0; k < len4; k += 4) {
-        s0 += a[k] * 0;
-        s1 += a[k + 1] * 0;
-        s2 += a[k + 2] * 0;
-        s3 += a[k + 3] * 0;
+    long k;
+    for (k = 0; k < n4; k += 4) {
+        s0 += x[k] * 0;
+        s1 += x[k + 1] * 0;
+        s2 += x[k + 2] * 0;
+        s3 += x[k + 3] * 0;
     }
-    for (k = len4; k < len; ++k) {
-        s0 += a[k] * 0;
+    for (k = n4; k < n; ++k) {
+        s0 += x[k] * 0;
     }
     return ((s0 + s1) + (s2 + s3)) == 0;
 }
