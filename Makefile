@@ -66,9 +66,16 @@ flight: install
 	  test $$rc -eq 0 && $(PY) -m se23gen plot-log report/flight/fly.npz --out report/flight; \
 	  exit $$rc
 
+# ruff on the Python; clang-format (.clang-format) on the rendered C of generated/, as
+# written: the templates emit that style themselves (CasADi's se23_model.* are not ours).
 lint: install
 	$(PY) -m ruff check se23gen firmware_bridge tests
 	$(PY) -m ruff format --check se23gen firmware_bridge tests
+	@command -v clang-format >/dev/null 2>&1 || { \
+	  echo "lint: clang-format not found; it checks generated/ against .clang-format" \
+	    "(Debian: apt-get install clang-format)" >&2; exit 1; }
+	clang-format --dry-run --Werror \
+	  $(filter-out %/se23_model.c %/se23_model.h,$(wildcard generated/*/*.c generated/*/*.h))
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache report

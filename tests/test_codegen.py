@@ -429,6 +429,25 @@ def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
         _compile(path, work, [*flags, opt], sources, tmp_path)
 
 
+@pytest.mark.slow
+def test_rendered_c_is_in_the_clang_format_style_as_written(variants):
+    """The templates emit the style of .clang-format themselves (the generator runs no
+    formatter): every rendered file of every variant -- Euler and ZOH, with and without
+    the integral, N = 1 to 20 -- is already formatted (`make lint` checks generated/)."""
+    exe = shutil.which("clang-format")
+    if exe is None:
+        pytest.skip("clang-format is not installed (Debian: apt-get install clang-format)")
+    files = [
+        str(d / name) for d in _variant_dirs(variants, *VARIANTS) for name in codegen.TEMPLATES
+    ]
+    res = subprocess.run(
+        [exe, f"--style=file:{REPO / '.clang-format'}", "--dry-run", "--Werror", *files],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
+
+
 STATIC_MAIN = r"""
 #include <math.h>
 #include <stdio.h>
