@@ -80,6 +80,7 @@ __all__ = [
     "CONFIG_DIR",
     "GENERATED_FILES",
     "TEMPLATES",
+    "TEMPLATE_FILES",
     "CodegenConfig",
     "QPSettings",
     "bounds_function",
@@ -103,6 +104,9 @@ TEMPLATES = {
     "se23_lqr.c": "se23_lqr.c.j2",
     "se23_timer_posix.c": "se23_timer_posix.c.j2",
 }
+#: Every template file read: the rendered ones and the Jinja2 macro file they import
+#: (the kernels and workspace lifecycle the C files share); manifest.json hashes each.
+TEMPLATE_FILES = tuple(sorted({*TEMPLATES.values(), "se23_kernels.j2"}))
 #: CasADi-generated files.
 CASADI_FILES = ("se23_model.c", "se23_model.h")
 #: Every generated source file (manifest.json lists them with their sha256).
@@ -399,7 +403,7 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
         },
         "config": json.loads(cfg.to_json()),
         "config_sha256": cfg.sha256(),
-        "templates": {t: build.sha256_file(tdir / t) for t in sorted(set(TEMPLATES.values()))},
+        "templates": {t: build.sha256_file(tdir / t) for t in TEMPLATE_FILES},
         "files": {f: build.sha256_hex(files[f].encode()) for f in GENERATED_FILES},
         "build": build.recipe(),
     }

@@ -160,7 +160,8 @@ def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(varian
     assert manifest["config"] == json.loads(cfg.to_json())
     assert manifest["versions"]["casadi"] == ca.__version__
     assert set(manifest["versions"]) == {"se23gen", "casadi", "jinja2"}
-    assert set(manifest["templates"]) == set(codegen.TEMPLATES.values())
+    assert set(manifest["templates"]) == set(codegen.TEMPLATE_FILES)
+    assert "se23_kernels.j2" in manifest["templates"]  # the imported macro file too
     stamp = re.compile(r"\d{4}-\d{2}-\d{2}|\d{2}:\d{2}:\d{2}")
     for name in codegen.GENERATED_FILES:
         text = (d / name).read_text()
@@ -426,6 +427,25 @@ def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
     sources = MINE if files == "mine" else ["se23_qp.c"]
     for opt in ("-O0", "-O2", "-Os"):
         _compile(path, work, [*flags, opt], sources, tmp_path)
+
+
+@pytest.mark.slow
+def test_rendered_c_is_in_the_clang_format_style_as_written(variants):
+    """The templates emit the style of .clang-format themselves (the generator runs no
+    formatter): every rendered file of every variant -- Euler and ZOH, with and without
+    the integral, N = 1 to 20 -- is already formatted (`make lint` checks generated/)."""
+    exe = shutil.which("clang-format")
+    if exe is None:
+        pytest.skip("clang-format is not installed (Debian: apt-get install clang-format)")
+    files = [
+        str(d / name) for d in _variant_dirs(variants, *VARIANTS) for name in codegen.TEMPLATES
+    ]
+    res = subprocess.run(
+        [exe, f"--style=file:{REPO / '.clang-format'}", "--dry-run", "--Werror", *files],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
 
 
 STATIC_MAIN = r"""
