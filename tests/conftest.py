@@ -51,7 +51,8 @@ def have(cc: str) -> bool:
 
 
 def need_compiler(cc: str) -> str:
-    """The compiler's path; a missing one skips locally and fails in CI (.ci/run installs it)."""
+    """A build tool's path (compilers, nm, clang-format); a missing one skips locally and
+    fails in CI (.ci/run installs it)."""
     path = shutil.which(cc)
     if path is None:
         if in_ci():

@@ -434,9 +434,7 @@ def test_rendered_c_is_in_the_clang_format_style_as_written(variants):
     """The templates emit the style of .clang-format themselves (the generator runs no
     formatter): every rendered file of every variant -- Euler and ZOH, with and without
     the integral, N = 1 to 20 -- is already formatted (`make lint` checks generated/)."""
-    exe = shutil.which("clang-format")
-    if exe is None:
-        pytest.skip("clang-format is not installed (Debian: apt-get install clang-format)")
+    exe = need_compiler("clang-format")
     files = [
         str(d / name) for d in _variant_dirs(variants, *VARIANTS) for name in codegen.TEMPLATES
     ]
