@@ -23,6 +23,8 @@ TRAJECTORY_NAMES = tuple(reference.TRAJECTORIES)
 SCENARIOS = tuple(scenarios.SCENARIOS)
 BACKENDS = ("python", "c")
 #: Defaults of a named run (``run_named``, ``compare``; the CLI's sim / compare defaults).
+DEFAULT_CONTROLLER = "mpc"
+DEFAULT_SCENARIO = "paper"
 DEFAULT_TRAJECTORY = "circle"
 DEFAULT_DURATION = 30.0
 DEFAULT_SEED = 0
@@ -32,7 +34,7 @@ DEFAULT_BACKEND = "python"
 def run_named(
     controller: str,
     trajectory: str = DEFAULT_TRAJECTORY,
-    scenario="paper",
+    scenario=DEFAULT_SCENARIO,
     duration: float = DEFAULT_DURATION,
     seed: int = DEFAULT_SEED,
     backend: str = DEFAULT_BACKEND,
@@ -92,11 +94,11 @@ def _compare_one(job: tuple) -> tuple[dict, object]:
 
 
 def compare(
-    scenario: str = "paper",
-    trajectory: str = "circle",
-    duration: float = 30.0,
-    seed: int = 0,
-    backend: str = "python",
+    scenario: str = DEFAULT_SCENARIO,
+    trajectory: str = DEFAULT_TRAJECTORY,
+    duration: float = DEFAULT_DURATION,
+    seed: int = DEFAULT_SEED,
+    backend: str = DEFAULT_BACKEND,
     controllers=COMPARED,
     workers: int | None = None,
 ):

@@ -18,18 +18,18 @@ _PLOTS_HELP = "write figures and report.md here"
 
 
 def add_commands(sub) -> None:
-    from se23gen import montecarlo
+    from se23gen import montecarlo, runs
     from se23gen.runs import SCENARIOS
 
     sp = sub.add_parser("sim", help="fly one controller in the simulator")
     _add_run_options(sp)
-    sp.add_argument("--scenario", choices=SCENARIOS, default="paper")
+    sp.add_argument("--scenario", choices=SCENARIOS, default=runs.DEFAULT_SCENARIO)
     sp.add_argument("--plots", metavar="DIR", help=_PLOTS_HELP)
     sp.set_defaults(func=cmd_sim)
 
     sp = sub.add_parser("compare", help="fly every controller on one scenario; table + plots")
     _add_run_options(sp, controller=False)
-    sp.add_argument("--scenario", choices=SCENARIOS, default="paper")
+    sp.add_argument("--scenario", choices=SCENARIOS, default=runs.DEFAULT_SCENARIO)
     sp.add_argument("--plots", metavar="DIR", help=_PLOTS_HELP)
     sp.add_argument("--workers", type=int, default=None, help=_WORKERS_HELP)
     sp.set_defaults(func=cmd_compare)
@@ -54,7 +54,7 @@ def _add_run_options(sp, controller: bool = True) -> None:
     from se23gen import runs
 
     if controller:
-        sp.add_argument("--controller", choices=runs.CONTROLLERS, default="mpc")
+        sp.add_argument("--controller", choices=runs.CONTROLLERS, default=runs.DEFAULT_CONTROLLER)
     sp.add_argument("--trajectory", choices=runs.TRAJECTORY_NAMES, default=runs.DEFAULT_TRAJECTORY)
     sp.add_argument(
         "--duration",
