@@ -232,13 +232,28 @@ def test_lemniscate_and_helix_shapes():
 
 
 def test_trajectories_registry_and_defaults():
-    assert set(TRAJECTORIES) == {"hover", "circle", "lemniscate", "helix"}
+    slow = {"hover", "circle", "lemniscate", "helix"}
+    assert set(TRAJECTORIES) == slow | {"circle-fast", "lemniscate-fast"}
     for name, make in TRAJECTORIES.items():
         ref = make()
         assert ref.name == name
         assert ref.drag_aware is False
-        assert ref.duration == 30.0
+        assert ref.duration == (30.0 if name in slow else {"circle-fast": 2.0}.get(name, 5.5))
         assert np.all(np.isfinite(ref.stages(np.linspace(0, ref.duration, 7))))
+
+
+@pytest.mark.parametrize("name", ["circle-fast", "lemniscate-fast"])
+def test_the_aggressive_trajectories_need_70_percent_thrust_and_35_degrees_of_tilt(name):
+    """The flights the preview MPC is compared on: the reference itself asks for at
+    least 70 % of thrust_max and 35 deg of tilt (and stays inside rate_max, which
+    the construction checks), for the default vehicle and a 5 % heavier one."""
+    for params in (QuadrotorParams(), QuadrotorParams(mass=1.05)):
+        ref = TRAJECTORIES[name](params=params)
+        S = ref.stages(np.linspace(0.0, ref.duration, 4001))
+        assert S[:, 15].max() >= 0.70 * params.thrust_max
+        tilt = np.degrees(np.arccos(np.clip(S[:, 14], -1.0, 1.0)))  # R_33
+        assert tilt.max() >= 35.0
+        assert np.all(np.abs(S[:, 16:19]) <= np.asarray(params.rate_max) + 1e-9)
 
 
 def test_stages_window_function_and_expressions_agree():

@@ -56,13 +56,23 @@ The package, one room per job behind this face (every name is imported from
   stages, windows, the feasibility check) and :class:`RefSample`;
 * ``_flatness`` -- the flatness map above, symbolically;
 * ``_named`` -- :func:`hover`, :func:`circle`, :func:`lemniscate`,
-  :func:`helix`, the registry :data:`TRAJECTORIES` and :func:`named`;
+  :func:`helix`, the aggressive :func:`circle_fast` and :func:`lemniscate_fast`,
+  the registry :data:`TRAJECTORIES` and :func:`named`;
 * ``_minimum_snap`` and ``_waypoints`` -- :func:`minimum_snap_coefficients`,
   :func:`snap_cost` and :func:`waypoints`.
 """
 
 from se23gen.reference._minimum_snap import minimum_snap_coefficients, snap_cost
-from se23gen.reference._named import TRAJECTORIES, circle, helix, hover, lemniscate, named
+from se23gen.reference._named import (
+    TRAJECTORIES,
+    circle,
+    circle_fast,
+    helix,
+    hover,
+    lemniscate,
+    lemniscate_fast,
+    named,
+)
 from se23gen.reference._trajectory import CHECK_SAMPLES, OUTPUTS, STAGE_SIZE, Reference, RefSample
 from se23gen.reference._waypoints import waypoints
 
@@ -74,9 +84,11 @@ __all__ = [
     "RefSample",
     "Reference",
     "circle",
+    "circle_fast",
     "helix",
     "hover",
     "lemniscate",
+    "lemniscate_fast",
     "minimum_snap_coefficients",
     "named",
     "snap_cost",

@@ -20,7 +20,16 @@ from se23gen.exceptions import TrajectoryError
 from se23gen.model import QuadrotorParams
 from se23gen.reference._trajectory import Reference
 
-__all__ = ["TRAJECTORIES", "circle", "helix", "hover", "lemniscate", "named"]
+__all__ = [
+    "TRAJECTORIES",
+    "circle",
+    "circle_fast",
+    "helix",
+    "hover",
+    "lemniscate",
+    "lemniscate_fast",
+    "named",
+]
 
 
 def _yaw_mode(field: str, yaw: Any, modes: tuple[str, ...]):
@@ -158,23 +167,27 @@ def lemniscate(
 
     ``yaw``: "constant" (0) or a constant angle in rad.  Duration: one period.
     """
-    a = validate.positive("lemniscate.half_width", half_width, unit="m", error=TrajectoryError)
-    T = validate.positive("lemniscate.period", period, unit="s", error=TrajectoryError)
-    h = validate.number("lemniscate.height", height, unit="m", error=TrajectoryError)
-    c = np.array(validate.vector("lemniscate.center", center, 2, unit="m", error=TrajectoryError))
-    psi0 = _yaw_mode("lemniscate.yaw", yaw, ())
+    return _figure_eight("lemniscate", half_width, period, height, center, yaw, params, drag_aware)
+
+
+def _figure_eight(kind, half_width, period, height, center, yaw, params, drag_aware):
+    a = validate.positive(f"{kind}.half_width", half_width, unit="m", error=TrajectoryError)
+    T = validate.positive(f"{kind}.period", period, unit="s", error=TrajectoryError)
+    h = validate.number(f"{kind}.height", height, unit="m", error=TrajectoryError)
+    c = np.array(validate.vector(f"{kind}.center", center, 2, unit="m", error=TrajectoryError))
+    psi0 = _yaw_mode(f"{kind}.yaw", yaw, ())
     t = ca.SX.sym("t")
     th = 2.0 * math.pi * t / T
     p = ca.vertcat(c[0] + a * ca.sin(th), c[1] + 0.5 * a * ca.sin(2.0 * th), h + 0.0 * t)
     return Reference.from_flat_outputs(
-        "lemniscate",
+        kind,
         t,
         p,
         ca.SX(psi0),
         duration=T,
         params=params,
         drag_aware=drag_aware,
-        field="lemniscate.period",
+        field=f"{kind}.period",
         field_value=T,
     )
 
@@ -212,7 +225,38 @@ def helix(
 
 
 #: Named periodic / stationary trajectories with keyword-only configuration; the one registry.
-TRAJECTORIES = {"hover": hover, "circle": circle, "lemniscate": lemniscate, "helix": helix}
+def circle_fast(*, params: QuadrotorParams | None = None, drag_aware: bool = False) -> Reference:
+    """The aggressive circle: radius 1.5 m in 2.0 s (4.7 m/s), heading along the path.
+
+    With the default vehicle (1 kg, thrust_max 24 N): 14.8 m/s^2 of centripetal
+    acceleration, f_r = 17.8 N (74 % of thrust_max), 56.5 deg of tilt, body rates
+    up to (0, 2.62, 1.74) rad/s (the rate_max check passes with 32 % to spare)."""
+    return _circular(
+        "circle-fast", 1.5, 2.0, 1.0, (0.0, 0.0), 0.0, "tangent",
+        climb_rate=None, duration=None, params=params, drag_aware=drag_aware,
+    )  # fmt: skip
+
+
+def lemniscate_fast(
+    *, params: QuadrotorParams | None = None, drag_aware: bool = False
+) -> Reference:
+    """The aggressive figure-8: half-width 5 m in 5.5 s (up to 8.1 m/s), constant yaw.
+
+    With the default vehicle: f_r up to 17.1 N (71 % of thrust_max), 54.7 deg of
+    tilt, roll rate up to 3.04 rad/s (79 % of rate_max) at the crossing."""
+    return _figure_eight(
+        "lemniscate-fast", 5.0, 5.5, 1.0, (0.0, 0.0), "constant", params, drag_aware
+    )
+
+
+TRAJECTORIES = {
+    "hover": hover,
+    "circle": circle,
+    "lemniscate": lemniscate,
+    "helix": helix,
+    "circle-fast": circle_fast,
+    "lemniscate-fast": lemniscate_fast,
+}
 #: The named trajectories whose length is set by the run (the others are periodic).
 _TAKES_DURATION = ("hover", "helix")
 
