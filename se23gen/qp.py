@@ -70,8 +70,12 @@ Warm start: the workspace keeps the last working set and solution;
 :func:`shift` moves both one MPC stage ahead (dropping the first stage,
 repeating the last), and the next solve starts from W = that set and x = the
 stored solution clipped to the new box (bounds of W exactly on the box).  A
-cold start (:func:`init_state`, or ``ws_state=None``) starts from W = {} and
-x = clip(0, lb, ub).  Variables with lb == ub are always in W.
+cold start (:func:`init_state`, or ``ws_state=None``) starts from x = clip(0,
+lb, ub).  A variable that starts on a bound (clipped, or exactly there) starts
+in W at it, so its multiplier decides whether it leaves: left free, a Newton
+step pushing it outward would meet the bound with a zero step and hold it (a
+cold start on a vertex of the box held every bound and returned OK with a
+wrong-signed multiplier).  Variables with lb == ub are always in W.
 
 Statuses are the C codes (``se23_types.h``): OK = 0, MAX_ITER = 1,
 INVALID_INPUT = 2 (a non-finite entry, lb > ub, a wrong shape, max_iter < 0),
@@ -421,7 +425,8 @@ def solve(
 
 def _start(ws: WorkspaceState, lb: np.ndarray, ub: np.ndarray):
     """(state, x) to start from: the (shifted) working set and solution when warm, the
-    bounds of W exactly on the box, the rest clipped; fixed variables (lb == ub) in W."""
+    bounds of W exactly on the box, the rest clipped (a clipped one, or one exactly on a
+    bound, joins W there); fixed variables (lb == ub) in W."""
     n = lb.size
     state = np.zeros(n, dtype=np.int8)
     x = np.empty(n)
@@ -438,7 +443,14 @@ def _start(ws: WorkspaceState, lb: np.ndarray, ub: np.ndarray):
             u0 = float(ws.U[i]) if ws.warm else 0.0
             if not np.isfinite(u0):
                 u0 = 0.0
-            x[i] = lb[i] if u0 < lb[i] else (ub[i] if u0 > ub[i] else u0)
+            # a free variable that starts on a bound starts in W there: its multiplier,
+            # not a zero-length step that would hold it, decides whether it leaves
+            if u0 <= lb[i]:
+                x[i], state[i] = lb[i], -1
+            elif u0 >= ub[i]:
+                x[i], state[i] = ub[i], 1
+            else:
+                x[i] = u0
     return state, x
 
 

@@ -545,14 +545,10 @@ def test_float_and_clang_builds_solve(build):
         assert it == qp.solve(H, g, lb, ub)[2]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known bug (found by the OCP solver's comparison): from a cold start whose "
-    "clip(0) lies on bounds, bounds held by a zero-length step skip the final multiplier "
-    "test and OK is returned with a wrong-signed multiplier; to be fixed in the twin and "
-    "templates/se23_qp.c.j2 together",
-)
 def test_cold_start_on_bounds_is_certified_by_the_kkt_conditions():
+    """A cold start on a vertex of the box: three zero steps hold every bound, and the
+    held bounds' multipliers are tested before OK (found by the OCP solver's comparison:
+    OK used to come back with a wrong-signed multiplier)."""
     H = np.array(
         [
             [4.9282834, 4.23765658, -0.9618873],

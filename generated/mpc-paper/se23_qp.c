@@ -363,7 +363,9 @@ int se23_qp_solve(se23_qp_workspace* ws, const se23_real* H, const se23_real* g,
     p = ws->p;
     state = ws->state;
 
-    /* starting point: the (shifted) working set and solution when warm */
+    /* starting point: the (shifted) working set and solution when warm; a free
+     * variable that starts on a bound starts in W there (its multiplier, not a
+     * zero-length step, decides whether it leaves) */
     for (i = 0; i < n; ++i) {
         int st = 0;
         if (ws->warm) {
@@ -382,7 +384,15 @@ int se23_qp_solve(se23_qp_workspace* ws, const se23_real* H, const se23_real* g,
             if (!se23_qp_finite(u0)) {
                 u0 = 0;
             }
-            x[i] = u0 < lb[i] ? lb[i] : (u0 > ub[i] ? ub[i] : u0);
+            if (u0 <= lb[i]) {
+                x[i] = lb[i];
+                state[i] = -1;
+            } else if (u0 >= ub[i]) {
+                x[i] = ub[i];
+                state[i] = 1;
+            } else {
+                x[i] = u0;
+            }
         }
     }
     for (i = 0; i < n; ++i) {
