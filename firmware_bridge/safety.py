@@ -143,7 +143,9 @@ class PoseValidator:
     clock_pause_s: float = 0.3
     _lat: deque = field(default_factory=deque)  # (t_rx, t_rx - t_src), latencies increasing
 
-    def _reject(self, reason: str) -> tuple[bool, str]:
+    def reject(self, reason: str) -> tuple[bool, str]:
+        """Count a rejection by ``reason`` (also for checks made before a sample exists:
+        an unsupported frame, a handler error); returns ``(False, reason)``."""
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         return False, reason
 
@@ -153,7 +155,7 @@ class PoseValidator:
         On acceptance ``s.t_valid`` is set and the sample becomes ``last``.
         """
         if tuple(s.source) != tuple(self.source):
-            return self._reject("foreign_source")
+            return self.reject("foreign_source")
         try:
             vals = [s.t_src, s.q_norm, *s.p.ravel(), *s.R.ravel()]
             if s.v is not None:
@@ -161,23 +163,23 @@ class PoseValidator:
             if s.w is not None:
                 vals += list(s.w)
             if not all(math.isfinite(float(v)) for v in vals):
-                return self._reject("non_finite")
+                return self.reject("non_finite")
         except (TypeError, ValueError):
-            return self._reject("non_finite")
+            return self.reject("non_finite")
         if abs(s.q_norm - 1.0) > self.quat_tol:
-            return self._reject("quat_not_unit")
+            return self.reject("quat_not_unit")
         if float(np.max(np.abs(s.p))) > self.pos_max_m:
-            return self._reject("out_of_range")
+            return self.reject("out_of_range")
         if s.v is not None and float(np.max(np.abs(s.v))) > self.vel_max_mps:
-            return self._reject("out_of_range")
+            return self.reject("out_of_range")
         if s.w is not None and float(np.max(np.abs(s.w))) > self.rate_max_rps:
-            return self._reject("out_of_range")
+            return self.reject("out_of_range")
         last = self.last
         if last is not None:
             if s.t_src <= last.t_src:
-                return self._reject("out_of_order")
+                return self.reject("out_of_order")
             if np.array_equal(s.p, last.p) and np.array_equal(s.R, last.R):
-                return self._reject("stuck")
+                return self.reject("stuck")
         # latency relative to the fastest recent sample: the validity time on our clock
         lat = s.t_rx - s.t_src
         window = self._lat
@@ -192,10 +194,10 @@ class PoseValidator:
             back = t_pred - t_valid
             p_at = p_pred - v_pred * back if abs(back) < 1.0 else p_pred
             if float(np.linalg.norm(s.p - p_at)) > self.jump_m:
-                return self._reject("position_jump")
+                return self.reject("position_jump")
             c = 0.5 * (float(np.trace(R_pred.T @ s.R)) - 1.0)
             if math.degrees(math.acos(max(-1.0, min(1.0, c)))) > self.jump_deg:
-                return self._reject("attitude_jump")
+                return self.reject("attitude_jump")
         while window and window[-1][1] >= lat:  # a sliding-window minimum (monotonic deque)
             window.pop()
         window.append((s.t_rx, lat))
