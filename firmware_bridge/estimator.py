@@ -44,7 +44,7 @@ class StateEstimator:
 
     def __init__(self, params, max_step: float, vel_alpha: float) -> None:
         # (imported here: se23gen.lie loads CasADi, which importing the bridge should not)
-        from se23gen.sim.sensors import rodrigues as so3_exp  # TEMP: bit-identical step
+        from se23gen.lie import so3_exp
 
         self._so3_exp = so3_exp
         self.m = float(params.mass)
