@@ -83,9 +83,11 @@ POSE_SAMPLES_TO_PLAN = 5
 PARAM_RETRY_S = 0.3
 #: Arming (disarming) is asked again every this many seconds, up to this many times.
 ARM_RETRY_S, ARM_MAX_REQUESTS, DISARM_MAX_REQUESTS = 0.5, 3, 5
-#: Idle on the ground this long (s) after touchdown before disarming; a vehicle
-#: handed over must stay disarmed this long before the companion is done.
-SETTLE_S = 0.5
+#: Idle on the ground this long (s) after touchdown before disarming.
+TOUCHDOWN_IDLE_S = 0.5
+#: A vehicle handed over (or stopped) must have been left this long (s), and be
+#: disarmed, before the companion is done with it.
+HANDS_OFF_MIN_S = 0.5
 
 
 class Engagement:
@@ -113,7 +115,7 @@ class Engagement:
         self.stop_requests = 0
         self.t_next_param = -math.inf
         self.thrust_map: mio.ThrustMap | None = None
-        self._handlers = {
+        self.handlers = {  # state -> handler(now) -> CycleOutput
             CONNECT: self._connect,
             PARAMS: self._params,
             WAIT_POSE: self._wait_pose,
@@ -134,7 +136,7 @@ class Engagement:
     def step(self, now: float, staleness: int) -> CycleOutput:
         """This cycle's handler, with the pose's staleness level."""
         self.staleness = staleness
-        handler = self._handlers.get(self.state)
+        handler = self.handlers.get(self.state)
         return handler(now) if handler is not None else CycleOutput()
 
     # ---- transitions --------------------------------------------------------------------
@@ -170,13 +172,18 @@ class Engagement:
         if self.flight.land_now(now):
             self.say("stop requested: landing")
 
-    def _override(self, now: float) -> None:
+    def _taken_over(self, now: float) -> bool:
+        """Someone else (the pilot, the autopilot's own failsafe) took the vehicle out of
+        OFFBOARD / GUIDED: stop commanding, and never ask for the mode again."""
+        if self.autopilot.in_offboard():
+            return False
         if self.state == FAILSAFE_LAND:
             self.exit_reason += "; handed over to the autopilot"
             self.set_state(OVERRIDE, now, "autopilot took over; no longer commanding")
-            return
-        self.exit_reason = "vehicle taken out of OFFBOARD/GUIDED by someone else"
-        self.set_state(OVERRIDE, now, self.exit_reason + "; no longer commanding")
+        else:
+            self.exit_reason = "vehicle taken out of OFFBOARD/GUIDED by someone else"
+            self.set_state(OVERRIDE, now, self.exit_reason + "; no longer commanding")
+        return True
 
     def _enter_failsafe_land(self, now: float, why: str) -> None:
         if self.state != FAILSAFE_LAND:
@@ -303,12 +310,9 @@ class Engagement:
         return CycleOutput(u=idle())
 
     def _arming(self, now: float) -> CycleOutput:
-        if self._pose_lost(now):
+        if self._pose_lost(now) or self._taken_over(now):
             return CycleOutput()
         ap = self.autopilot
-        if not ap.in_offboard():
-            self._override(now)
-            return CycleOutput()
         if ap.armed:
             self.flight.t_mission0 = now
             self.set_state(FLYING, now, "armed; taking off")
@@ -322,8 +326,7 @@ class Engagement:
     # ---- in the air, and after ----------------------------------------------------------
 
     def _flying(self, now: float) -> CycleOutput:
-        if not self.autopilot.in_offboard():
-            self._override(now)
+        if self._taken_over(now):
             return CycleOutput()
         out = self.flight.step(now, self.staleness)
         if out.land:
@@ -334,8 +337,7 @@ class Engagement:
         return out
 
     def _failsafe_land(self, now: float) -> CycleOutput:
-        if not self.autopilot.in_offboard():
-            self._override(now)
+        if self._taken_over(now):
             return CycleOutput()
         return CycleOutput(u=self._failsafe_setpoint(now))
 
@@ -352,10 +354,9 @@ class Engagement:
         return self.flight.descending_level()
 
     def _touchdown(self, now: float) -> CycleOutput:
-        if not self.autopilot.in_offboard():
-            self._override(now)
+        if self._taken_over(now):
             return CycleOutput()
-        if now - self.t_state > SETTLE_S:
+        if now - self.t_state > TOUCHDOWN_IDLE_S:
             self.autopilot.disarm()
             self.set_state(DISARMING, now, "landed; disarming")
         return CycleOutput(u=idle())
@@ -377,7 +378,7 @@ class Engagement:
 
     def _hands_off(self, now: float) -> CycleOutput:
         """OVERRIDE / STOPPED: no longer commanding; done once the vehicle is disarmed."""
-        if not self.autopilot.armed and now - self.t_state > SETTLE_S:
+        if not self.autopilot.armed and now - self.t_state > HANDS_OFF_MIN_S:
             self.exit_reason = self.exit_reason or "vehicle disarmed"
             self.set_state(DONE, now)
         elif now - self.t_state > self.cfg.override_wait_s:

@@ -169,8 +169,8 @@ class Flight:
             if out.touchdown:
                 out.u = idle()
                 return out
-            if on_ground:
-                u = np.array([0.0, 0.0, 0.0, 0.0])
+            if on_ground:  # resting on the ground, touchdown not yet confirmed: idle
+                u = idle()
         out.u = u
         return out
 
