@@ -25,6 +25,7 @@ its axis from the symmetric part of R (the antisymmetric part vanishes there).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import casadi as ca
@@ -317,6 +318,52 @@ def so3_exp(w: Array) -> Array:
     return o.eye(3, w) + a * W + b * (W @ W)
 
 
+def so3_exp_fast(d) -> np.ndarray:
+    """:func:`so3_exp` of one numpy (3,) vector in plain scalar arithmetic (~10 us, not ~80).
+
+    The same Rodrigues formula, ``I + a W + b W^2`` with ``a = sin t / t`` and
+    ``b = (1 - cos t) / t^2``, on Python floats, with a three-term series below
+    ``t^2 = 1e-8``.  It agrees with :func:`so3_exp` to round-off (~1e-16), not
+    bit for bit; the simulator's and the SITL's attitude noise (and so their
+    pinned figures) are drawn through this one.  numpy only.
+    """
+    x, y, z = float(d[0]), float(d[1]), float(d[2])
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:
+        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        t = math.sqrt(t2)
+        a = math.sin(t) / t
+        b = (1.0 - math.cos(t)) / t2
+    W = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + a * W + b * (W @ W)
+
+
+def so3_from_yaw(yaw: Array) -> Array:
+    """The rotation by ``yaw`` about z: ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``.
+
+    numpy (a float: ``math.cos`` / ``math.sin``) or CasADi (a scalar expression).
+    """
+    if _is_casadi(yaw):
+        c, s = ca.cos(yaw), ca.sin(yaw)
+        return ca.vertcat(ca.horzcat(c, -s, 0.0), ca.horzcat(s, c, 0.0), ca.horzcat(0.0, 0.0, 1.0))
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def so3_yaw(R: Array) -> Array:
+    """Yaw of R, ``atan2(R[1, 0], R[0, 0])``: the heading of the body x axis in the world.
+
+    numpy: a (3, 3) matrix or its row-major 9-vector, returns a float;
+    CasADi: a 3x3 expression.  ``so3_yaw(so3_from_yaw(psi)) = psi`` for psi in (-pi, pi].
+    """
+    if _is_casadi(R):
+        return ca.atan2(R[1, 0], R[0, 0])
+    R = np.asarray(R, dtype=float).reshape(3, 3)
+    return math.atan2(R[1, 0], R[0, 0])
+
+
 def so3_log(R: Array) -> Array:
     """The rotation vector w with so3_exp(w) = R, |w| in [0, pi].
 
@@ -590,6 +637,8 @@ __all__ = [
     "se23_vee",
     "skew",
     "so3_exp",
+    "so3_exp_fast",
+    "so3_from_yaw",
     "so3_hat",
     "so3_left_jacobian",
     "so3_left_jacobian_inv",
@@ -597,5 +646,6 @@ __all__ = [
     "so3_right_jacobian",
     "so3_right_jacobian_inv",
     "so3_vee",
+    "so3_yaw",
     "vee",
 ]

@@ -5,7 +5,11 @@
 * :mod:`~se23gen.sim.scenarios`: validated, JSON-serialisable scenarios
   (:func:`paper`, :func:`realistic`, :func:`montecarlo_sample`);
 * :mod:`~se23gen.sim.sensors`: the measurement model (motion capture, velocity
-  estimator, gyro);
+  estimator, gyro, accelerometer) and its two noise sources (drawn up front /
+  on demand);
+* :mod:`~se23gen.sim.vehicle`: the one simulated vehicle, free of MAVLink
+  (plant, actuation delay, saturation, gust, optional ground, sensors), flown
+  by :func:`simulate` and wrapped by the SITL (``firmware_bridge/sitl``);
 * :mod:`~se23gen.sim.runner`: :func:`simulate` and :class:`SimResult` with its
   per-run :meth:`~SimResult.metrics`.
 
@@ -37,14 +41,19 @@ from se23gen.sim.scenarios import (
     realistic,
 )
 from se23gen.sim.sensors import Sensor
+from se23gen.sim.vehicle import DelayLine, Gust, Touch, Vehicle
 
 __all__ = [
     "DIVERGENCE_POS_ERR_M",
+    "DelayLine",
+    "Gust",
     "METRIC_FIELDS",
     "PlantStepper",
     "Scenario",
     "Sensor",
     "SimResult",
+    "Touch",
+    "Vehicle",
     "WindowSampler",
     "attitude_error_deg",
     "default_substeps",

@@ -1,10 +1,11 @@
-"""The simulated vehicle: the full plant integrated over one control period by a fused RK4 step.
+"""The simulated plant: the full plant integrated over one control period by a fused RK4 step.
 
 The plant is :func:`se23gen.model.plant_expr` (docs/CONVENTIONS.md "Models"): the
 control model with rotor drag D, the rotational dynamics
 ``J w' = tau - w x J w - E v_b - F w`` and the vehicle's body-rate loop of time
 constant ``params.rate_time_constant``, plus an external world-frame force
-``f_ext`` (a gust).  There is no ground here; contact belongs to the SITL.
+``f_ext`` (a gust).  There is no ground here; contact belongs to the vehicle
+(:mod:`se23gen.sim.vehicle`, the SITL's).
 
 :func:`make_stepper` unrolls ``substeps`` classical RK4 steps of that plant
 over one control period ``dt`` (inputs held constant, zero-order hold) into a

@@ -2,22 +2,26 @@
 
 :func:`simulate` runs the loop at the scenario's control period dt::
 
-    measure -> controller.step(t, measured_state, window) -> delay FIFO -> saturate -> plant
+    measure -> controller.step(t, measured_state, window) -> vehicle (delay, saturate, plant)
 
 * the window is ``ref.window(t, controller.n_stages, controller.window_step)``,
   evaluated each step from the reference's vectorised stage Function (the same
   mapped Function ``Reference.window`` uses, through a pre-bound
   ``Function.buffer``: identical numbers, ~5 us for 11 stages instead of ~45 us);
   a fresh copy goes to the controller every step;
-* the measurement is :class:`se23gen.sim.sensors.Sensor`'s (pose at the pose
-  rate, held; velocity estimator; gyro);
-* the delay FIFO holds ``delay_steps`` commands and starts full of the initial
-  reference input (f_r, w_r);
-* the vehicle saturates what it receives to its own limits (thrust in
+* the vehicle is :class:`se23gen.sim.vehicle.Vehicle` without a ground: its
+  measurement (:class:`se23gen.sim.sensors.Sensor`: pose at the pose rate,
+  held; velocity estimator; gyro; noise drawn up front from the seed), its
+  delay line of ``delay_steps`` commands, started full of the initial
+  reference input (f_r, w_r), its saturation to its own limits (thrust in
   [thrust_min, thrust_max], |w_i| <= rate_max; the commanded u is recorded
-  unsaturated, and ``bound_violations`` counts commands outside the limits);
-* the plant is one fused RK4 Function call per period
-  (:class:`se23gen.sim.plant.PlantStepper`), with the gust as f_ext.
+  unsaturated, and ``bound_violations`` counts commands outside the limits),
+  and the plant, one fused RK4 Function call per period with the scenario's
+  gust as f_ext.
+
+The parts: :func:`_check_run` (the arguments), :class:`_Phases` (hover, then
+tracking), :class:`_Records` (the per-step arrays), :func:`_fly` (the loop)
+and :func:`_end_diverged` (the last state's check).
 
 Hover phase.  With ``scenario.hover_start_s > 0`` the run begins with
 ``hover_steps`` steps of ``hover_controller`` on a hover reference at the
@@ -49,11 +53,10 @@ import numpy as np
 from se23gen import reference as reference_mod
 from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
-from se23gen.model import NX_PLANT, QuadrotorParams
+from se23gen.model import NX_PLANT
 from se23gen.reference import STAGE_SIZE, Reference
-from se23gen.sim.plant import PlantStepper
 from se23gen.sim.scenarios import Scenario
-from se23gen.sim.sensors import Sensor
+from se23gen.sim.vehicle import Gust, Vehicle
 
 __all__ = [
     "DIVERGENCE_POS_ERR_M",
@@ -276,6 +279,154 @@ def _initial_state(stage: np.ndarray, sc: Scenario) -> np.ndarray:
     return x
 
 
+def _check_run(controller, ref, scenario, duration, seed, hover_controller) -> tuple:
+    """(duration, tracking steps, hover steps) of a valid run, else ConfigError."""
+    _check_controller("simulate.controller", controller)
+    if not isinstance(ref, Reference):
+        raise ConfigError("simulate.ref", "a se23gen.reference.Reference", type(ref).__name__)
+    if not isinstance(scenario, Scenario):
+        raise ConfigError("simulate.scenario", "a se23gen.sim.Scenario", type(scenario).__name__)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError("simulate.seed", "an integer >= 0 (every run is seeded)", seed)
+    dt = scenario.dt
+    try:
+        dur = float(duration)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError("simulate.duration", "a finite duration >= dt (s)", duration) from exc
+    if not (math.isfinite(dur) and dur >= dt * (1 - 1e-9)):
+        raise ConfigError("simulate.duration", f"a finite duration >= dt = {dt:g} s", duration)
+    n_hover = scenario.hover_steps
+    if n_hover > 0:
+        if hover_controller is None:
+            raise ConfigError(
+                "simulate.hover_controller",
+                "a controller (e.g. the PIV take-off controller) when scenario.hover_start_s > 0",
+                None,
+            )
+        _check_controller("simulate.hover_controller", hover_controller)
+    return dur, max(1, int(round(dur / dt))), n_hover
+
+
+def _sampler(ref: Reference, controller) -> WindowSampler:
+    return WindowSampler(ref, controller.n_stages, controller.window_step)
+
+
+class _Phases:
+    """Who flies when: ``n_hover`` steps of the hover controller, then the controller under test.
+
+    Each phase is a (controller, :class:`WindowSampler`) pair; ``first_stage``
+    is the first reference stage flown (the run's initial state and the delay
+    line's fill).  The phase flown first is reset here, the tracking one when
+    it takes over (:meth:`switch`).
+    """
+
+    def __init__(self, controller, ref: Reference, scenario: Scenario, hover_controller, n_hover):
+        self.n_hover = n_hover
+        self.tracking = (controller, _sampler(ref, controller))
+        if n_hover > 0:
+            s0 = ref.sample(0.0)
+            hover_ref = reference_mod.hover(
+                position=s0.p,
+                yaw=s0.psi,
+                duration=max(scenario.hover_start_s, 1.0),
+                params=ref.params,
+                drag_aware=ref.drag_aware,
+            )
+            self.hover = (hover_controller, _sampler(hover_ref, hover_controller))
+        else:
+            self.hover = None
+        ctrl, sample = self.first()
+        self.first_stage = sample(0.0)[0]
+        ctrl.reset()
+
+    def first(self):
+        return self.tracking if self.hover is None else self.hover
+
+    def switch(self):
+        """The end of the hover phase: the controller under test, reset."""
+        self.tracking[0].reset()
+        return self.tracking
+
+
+class _Records:
+    """The per-step arrays of :class:`SimResult`, n rows."""
+
+    def __init__(self, n: int, n_hover: int, f_ext: np.ndarray) -> None:
+        self.t = np.empty(n)
+        self.state = np.empty((n, NX_PLANT))
+        self.ref = np.empty((n, STAGE_SIZE))
+        self.u = np.empty((n, 4))
+        self.u_applied = np.empty((n, 4))
+        self.f_ext = f_ext
+        self.measured = np.empty((n, NX_PLANT))
+        self.status = np.empty(n, dtype=np.int64)
+        self.solve_time_s = np.empty(n)
+        self.iterations = np.empty(n, dtype=np.int64)
+        self.step_time_s = np.empty(n)
+        self.tracking = np.zeros(n, dtype=bool)
+        self.tracking[n_hover:] = True
+
+    def no_step(self, i: int) -> None:
+        """Row i ran no controller (the diverged last row)."""
+        self.measured[i] = np.nan
+        self.u[i] = np.nan
+        self.u_applied[i] = np.nan
+        self.status[i] = STATUS_NOT_RUN
+        self.solve_time_s[i] = 0.0
+        self.iterations[i] = 0
+        self.step_time_s[i] = 0.0
+
+    def rows(self, n: int) -> dict:
+        """The first n rows of every array, as :class:`SimResult` keywords."""
+        return {k: v[:n] for k, v in vars(self).items()}
+
+
+def _fly(phases: _Phases, vehicle: Vehicle, rec: _Records, n_total: int) -> int | None:
+    """The loop (module docstring); returns the diverged row, or None when all ran."""
+    n_hover = phases.n_hover
+    dt = vehicle.dt
+    x = vehicle.x
+    lim = DIVERGENCE_POS_ERR_M**2
+    isfinite = math.isfinite
+    perf = time.perf_counter
+    ctrl, sample = phases.first()
+    for i in range(n_total):
+        if i == n_hover and n_hover > 0:
+            ctrl, sample = phases.switch()
+        k = i - n_hover
+        t = k * dt
+        t_ctrl = t if k >= 0 else i * dt
+        window = sample(t_ctrl)
+        stage = window[0]
+        rec.t[i] = t
+        rec.state[i] = x
+        rec.ref[i] = stage
+        e0 = x[0] - stage[0]
+        e1 = x[1] - stage[1]
+        e2 = x[2] - stage[2]
+        if not (isfinite(x.sum()) and e0 * e0 + e1 * e1 + e2 * e2 <= lim):
+            rec.no_step(i)
+            return i
+        meas = vehicle.measure(i, rec.measured[i])
+        w0 = perf()
+        u, info = ctrl.step(t_ctrl, meas, window)
+        rec.step_time_s[i] = perf() - w0
+        rec.u[i] = u
+        rec.status[i] = int(info.status)
+        rec.solve_time_s[i] = info.solve_time_s
+        rec.iterations[i] = info.iterations
+        rec.u_applied[i] = vehicle.actuate(rec.u[i])
+        vehicle.step()
+    return None
+
+
+def _end_diverged(final: np.ndarray, end_stage: np.ndarray) -> bool:
+    """The state after the last step is non-finite or beyond the divergence bound."""
+    if not math.isfinite(final.sum()):
+        return True
+    return float(np.sum((final[0:3] - end_stage[0:3]) ** 2)) > DIVERGENCE_POS_ERR_M**2
+
+
 def simulate(
     controller,
     ref: Reference,
@@ -296,178 +447,38 @@ def simulate(
     ``ref.name``) label the metrics; ``substeps`` is passed to the plant stepper
     (default: :func:`se23gen.sim.plant.default_substeps`).
     """
-    _check_controller("simulate.controller", controller)
-    if not isinstance(ref, Reference):
-        raise ConfigError("simulate.ref", "a se23gen.reference.Reference", type(ref).__name__)
-    if not isinstance(scenario, Scenario):
-        raise ConfigError("simulate.scenario", "a se23gen.sim.Scenario", type(scenario).__name__)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError("simulate.seed", "an integer >= 0 (every run is seeded)", seed)
-    dt = scenario.dt
-    try:
-        dur = float(duration)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError("simulate.duration", "a finite duration >= dt (s)", duration) from exc
-    if not (math.isfinite(dur) and dur >= dt * (1 - 1e-9)):
-        raise ConfigError("simulate.duration", f"a finite duration >= dt = {dt:g} s", duration)
-    n_track = max(1, int(round(dur / dt)))
-    n_hover = scenario.hover_steps
-    if n_hover > 0:
-        if hover_controller is None:
-            raise ConfigError(
-                "simulate.hover_controller",
-                "a controller (e.g. the PIV take-off controller) when scenario.hover_start_s > 0",
-                None,
-            )
-        _check_controller("simulate.hover_controller", hover_controller)
+    dur, n_track, n_hover = _check_run(controller, ref, scenario, duration, seed, hover_controller)
     n_total = n_hover + n_track
+    phases = _Phases(controller, ref, scenario, hover_controller, n_hover)
+    vehicle = Vehicle(
+        scenario, seed, n_steps=n_total, substeps=substeps, delay_fill=phases.first_stage[15:19]
+    )
+    vehicle.x[:] = _initial_state(phases.first_stage, scenario)
+    vehicle.gust = Gust.of_run(scenario, dur, n_hover, n_track)
+    rec = _Records(n_total, n_hover, vehicle.gust.over(n_total))
 
-    plant: QuadrotorParams = scenario.plant
-    stepper = PlantStepper(plant, dt, substeps)
-    sensor = Sensor(scenario, n_total, seed)
-    sample_track = WindowSampler(ref, controller.n_stages, controller.window_step)
-    if n_hover > 0:
-        s0 = ref.sample(0.0)
-        hover_ref = reference_mod.hover(
-            position=s0.p,
-            yaw=s0.psi,
-            duration=max(scenario.hover_start_s, 1.0),
-            params=ref.params,
-            drag_aware=ref.drag_aware,
-        )
-        sample_hover = WindowSampler(
-            hover_ref, hover_controller.n_stages, hover_controller.window_step
-        )
-        first_stage = sample_hover(0.0)[0]
-        hover_controller.reset()
-    else:
-        first_stage = sample_track(0.0)[0]
-        controller.reset()
-
-    # Records.
-    t_rec = np.empty(n_total)
-    x_rec = np.empty((n_total, NX_PLANT))
-    r_rec = np.empty((n_total, STAGE_SIZE))
-    u_rec = np.empty((n_total, 4))
-    ua_rec = np.empty((n_total, 4))
-    fe_rec = np.zeros((n_total, 3))
-    m_rec = np.empty((n_total, NX_PLANT))
-    st_rec = np.empty(n_total, dtype=np.int64)
-    sol_rec = np.empty(n_total)
-    it_rec = np.empty(n_total, dtype=np.int64)
-    wall_rec = np.empty(n_total)
-    trk_rec = np.zeros(n_total, dtype=bool)
-    trk_rec[n_hover:] = True
-
-    # Delay FIFO (ring buffer), full of the initial reference input.
-    n_delay = scenario.delay_steps
-    fifo = np.empty((max(1, n_delay), 4))
-    fifo[:] = first_stage[15:19]
-    head = 0
-
-    # Gust on the tracking steps [k0, k1).
-    k0, k1 = scenario.gust_steps(dur)
-    gust = np.asarray(scenario.gust_force_n, dtype=float)
-    g0, g1 = n_hover + k0, n_hover + min(k1, n_track)
-    fe_rec[g0:g1] = gust
-
-    lo = np.array([plant.thrust_min, *(-r for r in plant.rate_max)])
-    hi = np.array([plant.thrust_max, *plant.rate_max])
-    x = stepper.x
-    x[:] = _initial_state(first_stage, scenario)
-    u_in = stepper.u
-    f_in = stepper.f_ext
-    lim = DIVERGENCE_POS_ERR_M**2
-    isfinite = math.isfinite
-    perf = time.perf_counter
-
-    ctrl, sample = (hover_controller, sample_hover) if n_hover > 0 else (controller, sample_track)
-    diverged = False
-    n_rec = n_total
-    for i in range(n_total):
-        if i == n_hover and n_hover > 0:
-            ctrl, sample = controller, sample_track
-            controller.reset()
-        k = i - n_hover
-        t = k * dt
-        t_ctrl = t if k >= 0 else i * dt
-        window = sample(t_ctrl)
-        stage = window[0]
-        t_rec[i] = t
-        x_rec[i] = x
-        r_rec[i] = stage
-        e0 = x[0] - stage[0]
-        e1 = x[1] - stage[1]
-        e2 = x[2] - stage[2]
-        err2 = e0 * e0 + e1 * e1 + e2 * e2
-        if not (isfinite(x.sum()) and err2 <= lim):
-            diverged = True
-            m_rec[i] = np.nan
-            u_rec[i] = np.nan
-            ua_rec[i] = np.nan
-            st_rec[i] = STATUS_NOT_RUN
-            sol_rec[i] = 0.0
-            it_rec[i] = 0
-            wall_rec[i] = 0.0
-            n_rec = i + 1
-            break
-        meas = sensor.measure(i, x, m_rec[i])
-        w0 = perf()
-        u, info = ctrl.step(t_ctrl, meas, window)
-        wall_rec[i] = perf() - w0
-        u_rec[i] = u
-        st_rec[i] = int(info.status)
-        sol_rec[i] = info.solve_time_s
-        it_rec[i] = info.iterations
-        if n_delay:
-            u_in[:] = fifo[head]
-            fifo[head] = u_rec[i]
-            head += 1
-            if head == n_delay:
-                head = 0
-        else:
-            u_in[:] = u_rec[i]
-        np.clip(u_in, lo, hi, out=u_in)
-        ua_rec[i] = u_in
-        f_in[:] = fe_rec[i]
-        stepper.advance()
-
-    final = np.full(NX_PLANT, np.nan) if diverged else x.copy()
-    if not diverged and not isfinite(final.sum()):
-        diverged = True
+    stopped = _fly(phases, vehicle, rec, n_total)
+    diverged = stopped is not None
+    final = np.full(NX_PLANT, np.nan) if diverged else vehicle.x.copy()
     if not diverged:
-        # The last state must also be within the divergence bound.
-        end = ref.stages([n_track * dt])[0]
-        if float(np.sum((final[0:3] - end[0:3]) ** 2)) > lim:
-            diverged = True
+        diverged = _end_diverged(final, ref.stages([n_track * scenario.dt])[0])
 
-    sl = slice(0, n_rec)
+    plant = scenario.plant
     return SimResult(
-        t=t_rec[sl],
-        state=x_rec[sl],
-        ref=r_rec[sl],
-        u=u_rec[sl],
-        status=st_rec[sl],
-        solve_time_s=sol_rec[sl],
-        iterations=it_rec[sl],
-        tracking=trk_rec[sl],
+        **rec.rows(n_total if stopped is None else stopped + 1),
         controller=str(controller.name),
         trajectory=ref.name if trajectory is None else str(trajectory),
         scenario=scenario.name,
-        dt=dt,
+        dt=scenario.dt,
         duration=dur,
         limits=(plant.thrust_min, plant.thrust_max, tuple(plant.rate_max)),
         diverged=diverged,
         backend=str(backend),
-        measured=m_rec[sl],
-        u_applied=ua_rec[sl],
-        f_ext=fe_rec[sl],
-        step_time_s=wall_rec[sl],
         final_state=final,
         extra={
             "hover_steps": n_hover,
-            "delay_steps": n_delay,
-            "substeps": stepper.substeps,
+            "delay_steps": scenario.delay_steps,
+            "substeps": vehicle.stepper.substeps,
             "seed": seed,
         },
     )
