@@ -7,7 +7,9 @@
   setpoint limits, geofence, watchdog, the pre-arm parameter check;
 * :mod:`firmware_bridge.companion` -- the loop (``se23gen fly``,
   ``python -m firmware_bridge``);
-* :mod:`firmware_bridge.sitl` -- the simulated vehicle (``se23gen sitl``).
+* :mod:`firmware_bridge.sitl` -- the SITL (``se23gen sitl``): an autopilot
+  (PX4 or ArduCopter profile) around the simulator's one vehicle
+  (:mod:`se23gen.sim.vehicle`), and the lockstep driver.
 
 The bridge uses the ``se23gen`` package (reference, controllers or the
 generated C runtime, the simulator plant); ``se23gen`` imports the bridge only

@@ -3,7 +3,7 @@
 :func:`lockstep_flight` wires a :class:`~firmware_bridge.sitl.Sitl` and a
 :class:`~firmware_bridge.companion.Companion` through an in-memory link pair on
 one :class:`~firmware_bridge.mavlink_io.ManualClock` and runs them with
-:class:`~firmware_bridge.sitl.Lockstep`: the same inputs give the same flight,
+:class:`~firmware_bridge.sitl.lockstep.Lockstep`: the same inputs give the same flight,
 bit for bit, and a minute of flight takes seconds.  :func:`run_lockstep_fly`
 is ``se23gen fly --lockstep``: the command line's flight, in lockstep, with
 the same summary, JSON and log as a real-time flight (the summary's ``clock``
@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge.mavlink_io import mavlink
+from firmware_bridge.sitl.telemetry import POSE_MESSAGES
 
 __all__ = [
     "FaultTap",
@@ -46,9 +47,6 @@ __all__ = [
     "lockstep_flight",
     "run_lockstep_fly",
 ]
-
-POSE_TYPES = frozenset({"ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "ATT_POS_MOCAP"})
-
 
 @dataclass
 class PoseFault:
@@ -108,7 +106,7 @@ class FaultTap:
         except Exception:  # noqa: BLE001
             return out + [buf]
         name = msg.get_type()
-        if len(self.captured) < 2000 and name in POSE_TYPES:
+        if len(self.captured) < 2000 and name in POSE_MESSAGES:
             self.captured.append(buf)
         f = self._active()
         is_pose = name in self.types

@@ -386,6 +386,11 @@ def _fly(phases: _Phases, vehicle: Vehicle, rec: _Records, n_total: int) -> int 
     n_hover = phases.n_hover
     dt = vehicle.dt
     x = vehicle.x
+    # bound once: the loop's own cost is a few microseconds a step (test_sim pins it)
+    measure, actuate, advance = vehicle.sensor.measure, vehicle.actuate, vehicle.step
+    t_rec, x_rec, r_rec, m_rec = rec.t, rec.state, rec.ref, rec.measured
+    u_rec, ua_rec, wall_rec = rec.u, rec.u_applied, rec.step_time_s
+    st_rec, sol_rec, it_rec = rec.status, rec.solve_time_s, rec.iterations
     lim = DIVERGENCE_POS_ERR_M**2
     isfinite = math.isfinite
     perf = time.perf_counter
@@ -398,25 +403,25 @@ def _fly(phases: _Phases, vehicle: Vehicle, rec: _Records, n_total: int) -> int 
         t_ctrl = t if k >= 0 else i * dt
         window = sample(t_ctrl)
         stage = window[0]
-        rec.t[i] = t
-        rec.state[i] = x
-        rec.ref[i] = stage
+        t_rec[i] = t
+        x_rec[i] = x
+        r_rec[i] = stage
         e0 = x[0] - stage[0]
         e1 = x[1] - stage[1]
         e2 = x[2] - stage[2]
         if not (isfinite(x.sum()) and e0 * e0 + e1 * e1 + e2 * e2 <= lim):
             rec.no_step(i)
             return i
-        meas = vehicle.measure(i, rec.measured[i])
+        meas = measure(i, x, m_rec[i])
         w0 = perf()
         u, info = ctrl.step(t_ctrl, meas, window)
-        rec.step_time_s[i] = perf() - w0
-        rec.u[i] = u
-        rec.status[i] = int(info.status)
-        rec.solve_time_s[i] = info.solve_time_s
-        rec.iterations[i] = info.iterations
-        rec.u_applied[i] = vehicle.actuate(rec.u[i])
-        vehicle.step()
+        wall_rec[i] = perf() - w0
+        u_rec[i] = u
+        st_rec[i] = int(info.status)
+        sol_rec[i] = info.solve_time_s
+        it_rec[i] = info.iterations
+        ua_rec[i] = actuate(u_rec[i])
+        advance()
     return None
 
 

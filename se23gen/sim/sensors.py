@@ -121,6 +121,10 @@ class PoseEstimate:
         self.fd_lowpass = scenario.vel_estimator == "fd_lowpass"
         self.alpha = scenario.velocity_filter_alpha or 1.0
         self.use_att = math.radians(scenario.att_noise_deg) > 0.0
+        self.reset(x0)
+
+    def reset(self, x0: np.ndarray) -> None:
+        """Before any sample: p and R of ``x0``, v = 0; the estimator starts afresh."""
         self.p = x0[0:3].copy()
         self.v = np.zeros(3)
         self.R = x0[6:15].reshape(3, 3).copy()
