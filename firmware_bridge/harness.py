@@ -48,6 +48,7 @@ __all__ = [
     "run_lockstep_fly",
 ]
 
+
 @dataclass
 class PoseFault:
     kind: str
