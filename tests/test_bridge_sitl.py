@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import re
 
 import numpy as np
 import pytest
@@ -428,3 +429,80 @@ def test_nan_in_an_optional_command_parameter_means_default():
     r.run(0.05)
     assert r.acks(M.MAV_CMD_SET_MESSAGE_INTERVAL) == [M.MAV_RESULT_DENIED]
     assert r.acks(M.MAV_CMD_REQUEST_MESSAGE) == [M.MAV_RESULT_DENIED]
+
+
+# --------------------------------------------------------------------------------------
+# The parts: profiles, handler and builder tables, the telemetry schedule
+# --------------------------------------------------------------------------------------
+
+
+def test_profiles_hold_what_differs_between_px4_and_ardupilot():
+    from firmware_bridge.sitl import profiles
+
+    px4, apm = profiles.profile("px4"), profiles.profile("ardupilot")
+    with pytest.raises(ValueError, match=re.escape("allowed 'px4' | 'ardupilot'")):
+        profiles.profile("inav")
+    assert px4.bytewise and not apm.bytewise
+    assert px4.mav_autopilot == M.MAV_AUTOPILOT_PX4
+    assert apm.mav_autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+    offboard = mio.px4_custom_mode(mio.PX4_MAIN_OFFBOARD)
+    assert px4.is_offboard(offboard) and apm.is_offboard(mio.APM_GUIDED)
+    assert px4.requested_mode(mio.PX4_MAIN_OFFBOARD, 3) == offboard  # sub mode dropped
+    assert px4.requested_mode(99, 0) is None and apm.requested_mode(99, 0) is None
+    assert px4.mode_fields(px4.land_mode) == (mio.PX4_MAIN_AUTO, mio.PX4_AUTO_LAND)
+    assert apm.mode_fields(mio.APM_GUIDED) == (mio.APM_GUIDED, 0)
+    for prof in (px4, apm):
+        assert prof.flight_kind(prof.land_mode) == "land"
+        assert prof.flight_kind(prof.rtl_mode) == "rtl"
+        assert prof.flight_kind(prof.initial_mode) == "hold"
+    assert px4.flight_kind(px4.takeoff_mode) == "takeoff"
+    # the parameter roles read each profile's own parameters
+    p4 = {k: float(v) for k, (v, _) in px4.params(0.4).items()}
+    pa = {k: float(v) for k, (v, _) in apm.params(0.4).items()}
+    assert px4.land_speed(p4) == 0.7 and apm.land_speed(pa) == 0.5
+    assert px4.disarm_landed_s(p4) == 2.0 and apm.disarm_landed_s(pa) == 10.0
+    assert px4.params(0.4)[px4.loss_timeout_param][0] == 1.0
+    assert apm.params(0.4)[apm.loss_timeout_param][0] == 3.0
+
+
+def test_every_message_handled_and_built_is_in_a_table():
+    from firmware_bridge.sitl import protocol, telemetry
+
+    assert set(telemetry.BUILDERS) == set(telemetry.MSG_IDS)
+    assert set(telemetry.DEFAULT_RATES) <= set(telemetry.BUILDERS)
+    assert telemetry.POSE_MESSAGES <= set(telemetry.DEFAULT_RATES)
+    assert protocol.HANDLERS["COMMAND_INT"] is protocol.HANDLERS["COMMAND_LONG"]
+    r = Rig()
+    for name, msg_id in telemetry.MSG_IDS.items():
+        msg = telemetry.build(r.sitl, name)
+        assert msg.get_type() == name and msg.get_msgId() == msg_id
+    assert telemetry.build(r.sitl, "NO_SUCH_MESSAGE") is None
+
+
+def test_schedule_staggers_and_set_interval_changes_the_period():
+    from firmware_bridge.sitl.telemetry import Schedule
+
+    s = Schedule({"ATTITUDE": 0.0, "VFR_HUD": 8.0})
+    assert s.periods["ATTITUDE"] is None and s.periods["VFR_HUD"] == 0.125
+    assert sorted(s.next_due.values()) == [0.0005 * i for i in range(len(s.next_due))]
+    s.set_interval("ATTITUDE", 20000, 3.0, 0.002)
+    assert s.periods["ATTITUDE"] == 0.02 and s.next_due["ATTITUDE"] == 3.0
+    s.set_interval("ATTITUDE", 100, 3.0, 0.002)  # never faster than the plant
+    assert s.periods["ATTITUDE"] == 0.002
+    s.set_interval("VFR_HUD", 0, 3.0, 0.002)  # the default: the configured rate
+    assert s.periods["VFR_HUD"] == 0.125
+    s.set_interval("VFR_HUD", -1, 3.0, 0.002)
+    assert s.periods["VFR_HUD"] is None
+
+
+def test_the_sitl_flies_the_one_vehicle_of_the_simulator():
+    """Its state is the vehicle's; a disarmed vehicle gets no thrust; the ground holds it."""
+    from se23gen.sim import Vehicle
+
+    r = Rig()
+    v = r.sitl.vehicle
+    assert isinstance(v, Vehicle) and v.ground and r.sitl.x is v.x
+    assert v.delay.n == r.sitl.scenario.delay_steps
+    r.run(0.2)
+    assert np.all(v.u == 0.0) and v.x[2] == 0.0
+    assert v.pose.period_s == pytest.approx(0.01)  # the scenario's 100 Hz motion capture

@@ -39,10 +39,11 @@ import numpy as np
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge.mavlink_io import mavlink
 from firmware_bridge.sitl import profiles, telemetry
+from firmware_bridge.sitl.control import ClimbRate, OwnFlight, setpoint_command
 from firmware_bridge.sitl.log import TruthLog
 from firmware_bridge.sitl.protocol import HANDLERS
 from firmware_bridge.sitl.realtime import run_realtime
-from se23gen.lie import so3_from_yaw, so3_vee, so3_yaw
+from se23gen.lie import so3_from_yaw
 from se23gen.sim.vehicle import Gust, Vehicle
 
 __all__ = ["DEFAULT_HOME", "DEFAULT_URLS", "Sitl", "SitlConfig"]
@@ -55,8 +56,6 @@ DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 LIFTOFF_HEIGHT = 0.02
 #: Pose rate (Hz) of a scenario without one (its perfect state, sampled like motion capture).
 DEFAULT_POSE_RATE_HZ = 100.0
-#: Attitude gain (1/s) of the autopilot's attitude targets and of its levelling.
-K_ATTITUDE = 8.0
 
 
 @dataclass
@@ -107,7 +106,6 @@ class Sitl:
 
     def __init__(self, config: SitlConfig | None = None, *, links=None, clock=None) -> None:
         from se23gen import reference
-        from se23gen.controllers import make_controller
         from se23gen.sim import scenarios
 
         self.cfg = cfg = config or SitlConfig()
@@ -118,9 +116,8 @@ class Sitl:
         self.dt = sc.dt
         self.plant = sc.plant
         self.nominal = sc.controller_params
-        self.vehicle = Vehicle(
-            sc, cfg.seed, pose_period_s=1.0 / (sc.pose_rate_hz or DEFAULT_POSE_RATE_HZ), ground=True
-        )
+        self.pose_period = 1.0 / (sc.pose_rate_hz or DEFAULT_POSE_RATE_HZ)
+        self.vehicle = Vehicle(sc, cfg.seed, pose_period_s=self.pose_period, ground=True)
         self.x = self.vehicle.x
         self.F_max = float(self.plant.thrust_max)
         self._init_params()
@@ -133,7 +130,6 @@ class Sitl:
         self.yaw0 = float(s0.psi)
         self.vehicle.place(self.home_xyz, so3_from_yaw(self.yaw0))
         self.vehicle.pose.reset(self.x)
-        self.pose_period = 1.0 / (sc.pose_rate_hz or DEFAULT_POSE_RATE_HZ)
         self.t_pose_next = 0.0
 
         # Autopilot state.
@@ -149,14 +145,9 @@ class Sitl:
         self.sp_count = 0
         self.guided_timed_out = False
         self.guided_takeoff_t: float | None = None  # ArduPilot: NAV_TAKEOFF in GUIDED, when
-        self._vz_int = 0.0
         self.events: list[dict] = []
-        self.internal = make_controller("pid", None, self.nominal, dt=self.dt)
-        self.internal.reset()
-        self.p_sp = self.x[0:3].copy()
-        self.target = self.x[0:3].copy()
-        self.internal_kind = "idle"
-        self.hold_yaw = self.yaw0
+        self.own = OwnFlight(self)  # the autopilot's own modes
+        self.climb = ClimbRate(self.nominal, self.dt)  # ArduCopter's guided thrust
         # The gust after arming, logged; the plant is not handed it (see step()).
         self.gust = Gust()
 
@@ -248,16 +239,10 @@ class Sitl:
     def _enter_internal_mode(self, takeoff_alt: float | None = None) -> None:
         """Set up the autopilot's own controller for the new mode (or, with
         ``takeoff_alt``, a take-off to that height in the current one)."""
-        p = self.x[0:3].copy()
-        self.p_sp = p.copy()
-        self.target = p.copy()
-        self.hold_yaw = so3_yaw(self.x[6:15])
-        self.internal.reset()
         kind = "takeoff" if takeoff_alt is not None else self.profile.flight_kind(self.custom_mode)
-        if kind == "takeoff":
-            alt = self.profile.takeoff_alt(self.params) if takeoff_alt is None else takeoff_alt
-            self.target = np.array([p[0], p[1], alt])
-        self.internal_kind = kind
+        if kind == "takeoff" and takeoff_alt is None:
+            takeoff_alt = self.profile.takeoff_alt(self.params)
+        self.own.enter(kind, takeoff_alt)
 
     def _request_mode(self, base_mode: int, p2: float, p3: float, now: float, how: str) -> int:
         """DO_SET_MODE / SET_MODE: the profile reads the mode; returns the MAV_RESULT."""
@@ -302,7 +287,7 @@ class Sitl:
             self.armed = True
             self.t_armed = now
             self.ever_airborne = False
-            self.internal.reset()
+            self.own.piv.reset()
             self.failsafe = False
             if self.cfg.gust_after_arm_s is not None:
                 t0 = self.t_sim + float(self.cfg.gust_after_arm_s)
@@ -344,84 +329,11 @@ class Sitl:
             return np.zeros(4)
         if self.in_offboard():
             return self.profile.offboard_command(self, now)
-        return self._internal_command()
+        return self.own.command()
 
     def _setpoint_command(self) -> np.ndarray | None:
         """(f N, w FLU) from the latest setpoint, or None when there is none to follow."""
-        if self.sp is None:
-            return None
-        _, mask, q, rates_frd, thrust = self.sp
-        R = self.x[6:15].reshape(3, 3)
-        w = np.zeros(3)
-        rates_ignored = (mask & 0b111) == 0b111
-        if not rates_ignored:
-            w = mio.body_from_frd(np.array(rates_frd, dtype=float))
-            for i in range(3):
-                if mask & (1 << i):
-                    w[i] = 0.0
-        if not (mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE):
-            R_des = mio.world_rot_from_quat_ned_frd(q)
-            if np.isfinite(R_des).all():
-                w = w - K_ATTITUDE * _attitude_error(R_des, R)
-        if mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
-            f = self.nominal.mass * self.nominal.g
-        else:
-            f = self.profile.setpoint_thrust(self, min(max(thrust, 0.0), 1.0))
-        return np.array([f, *w])
-
-    def _level_hold(self) -> np.ndarray:
-        """Level at the current yaw and hold the altitude (ArduCopter's GUID_TIMEOUT)."""
-        R = self.x[6:15].reshape(3, 3)
-        e_R = _attitude_error(so3_from_yaw(so3_yaw(R)), R)
-        return np.array([self._vertical_rate_thrust(0.0), *(-K_ATTITUDE * e_R)])
-
-    def _vertical_rate_thrust(self, vz_cmd: float) -> float:
-        """ArduCopter-like climb-rate loop (PI on the vertical speed) -> thrust (N)."""
-        m, g = self.nominal.mass, self.nominal.g
-        R33 = max(0.3, self.x[14])
-        e = vz_cmd - self.x[5]
-        if not self.landed:
-            self._vz_int = min(max(self._vz_int + 2.0 * e * self.dt, -5.0), 5.0)
-        return m * (g + 3.0 * e + self._vz_int) / R33
-
-    def _internal_command(self) -> np.ndarray:
-        """The autopilot's own position controller for the current mode."""
-        dt = self.dt
-        kind = self.internal_kind
-        x = self.x
-        if kind == "land":
-            self.target = np.array([self.p_sp[0], self.p_sp[1], -0.5])
-            vmax = self.profile.land_speed(self.params)
-        elif kind == "rtl":
-            alt = max(x[2], self.profile.rtl_alt(self.params))
-            tgt = np.array([self.home_xyz[0], self.home_xyz[1], alt])
-            if np.linalg.norm(self.p_sp[0:2] - tgt[0:2]) < 0.05:
-                self.internal_kind = "land"
-            self.target = tgt
-            vmax = 1.0
-        elif kind == "takeoff":
-            vmax = self.profile.takeoff_speed(self.params)
-            if abs(self.p_sp[2] - self.target[2]) < 0.02:
-                self.internal_kind = "hold"
-        else:
-            vmax = 1.0
-        d = self.target - self.p_sp
-        nd = float(np.linalg.norm(d))
-        step = vmax * dt
-        v_sp = np.zeros(3)
-        if nd > step:
-            v_sp = d / nd * vmax
-            self.p_sp = self.p_sp + v_sp * dt
-        else:
-            self.p_sp = self.target.copy()
-        stage = np.zeros(19)
-        stage[0:3] = self.p_sp
-        stage[3:6] = v_sp
-        stage[6:15] = so3_from_yaw(self.hold_yaw).reshape(9)
-        stage[15] = self.nominal.mass * self.nominal.g
-        self.internal.freeze_integral = self.landed
-        u, _ = self.internal.step(self.t_sim, x, stage.reshape(1, 19))
-        return u
+        return None if self.sp is None else setpoint_command(self, self.sp)
 
     # ---- the step ---------------------------------------------------------------------
 
@@ -477,7 +389,7 @@ class Sitl:
     def _auto_disarm(self, now: float) -> None:
         if not self.armed or not self.landed:
             return
-        land_mode = self.internal_kind == "land" and not self.in_offboard()
+        land_mode = self.own.kind == "land" and not self.in_offboard()
         if self.profile.disarms_on_touchdown and land_mode and self.ever_airborne:
             self._disarm("landed")
             return
@@ -511,8 +423,3 @@ class Sitl:
         self.log.close()
         for link in self.links:
             link.close()
-
-
-def _attitude_error(R_des: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """vee of the antisymmetric part of R_des^T R: the attitude error the rate loop removes."""
-    return so3_vee(0.5 * (R_des.T @ R - R.T @ R_des))

@@ -33,6 +33,7 @@ import numpy as np
 
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge.mavlink_io import mavlink
+from firmware_bridge.sitl.control import level_command
 
 __all__ = ["ArduCopter", "Profile", "Px4", "apm_params", "profile", "px4_params"]
 
@@ -319,14 +320,15 @@ class ArduCopter(Profile):
     def offboard_command(self, sitl, now: float) -> np.ndarray:
         if sitl.guided_takeoff_t is not None:
             if sitl.sp is None or sitl.sp[0] < sitl.guided_takeoff_t:
-                return sitl._internal_command()  # the take-off, until a new setpoint
+                return sitl.own.command()  # the take-off, until a new setpoint
             sitl.guided_takeoff_t = None
         age = now - sitl.sp[0] if sitl.sp is not None else math.inf
         if age > sitl.params["GUID_TIMEOUT"]:
             if not sitl.guided_timed_out:
                 sitl.guided_timed_out = True
                 sitl._event("guided_timeout", t_last_setpoint=sitl.sp and sitl.sp[0])
-            return sitl._level_hold()
+            # level and hold the altitude
+            return level_command(sitl.x, sitl.climb.thrust(sitl.x, 0.0, sitl.landed))
         u = sitl._setpoint_command()
         return u if u is not None else np.zeros(4)
 
@@ -334,7 +336,7 @@ class ArduCopter(Profile):
         if int(sitl.params["GUID_OPTIONS"]) & GUIDED_THRUST_IS_THRUST:
             return thrust * sitl.F_max
         climb = (thrust - 0.5) * 2.0 * sitl.params["PILOT_SPEED_UP"] / 100
-        return sitl._vertical_rate_thrust(climb)
+        return sitl.climb.thrust(sitl.x, climb, sitl.landed)
 
     def land_speed(self, p: dict) -> float:
         return p["LAND_SPEED"] / 100
