@@ -506,3 +506,31 @@ def test_the_sitl_flies_the_one_vehicle_of_the_simulator():
     r.run(0.2)
     assert np.all(v.u == 0.0) and v.x[2] == 0.0
     assert v.pose.period_s == pytest.approx(0.01)  # the scenario's 100 Hz motion capture
+
+
+def test_the_gust_after_arming_acts_on_the_vehicle_over_its_window(tmp_path):
+    """``gust_after_arm_s``: the scenario's gust (1 N along x for 1 s) pushes the vehicle,
+    on exactly the plant periods of its window, and the log shows the force applied."""
+
+    def flight(**cfg):
+        r = Rig(**cfg)
+        r.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        r.cmd(M.MAV_CMD_NAV_TAKEOFF)
+        r.run(4.5)
+        return r
+
+    calm = flight()
+    log = tmp_path / "truth.csv"
+    gusty = flight(gust_after_arm_s=3.0, log=str(log))
+    gusty.sitl.close()
+    assert not calm.sitl.landed and not gusty.sitl.landed
+    push = gusty.sitl.x[0] - calm.sitl.x[0]
+    assert push > 0.02, push  # pushed along +x, the autopilot holding position against it
+    rows = np.loadtxt(log, delimiter=",", skiprows=1)
+    cols = log.read_text().splitlines()[0].split(",")
+    fex = rows[:, cols.index("fex")]
+    t_sim = rows[:, cols.index("t_sim")]
+    t_arm = next(e["t_sim"] for e in gusty.sitl.events if e["event"] == "armed")
+    window = (t_sim >= t_arm + 3.0 - 1e-9) & (t_sim < t_arm + 4.0 - 1e-9)
+    assert np.count_nonzero(window) == 500
+    assert np.all(fex[window] == 1.0) and np.all(fex[~window] == 0.0)

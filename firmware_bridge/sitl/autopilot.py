@@ -148,8 +148,6 @@ class Sitl:
         self.events: list[dict] = []
         self.own = OwnFlight(self)  # the autopilot's own modes
         self.climb = ClimbRate(self.nominal, self.dt)  # ArduCopter's guided thrust
-        # The gust after arming, logged; the plant is not handed it (see step()).
-        self.gust = Gust()
 
         self.links = list(links) if links is not None else _open_links(cfg, self.clock)
         self.telemetry = telemetry.Schedule(cfg.rates)
@@ -292,7 +290,8 @@ class Sitl:
             if self.cfg.gust_after_arm_s is not None:
                 t0 = self.t_sim + float(self.cfg.gust_after_arm_s)
                 force_n = self.scenario.gust_force_n
-                self.gust = Gust.between(force_n, t0, t0 + self.scenario.gust_duration_s, self.dt)
+                t1 = t0 + self.scenario.gust_duration_s
+                self.vehicle.gust = Gust.between(force_n, t0, t1, self.dt)
             self._event("armed")
             return A.MAV_RESULT_ACCEPTED
         if not self.armed:
@@ -350,9 +349,6 @@ class Sitl:
             u_cmd = np.array([self.nominal.mass * self.nominal.g, 0.0, 0.0, 0.0])
         vehicle = self.vehicle
         u = vehicle.actuate(u_cmd, motors_on=self.armed)
-        # The gust after arming is logged but not handed to the plant (vehicle.gust
-        # stays none): the SITL's behaviour before the one vehicle, kept.
-        fe = self.gust.force_at(self.k)
         self._landed_state(vehicle.step())
         x = self.x
         if not math.isfinite(float(np.sum(x))):
@@ -360,7 +356,7 @@ class Sitl:
             vehicle.place(self.home_xyz, np.eye(3))
         self._auto_disarm(now)
         self.telemetry.send_due(self, pose_fresh)
-        self._record(now, u, fe)
+        self._record(now, u, vehicle.f_ext)
         self.k += 1
         self.t_sim = self.k * self.dt
 

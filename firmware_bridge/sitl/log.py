@@ -3,7 +3,7 @@
 ``log=FILE`` (``se23gen sitl --log FILE``): ``FILE`` is CSV with the columns of
 :data:`TruthLog.COLS` (``t_mono, t_sim, armed, custom_mode, landed, failsafe,
 p(3), v(3), R(9), w(3), f, w_cmd(3), f_ext(3), setpoint_age``: the true state
-after the step, the input the plant received, the gust logged for the step,
+after the step, the input the plant received, the external force (gust) on it,
 the age of the latest setpoint or -1) and ``FILE.events.jsonl`` one JSON
 object per event (mode changes, arming, failsafes, first / last setpoints).
 Buffered: rows are written 256 at a time (about twice a second); a write
