@@ -25,5 +25,6 @@ def test_wheel_carries_templates_configs_and_the_bridge(tmp_path):
     templates = {p.name for p in (ROOT / "templates").glob("*.j2")}
     assert templates and {f"se23gen/_templates/{t}" for t in templates} <= names
     assert {"se23gen/configs/mpc.toml", "se23gen/configs/mpc-paper.toml"} <= names
-    assert {"firmware_bridge/companion.py", "firmware_bridge/sitl.py"} <= names
+    assert {"firmware_bridge/companion.py", "firmware_bridge/sitl/__init__.py"} <= names
+    assert {"se23gen/sim/vehicle.py", "firmware_bridge/sitl/autopilot.py"} <= names
     assert any(n.endswith("entry_points.txt") for n in names)
