@@ -26,7 +26,9 @@
   * :mod:`~firmware_bridge.flight_log` -- the per-cycle log, the summary and
     the exit report;
 
-* :mod:`firmware_bridge.sitl` -- the simulated vehicle (``se23gen sitl``);
+* :mod:`firmware_bridge.sitl` -- the SITL (``se23gen sitl``): an autopilot
+  (PX4 or ArduCopter profile) around the simulator's one vehicle
+  (:mod:`se23gen.sim.vehicle`), and the lockstep driver;
 * :mod:`firmware_bridge.harness` -- deterministic in-process flights (SITL and
   companion on one manual clock) with fault injection.
 
