@@ -44,9 +44,11 @@ class StateEstimator:
 
     def __init__(self, params, max_step: float, vel_alpha: float) -> None:
         # (imported here: se23gen.lie loads CasADi, which importing the bridge should not)
-        from se23gen.lie import so3_exp
+        # so3_exp_fast: the scalar Rodrigues (~10 us; so3_exp's general path costs ~80 us,
+        # 3.5 % of a 2 ms period)
+        from se23gen.lie import so3_exp_fast
 
-        self._so3_exp = so3_exp
+        self._so3_exp = so3_exp_fast
         self.m = float(params.mass)
         self.g = float(params.g)
         self.D = np.asarray(params.D, float)

@@ -37,11 +37,7 @@ __all__ = [
     "Sensor",
     "StreamNoise",
     "accelerometer",
-    "rodrigues",
 ]
-
-#: exp(skew(d)) of the attitude noise (the name ``firmware_bridge.companion`` imports).
-rodrigues = so3_exp_fast
 
 
 class DrawnNoise:
@@ -135,7 +131,7 @@ class PoseEstimate:
         p = x[0:3] + self.noise.pos(j)
         R = x[6:15].reshape(3, 3)
         if self.use_att:
-            R = R @ rodrigues(self.noise.att(j))
+            R = R @ so3_exp_fast(self.noise.att(j))
         if self.fd_lowpass:
             if self._p_prev is None:
                 v = x[3:6].copy()
