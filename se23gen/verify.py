@@ -40,7 +40,9 @@ class Residuals:
         )
 
 
-def _jacobian_function() -> ca.Function:
+def exact_dynamics_jacobians() -> ca.Function:
+    """casadi.jacobian of the exact error dynamics F w.r.t. xi and du, and F itself:
+    ``(xi, du, R_r, v_r, a_r, f_r, w_r, m, D, g) -> (dF/dxi, dF/ddu, F)``."""
     xi = ca.SX.sym("xi", 9)
     du = ca.SX.sym("du", 4)
     R_r = ca.SX.sym("R_r", 3, 3)
@@ -57,7 +59,7 @@ def _jacobian_function() -> ca.Function:
 
 def check_stages(stages, params: QuadrotorParams, source: str, fd_eps: float = 1e-6) -> Residuals:
     """Residuals over stages given as dicts with R_r, v_r, a_r, f_r, w_r."""
-    jac = _jacobian_function()
+    jac = exact_dynamics_jacobians()
     D, m, g = params.D, params.mass, params.g
     worst = np.zeros(5)
     for s in stages:

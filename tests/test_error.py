@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from se23gen import error, lie
+from se23gen import error, lie, verify
 from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams, control_model, state_vector
 
@@ -30,19 +30,9 @@ def _random_reference(rng, with_drag=True):
 
 @pytest.fixture(scope="module")
 def jacobian_of_exact_dynamics():
-    """casadi.jacobian of the exact F w.r.t. xi and du, and F itself."""
-    xi = ca.SX.sym("xi", 9)
-    du = ca.SX.sym("du", 4)
-    R_r = ca.SX.sym("R_r", 3, 3)
-    v_r, a_r, w_r = ca.SX.sym("v_r", 3), ca.SX.sym("a_r", 3), ca.SX.sym("w_r", 3)
-    f_r, m, g = ca.SX.sym("f_r"), ca.SX.sym("m"), ca.SX.sym("g")
-    D = ca.SX.sym("D", 3, 3)
-    F = error.error_dynamics_expr(xi, du, R_r, v_r, a_r, f_r, w_r, m, D, g)
-    return ca.Function(
-        "jacobians_of_F",
-        [xi, du, R_r, v_r, a_r, f_r, w_r, m, D, g],
-        [ca.jacobian(F, xi), ca.jacobian(F, du), F],
-    )
+    """casadi.jacobian of the exact F w.r.t. xi and du, and F itself (the function
+    ``se23gen verify`` evaluates)."""
+    return verify.exact_dynamics_jacobians()
 
 
 @pytest.mark.parametrize("with_drag", [True, False])
