@@ -773,6 +773,7 @@ def solve(
     ws: WorkingSet | None = None,
     max_iter: int | None = None,
     max_active: int | None = None,
+    method: str = "schur",
 ) -> OCPResult:
     """Solve the OCP QP (see the module docstring); the arguments mirror ``..._ocp_solve``.
 
@@ -810,4 +811,10 @@ def solve(
     E = [g for g in w.E if abs(int(w.cstate[g])) == 1]
     E += [g for g in range(w.cstate.size) if abs(int(w.cstate[g])) == 1 and g not in E]
     w.E = E
+    if method == "eliminate":
+        from se23gen.ocp_qp.eliminating import _EliminatingSolver
+
+        return _EliminatingSolver(qp, w, int(max_iter), int(max_active)).run()
+    if method != "schur":
+        raise ConfigError("solve.method", '"schur" | "eliminate"', method)
     return _Solver(qp, w, int(max_iter), int(max_active)).run()
