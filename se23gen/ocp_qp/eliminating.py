@@ -31,9 +31,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from se23gen.ocp_qp.eq_riccati import RANK_FACTOR, pivoted_qr
+from se23gen.ocp_qp.eq_riccati import pivoted_qr
 from se23gen.ocp_qp.problem import DEP_FACTOR, EPS, lower_sym
 from se23gen.ocp_qp.solver import _chol, _Fail, _Sol, _Solver
+
+#: the relative strength below which a row's coupling to a stage's free inputs is
+#: not used to absorb it there (it is handed down; iterative refinement restores
+#: exactness); absorbing a coupling of 1e-9 gave gains of 5e8 and lost 8 digits
+WEAK_FACTOR = 1e-6
+#: refinement passes at most, and the residual (relative) they stop at
+REFINE_MAX = 4
+REFINE_TOL = 64.0 * EPS
 
 
 @dataclass
@@ -137,7 +145,6 @@ class _EliminatingSolver(_Solver):
             Dfull = Dfull.reshape(-1, nu)
             origin = np.concatenate([org, Horg]).astype(int)
             DF = Dfull[:, F]
-            m = Gamma.shape[0]
             # the rank test's scale: the size each row's u-part would have without
             # cancellation (a handed-down row's H B can cancel to round-off: then it
             # is a state row, not one the inputs can absorb)
@@ -146,8 +153,13 @@ class _EliminatingSolver(_Solver):
                 np.linalg.norm(Dfull[: len(own)], axis=1),
                 np.linalg.norm(H, axis=1) * bnorm,
             ])  # fmt: skip
-            scale = float(np.max(sizes)) if m else 0.0
-            Qf, Rf, perm, rho = pivoted_qr(DF.T, RANK_FACTOR * EPS * scale)
+            # scaled pivoting: a row is absorbed only where its u-part, orthogonal to
+            # the rows absorbed before it, keeps WEAK_FACTOR of its uncancelled size;
+            # a weaker coupling is handed down (the refinement makes up the rest)
+            safe = np.where(sizes > 0.0, sizes, 1.0)
+            Ds = np.where(sizes > 0.0, 1.0, 0.0)[None, :] * (DF.T / safe[None, :])
+            Qf, Rs, perm, rho = pivoted_qr(Ds, WEAK_FACTOR)
+            Rf = Rs * safe[perm][None, :]
             R11, R12 = Rf[:rho, :rho], Rf[:rho, rho:]
             sel, dep = perm[:rho], perm[rho:]
             Y, Z = Qf[:, :rho], Qf[:, rho:]
@@ -197,14 +209,91 @@ class _EliminatingSolver(_Solver):
         )
 
     # -- passes --------------------------------------------------------------------------
-    def run_pass(self, eq: np.ndarray, er: np.ndarray, hom: bool, stages=None, term=None):
-        """(x, u, grad, nu_E by flat row) of EQP(W) with extra gradients eq, er."""
+    def run_pass(self, eq, er, hom: bool, rrhs=None):
+        """(x, u, grad, nu_E by flat row) of EQP(W) with extra gradients eq, er, made
+        exact by iterative refinement (see :meth:`_pass`)."""
+        x, u, nus = self._pass(eq, er, hom, rrhs)
+        for _ in range(REFINE_MAX):
+            lam, ru, rrow, grad, small = self._residuals(x, u, nus, eq, er, hom, rrhs)
+            if small:
+                break
+            dx, du, dnu = self._pass(np.zeros_like(eq), ru, True, rrow)
+            x, u = x + dx, u + du
+            nus = {g: nus.get(g, 0.0) + dnu.get(g, 0.0) for g in set(nus) | set(dnu)}
+        else:
+            lam, ru, rrow, grad, small = self._residuals(x, u, nus, eq, er, hom, rrhs)
+        return x, u, grad, nus
+
+    def _residuals(self, x, u, nus, eq, er, hom, rrhs):
+        """The costates from x-stationarity (exact by construction), then the residuals
+        left: u-stationarity on the free inputs, the rows of E; the box multipliers."""
         qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
-        stages = self.stages if stages is None else stages
-        term = self._term if term is None else term
+        stages, term = self.stages, self._term
+        lam = np.zeros((N + 1, nx))
+        ru = np.zeros((N, nu))
+        grad = np.zeros((N, nu))
+        rrow = {}
+        small = True
+        tol = REFINE_TOL
+
+        def row_res(g, s, k, xk, uk):
+            nonlocal small
+            val = s * (self.gC[g] @ xk + (self.gD[g] @ uk if k < N else 0.0))
+            rhs = (0.0 if hom else s * self.beta(g, int(s))) + (rrhs.get(g, 0.0) if rrhs else 0.0)
+            size = abs(s) * (
+                np.abs(self.gC[g]) @ np.abs(xk)
+                + (np.abs(self.gD[g]) @ np.abs(uk) if k < N else 0.0)
+            ) + abs(rhs)
+            r = rhs - val
+            rrow[g] = r
+            if abs(r) > tol * size:
+                small = False
+
         PN, pN, ownN, sigN = term[0], term[1], term[2], term[3]
+        lamN = PN @ x[N] + (eq[N] if hom else eq[N] + pN)
+        for g, s in zip(ownN, sigN):
+            lamN = lamN + s * self.gC[g] * nus.get(g, 0.0)
+            row_res(g, s, N, x[N], None)
+        lam[N] = lamN
+        for k in range(N - 1, -1, -1):
+            st = stages[k]
+            A, B = qp.A[k], qp.B[k]
+            dQ, S, dR, dq, dr = self._penalty(k, self.ws.cstate)
+            Rt = qp.R[k] + dR
+            gu = Rt @ u[k] + S @ x[k] + er[k] + B.T @ lam[k + 1]
+            gx = (qp.Q[k] + dQ) @ x[k] + S.T @ u[k] + eq[k] + A.T @ lam[k + 1]
+            size = np.abs(Rt) @ np.abs(u[k]) + np.abs(S) @ np.abs(x[k]) + np.abs(er[k])
+            size = size + np.abs(B.T) @ np.abs(lam[k + 1])
+            if not hom:
+                gu = gu + qp.r[k] + dr
+                gx = gx + qp.q[k] + dq
+                size = size + np.abs(qp.r[k] + dr)
+            for g, s in zip(st.own, st.sig):
+                v = nus.get(g, 0.0)
+                gu = gu + s * self.gD[g] * v
+                gx = gx + s * self.gC[g] * v
+                size = size + np.abs(self.gD[g] * v)
+                row_res(g, s, k, x[k], u[k])
+            lam[k] = gx
+            ru[k, st.F] = gu[st.F]
+            grad[k, st.X] = gu[st.X]
+            if np.any(np.abs(gu[st.F]) > tol * (size[st.F] + 1e-300)):
+                small = False
+        return lam, ru, rrow, grad, small
+
+    def _pass(self, eq, er, hom: bool, rrhs=None):
+        """(x, u, nu_E by flat row): one backward and forward sweep of the factors, with
+        extra gradients eq, er; ``rrhs`` (hom only) adds right-hand sides to the rows of
+        E.  Exact unless a weak coupling was handed down (WEAK_FACTOR)."""
+        qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
+        stages = self.stages
+        term = self._term
+        pN, ownN, sigN = term[1], term[2], term[3]
         p = eq[N] if hom else eq[N] + pN
-        h = np.zeros(len(ownN)) if hom else self._betas(ownN, sigN)
+        if hom:
+            h = np.array([rrhs.get(g, 0.0) if rrhs else 0.0 for g in ownN], dtype=float)
+        else:
+            h = self._betas(ownN, sigN)
         ps = [None] * (N + 1)
         ps[N] = p
         kks, qus, qfull = [None] * N, [None] * N, [None] * N
@@ -217,7 +306,10 @@ class _EliminatingSolver(_Solver):
             quf = (er[k] if hom else er[k] + st.rt) + B.T @ w
             Hn = self._handed(k, stages, term)
             if st.own:
-                g_own = np.zeros(len(st.own)) if hom else self._own_rhs(st)
+                if hom:
+                    g_own = np.array([rrhs.get(g, 0.0) if rrhs else 0.0 for g in st.own])
+                else:
+                    g_own = self._own_rhs(st)
                 gamma = np.concatenate([g_own, h - Hn @ c])
             else:
                 gamma = h - Hn @ c
@@ -244,7 +336,6 @@ class _EliminatingSolver(_Solver):
             if not hom:
                 x[k + 1] += qp.b[k]
         # the multipliers, forward from stage 0 (nothing handed down to it)
-        grad = np.zeros((N, nu))
         lam = {}
         mu_dep = np.zeros(0)
         for k in range(N):
@@ -252,8 +343,6 @@ class _EliminatingSolver(_Solver):
             F = st.F
             MFF = st.M[np.ix_(F, F)]
             gu = MFF @ u[k, F] + st.G[F] @ x[k] + qus[k]
-            if st.X.size:  # the fixed inputs' part needs the full u-gradient
-                gu_all = st.M[:, F] @ u[k, F] + st.G @ x[k] + qfull[k]
             if st.rho:
                 Y = st.Qf[:, : st.rho]
                 mu_sel = -np.linalg.solve(st.R11, Y.T @ gu + st.R12 @ mu_dep)
@@ -262,16 +351,13 @@ class _EliminatingSolver(_Solver):
             mu = np.zeros(st.perm.size)
             mu[st.perm[: st.rho]] = mu_sel
             mu[st.perm[st.rho :]] = mu_dep
-            if st.X.size:
-                full = gu_all + st.Delta.T @ mu
-                grad[k, st.X] = full[st.X]
             m_own = len(st.own)
             for g, v in zip(st.own, mu[:m_own]):
                 lam[g] = float(v)
             mu_dep = mu[m_own:]
         for g, v in zip(term[2], mu_dep):
             lam[g] = float(v)
-        return x, u, grad, lam
+        return x, u, lam
 
     def _betas(self, own, sig) -> np.ndarray:
         return np.array([s * self.beta(g, int(s)) for g, s in zip(own, sig)], dtype=float)
