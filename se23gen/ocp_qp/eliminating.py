@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from se23gen.ocp_qp.eq_riccati import pivoted_qr
+from se23gen.ocp_qp.eq_riccati import RANK_FACTOR, pivoted_qr
 from se23gen.ocp_qp.problem import DEP_FACTOR, EPS, lower_sym
 from se23gen.ocp_qp.solver import _chol, _Fail, _Sol, _Solver
 
@@ -41,7 +41,7 @@ from se23gen.ocp_qp.solver import _chol, _Fail, _Sol, _Solver
 WEAK_FACTOR = 1e-6
 #: refinement passes at most, and the residual (relative) they stop at
 REFINE_MAX = 4
-REFINE_TOL = 64.0 * EPS
+REFINE_TOL = 1e-13
 
 
 @dataclass
@@ -73,6 +73,7 @@ class _EStage:
     T: np.ndarray  # (mh, rho)
     origin: np.ndarray  # (mh,) the newest row of E (flat index) each handed-down row combines
     P: np.ndarray  # P_k
+    inexact: bool  # a weak coupling was handed down here
 
 
 class _EliminatingSolver(_Solver):
@@ -160,6 +161,9 @@ class _EliminatingSolver(_Solver):
             Ds = np.where(sizes > 0.0, 1.0, 0.0)[None, :] * (DF.T / safe[None, :])
             Qf, Rs, perm, rho = pivoted_qr(Ds, WEAK_FACTOR)
             Rf = Rs * safe[perm][None, :]
+            # a coupling handed down that was not round-off: the passes need refinement
+            rest = Rs[rho:, rho:]
+            inexact = bool(rest.size) and float(np.max(np.abs(rest))) > RANK_FACTOR * EPS
             R11, R12 = Rf[:rho, :rho], Rf[:rho, rho:]
             sel, dep = perm[:rho], perm[rho:]
             Y, Z = Qf[:, :rho], Qf[:, rho:]
@@ -188,7 +192,7 @@ class _EliminatingSolver(_Solver):
             rt = qp.r[k] + dr + Rt[:, X] @ ub
             out[k] = _EStage(
                 F, X, ub, P, M, G, qt, rt, qp.r[k] + dr, B[:, X] @ ub, own, sig, Gamma, Dfull,
-                Qf, R11, R12, perm, rho, Zproj, K, Hk, T, horg, Pk,
+                Qf, R11, R12, perm, rho, Zproj, K, Hk, T, horg, Pk, inexact,
             )  # fmt: skip
             P, H, Horg = Pk, Hk, horg
         dependent = -1
@@ -213,6 +217,9 @@ class _EliminatingSolver(_Solver):
         """(x, u, grad, nu_E by flat row) of EQP(W) with extra gradients eq, er, made
         exact by iterative refinement (see :meth:`_pass`)."""
         x, u, nus = self._pass(eq, er, hom, rrhs)
+        # refined whenever the exact residuals are not small: after a weak coupling
+        # was handed down, and where a strong but ill-conditioned absorption (gains
+        # of 1e6 on the xi_v rows) cost digits
         for _ in range(REFINE_MAX):
             lam, ru, rrow, grad, small = self._residuals(x, u, nus, eq, er, hom, rrhs)
             if small:
@@ -233,11 +240,11 @@ class _EliminatingSolver(_Solver):
         ru = np.zeros((N, nu))
         grad = np.zeros((N, nu))
         rrow = {}
-        small = True
-        tol = REFINE_TOL
+        # the residuals against the largest term of their kind over the horizon (a
+        # component whose own terms all vanish is judged on that scale, not its own)
+        worst = {"u": 0.0, "u_size": 0.0, "row": 0.0, "row_size": 0.0}
 
         def row_res(g, s, k, xk, uk):
-            nonlocal small
             val = s * (self.gC[g] @ xk + (self.gD[g] @ uk if k < N else 0.0))
             rhs = (0.0 if hom else s * self.beta(g, int(s))) + (rrhs.get(g, 0.0) if rrhs else 0.0)
             size = abs(s) * (
@@ -246,8 +253,8 @@ class _EliminatingSolver(_Solver):
             ) + abs(rhs)
             r = rhs - val
             rrow[g] = r
-            if abs(r) > tol * size:
-                small = False
+            worst["row"] = max(worst["row"], abs(r))
+            worst["row_size"] = max(worst["row_size"], size)
 
         PN, pN, ownN, sigN = term[0], term[1], term[2], term[3]
         lamN = PN @ x[N] + (eq[N] if hom else eq[N] + pN)
@@ -277,8 +284,13 @@ class _EliminatingSolver(_Solver):
             lam[k] = gx
             ru[k, st.F] = gu[st.F]
             grad[k, st.X] = gu[st.X]
-            if np.any(np.abs(gu[st.F]) > tol * (size[st.F] + 1e-300)):
-                small = False
+            if st.F.size:
+                worst["u"] = max(worst["u"], float(np.max(np.abs(gu[st.F]))))
+                worst["u_size"] = max(worst["u_size"], float(np.max(size[st.F])))
+        small = (
+            worst["u"] <= REFINE_TOL * worst["u_size"]
+            and worst["row"] <= REFINE_TOL * worst["row_size"]
+        )
         return lam, ru, rrow, grad, small
 
     def _pass(self, eq, er, hom: bool, rrhs=None):
