@@ -11,9 +11,15 @@ of the project's model (se23gen.controllers.mpc stage models) with and without
 active box bounds and state rows; warm starts (shift) that pay; infeasible hard
 rows reported as INFEASIBLE, soft rows absorbing them and met exactly when they
 can be; statuses and finite, in-box output on bad input and at the iteration cap.
+
+Every test runs for both ways of holding the rows of E as equalities
+(``solve(method=...)``): the Schur complement of their sweeps (the C's today)
+and their stage-wise elimination in the recursion (se23gen.ocp_qp.eliminating).
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 import ocp_harness as hz
@@ -27,6 +33,13 @@ from se23gen.exceptions import ConfigError
 SEED = 20240612
 ACC = 1e-6  # max |u - u*| / (ubu - lbu)
 KKT = 1e-9  # relative KKT residuals (ocp_harness.kkt)
+
+
+@pytest.fixture(autouse=True, params=["schur", "eliminate"])
+def method(request, monkeypatch):
+    """oq.solve (as the tests and ocp_harness call it) with one method of E."""
+    monkeypatch.setattr(oq, "solve", functools.partial(oq.solver.solve, method=request.param))
+    return request.param
 
 
 def _rel_err(qp, u, v) -> float:
@@ -252,6 +265,34 @@ def test_exact_penalty_soft_rows_are_met_exactly_when_they_can_be():
             n_open += 1
             assert oq.objective(qp, rs.u, rs.x) < oq.objective(qp, hard.u, hard.x)
     assert n_exact >= 50 and n_open >= 40
+
+
+@pytest.mark.slow
+def test_the_two_methods_take_the_same_steps(method):
+    """The Schur complement and the stage-wise elimination are two ways of solving
+    the same EQP(W): on random problems (boxes, hard and soft rows, infeasible hard
+    rows) and on the closed-loop xi_v rows (absorbed two stages back, through weak
+    couplings where boxes fix the rates), the same status, the same number of steps,
+    the same working set and the same u."""
+    if method != "schur":
+        pytest.skip("compares both methods itself")
+    rng = np.random.default_rng(SEED + 11)
+    probs = [hz.random_ocp(rng, infeasible=bool(i % 7 == 3)) for i in range(200)]
+    cl = hz.closed_loop_ocps(default_config().replace(horizon=10), 20, offset=1.0,
+                             rotvec=0.8, velocity=1.0)  # fmt: skip
+    probs += [hz.with_rows(qp, rng, comps=(3, 4, 5), z=1e6, Z=1.0) for qp, _ in cl[::4]]
+    held = 0
+    for qp in probs:
+        a = oq.solver.solve(qp, method="schur")
+        b = oq.solver.solve(qp, method="eliminate")
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        assert a.ws.E == b.ws.E
+        assert np.array_equal(a.ws.ustate, b.ws.ustate)
+        assert np.array_equal(a.ws.cstate, b.ws.cstate)
+        if a.status == oq.OK:
+            assert _rel_err(qp, a.u, b.u) <= 1e-9
+            held += len(a.ws.E)
+    assert held > 50  # the rows held as equalities were exercised
 
 
 # --------------------------------------------------------------------------------------

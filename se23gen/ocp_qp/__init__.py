@@ -138,10 +138,21 @@ per solve.  An interior-point method on the same kernels would pay one
 factorisation and two passes per iteration, ~10-12 iterations on these
 problems (Clarabel's counts at 1e-8: 7 quiet, 10.6 box, 12 rows at N = 50),
 about 6-7 M instructions per step at N = 50 for every run.
+
+The second cost goes with ``solve(method="eliminate")``
+(:mod:`se23gen.ocp_qp.eliminating`): the rows of E are eliminated inside the
+Riccati factorisation, stage by stage (a stage absorbs what its free inputs
+can, hands the rest down to the stage before as constraints on its state), so
+every pass is O(N) whatever |E|, and a change of E at stage k refactors the
+stages <= k like a box change does.  It takes the same steps as the Schur
+method (same statuses, iterations and working sets on the tests' problems);
+the C still runs the Schur method.
 """
 
 # The rooms: problem (statuses, tolerances, OCPQP, objective, simulate), working_set
-# (WorkingSet, init_state, shift, OCPResult), solver (the method; solve).
+# (WorkingSet, init_state, shift, OCPResult), solver (the method with E by its Schur
+# complement; solve), eliminating (the same method with E eliminated stage by stage
+# in the recursion: solve(method="eliminate")), eq_riccati (that recursion alone).
 from se23gen.ocp_qp.problem import (
     DEP_FACTOR,
     EPS,

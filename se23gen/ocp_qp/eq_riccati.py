@@ -30,8 +30,10 @@ ones: R11 mu_sel = -(Q_1' g_u + R12 mu_dep).  So a forward sweep from stage 0
 and mu_{k+1} for the next stage.  Each stage costs a few nu x nx products and
 a QR of a nu x m_k matrix (m_k <= nu rows can be absorbed per stage).
 
-Status: a numpy reference, tested against the dense KKT system
-(tests/test_ocp_eq_riccati.py); not yet used by :func:`se23gen.ocp_qp.solve`.
+Status: the reference of the recursion, tested against the dense KKT system
+(tests/test_ocp_eq_riccati.py); :mod:`se23gen.ocp_qp.eliminating` runs the same
+recursion inside the active-set method, with box rows, penalised soft rows,
+scaled pivoting and iterative refinement added.
 """
 
 from __future__ import annotations
