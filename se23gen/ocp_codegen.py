@@ -297,8 +297,17 @@ def render_context(
     banner: str = "",
     tv_cost: bool = True,
     max_active: int | None = None,
+    method: str = "eliminate",
+    max_handed: int | None = None,
 ) -> dict:
-    """The Jinja2 context of the OCP templates (see templates/se23_ocp.h.j2)."""
+    """The Jinja2 context of the OCP templates (see templates/se23_ocp.h.j2).
+
+    ``method``: how the rows held as equalities (E) are imposed, "eliminate" (stage
+    by stage inside the Riccati recursion, O(N) a pass; the twin's
+    ``solve(method="eliminate")``) or "schur" (their Schur complement, the older
+    C; ``method="schur"``).  ``max_handed`` (eliminate): the capacity of the rows
+    handed down to one stage, default min(max_active, nx + max(nc, ncN)) (more
+    than nx rows on one state are dependent); more is SOLVER_FAILED."""
     if not isinstance(st, Structure):
         raise ConfigError("render.structure", "a Structure", st)
     for name, v, lo in (("N", N, 1), ("nc", nc, 0), ("ncN", ncN, 0)):
@@ -313,13 +322,22 @@ def render_context(
     if isinstance(max_active, bool) or not isinstance(max_active, (int, np.integer)):
         raise ConfigError("render.max_active", "an integer >= 0", max_active)
     max_active = int(min(max(max_active, 0), cap))
+    if method not in ("eliminate", "schur"):
+        raise ConfigError("render.method", '"eliminate" | "schur"', method)
     nx, nu = st.nx, st.nu
+    hcap = max(min(max_active, nx + max(nc, ncN)), 1)
+    if max_handed is None:
+        max_handed = hcap
+    if isinstance(max_handed, bool) or not isinstance(max_handed, (int, np.integer)):
+        raise ConfigError("render.max_handed", "an integer >= 1", max_handed)
+    max_handed = int(max(max_handed, 1))
     Ak, Av, Ai = st.A_kind, st.A_val, st.A_idx
     Bk, Bv, Bi = st.B_kind, st.B_val, st.B_idx
     at_rows = [_terms(Ak[:, r], Av[:, r], Ai[:, r], "a") for r in range(nx)]  # column r of A
     a_rows = [_terms(Ak[i], Av[i], Ai[i], "a") for i in range(nx)]
     b_cols = [_terms(Bk[:, c], Bv[:, c], Bi[:, c], "bv") for c in range(nu)]
     b_rows = [_terms(Bk[i], Bv[i], Bi[i], "bv") for i in range(nx)]
+    b_cols_abs = [_terms(Bk[:, c], np.abs(Bv[:, c]), Bi[:, c], "bva") for c in range(nu)]
     bconst = float(np.sum(np.where(Bk == CONST, Bv, 0.0) ** 2))
     return {
         "banner": banner,
@@ -332,6 +350,7 @@ def render_context(
             "a_rows": a_rows,
             "b_cols": b_cols,
             "b_rows": b_rows,
+            "b_cols_abs": b_cols_abs,
             "b_var": [(int(j)) for j in Bi[Bk == VAR]],
             "b_const_sq": c_real(bconst),
             "digest": st.digest(),
@@ -343,6 +362,8 @@ def render_context(
         "ncN": int(ncN),
         "tv_cost": bool(tv_cost),
         "max_active": max_active,
+        "method": method,
+        "max_handed": max_handed,
     }
 
 
@@ -369,6 +390,8 @@ def render(
     banner: str | None = None,
     tv_cost: bool = True,
     max_active: int | None = None,
+    method: str = "eliminate",
+    max_handed: int | None = None,
     templates=None,
 ) -> dict[str, str]:
     """{file name: text} of ``{prefix}_ocp.h``, ``{prefix}_ocp.c`` and ``se23_types.h``.
@@ -377,7 +400,7 @@ def render(
     sha256 of the inputs (structure, dimensions, options); no timestamp."""
     tdir = Path(templates) if templates is not None else template_dir()
     ctx = render_context(st, N, nc, ncN, prefix=prefix, banner="", tv_cost=tv_cost,
-                         max_active=max_active)  # fmt: skip
+                         max_active=max_active, method=method, max_handed=max_handed)  # fmt: skip
     if banner is None:
         key = json.dumps({k: v for k, v in ctx.items() if k != "banner"}, sort_keys=True)
         digest = hashlib.sha256(key.encode()).hexdigest()

@@ -24,7 +24,7 @@ ARM_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d1
 QP_FIELDS = ("Av", "Bv", "b", "Q", "q", "R", "r", "P", "p", "x0", "lbu", "ubu", "C", "D",
              "lc", "uc", "z", "Z", "soft")  # fmt: skip
 WS_FIELDS = ("ustate", "cstate", "E", "m", "warm", "u", "x", "s", "lam_u", "lam_c",
-             "xb", "ub", "xc", "uc", "xd", "ud", "xf", "uf", "kdirty", "nf", "F")  # fmt: skip
+             "xb", "ub", "xd", "ud", "xf", "uf", "kdirty")  # fmt: skip
 
 _HELPER = """#include "{pfx}_ocp.h"
 #include <stddef.h>

@@ -39,9 +39,11 @@ from se23gen.ocp_qp.solver import _chol, _Fail, _Sol, _Solver
 #: not used to absorb it there (it is handed down; iterative refinement restores
 #: exactness); absorbing a coupling of 1e-9 gave gains of 5e8 and lost 8 digits
 WEAK_FACTOR = 1e-6
-#: refinement passes at most, and the residual (relative) they stop at
+#: refinement passes at most, and the residual (relative, in units of eps) they stop at
+#: (C: ..._OCP_REFINE_MAX, ..._OCP_REFINE_FACTOR; 450 eps = 1e-13 in double)
 REFINE_MAX = 4
-REFINE_TOL = 1e-13
+REFINE_FACTOR = 450.0
+REFINE_TOL = REFINE_FACTOR * EPS
 
 
 @dataclass
@@ -77,8 +79,11 @@ class _EStage:
 
 
 class _EliminatingSolver(_Solver):
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, max_handed: int | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        #: the capacity of the rows handed down to one stage (the C's
+        #: ..._OCP_MAX_HANDED; None: unlimited); more is _Fail (SOLVER_FAILED)
+        self.max_handed = max_handed
         self._term = None
         self._dependent = -1
         self._trial = None  # (key, stages, dependent origin) of W + pending
@@ -111,6 +116,8 @@ class _EliminatingSolver(_Solver):
         dQN, _, _, dqN, _ = self._penalty(self.N, cstate)
         own, sig, org = self._own(self.N, cstate, Epos)
         HN = sig[:, None] * self.gC[own] if own else np.zeros((0, self.nx))
+        if self.max_handed is not None and HN.shape[0] > self.max_handed:
+            raise _Fail
         return self.qp.P + dQN, self.qp.p + dqN, own, sig, HN, org
 
     def _build(self, kd: int, ustate, cstate, E, stages):
@@ -179,6 +186,8 @@ class _EliminatingSolver(_Solver):
             K = Kp - Zproj @ (MFF @ Kp + GF)
             T = np.linalg.solve(R11, R12).T if rho else np.zeros((dep.size, 0))
             Hk = Gamma[dep] - T @ Gamma[sel]
+            if self.max_handed is not None and Hk.shape[0] > self.max_handed:
+                raise _Fail
             horg = origin[dep].copy()
             for i in range(dep.size):  # the newest row of E each combination takes in
                 for j in np.flatnonzero(np.abs(T[i]) > 0):

@@ -774,12 +774,15 @@ def solve(
     max_iter: int | None = None,
     max_active: int | None = None,
     method: str = "schur",
+    max_handed: int | None = None,
 ) -> OCPResult:
     """Solve the OCP QP (see the module docstring); the arguments mirror ``..._ocp_solve``.
 
     ``ws``: a :class:`WorkingSet` (warm when ``.warm``; not modified) or None
     (cold).  ``max_iter`` defaults to :func:`default_max_iter`; ``max_active``
-    (the C's SE23_OCP_MAX_ACTIVE, the capacity of the Schur set E) to N nu.
+    (the C's SE23_OCP_MAX_ACTIVE, the capacity of the set E) to N nu;
+    ``max_handed`` (method "eliminate", the C's SE23_OCP_MAX_HANDED) caps the rows
+    handed down to one stage (None: unlimited; more is SOLVER_FAILED).
     """
     if not isinstance(qp, OCPQP):
         raise ConfigError("solve.qp", "an OCPQP", type(qp).__name__)
@@ -814,7 +817,8 @@ def solve(
     if method == "eliminate":
         from se23gen.ocp_qp.eliminating import _EliminatingSolver
 
-        return _EliminatingSolver(qp, w, int(max_iter), int(max_active)).run()
+        cap = None if max_handed is None else int(max_handed)
+        return _EliminatingSolver(qp, w, int(max_iter), int(max_active), max_handed=cap).run()
     if method != "schur":
         raise ConfigError("solve.method", '"schur" | "eliminate"', method)
     return _Solver(qp, w, int(max_iter), int(max_active)).run()
