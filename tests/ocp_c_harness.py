@@ -91,13 +91,20 @@ class COCP:
     iterations); ``state()`` reads the working set and multipliers back."""
 
     def __init__(self, so: Path, st: ocg.Structure, N, nc, ncN, *, real="double",
-                 prefix="se23", tv_cost=True, max_active=None):  # fmt: skip
+                 prefix="se23", tv_cost=True, max_active=None, method="eliminate"):  # fmt: skip
         self.lib = ctypes.CDLL(str(so))
         self.st, self.N, self.nc, self.ncN = st, N, nc, ncN
         self.nx, self.nu = st.nx, st.nu
         self.ng = N * nc + ncN
         self.tv_cost = tv_cost
         self.max_active = min(self.ng, N * st.nu) if max_active is None else max_active
+        ctx = ocg.render_context(st, N, nc, ncN, max_active=self.max_active, method=method)
+        #: the twin's method and capacities of this build (oq.solve(qp, **c.twin))
+        self.method = method
+        self.max_handed = ctx["max_handed"]
+        self.twin = {"max_active": self.max_active, "method": method}
+        if method == "eliminate":
+            self.twin["max_handed"] = self.max_handed
         self.dtype = np.float32 if real == "float" else np.float64
         self.creal = ctypes.c_float if real == "float" else ctypes.c_double
         self.p = prefix

@@ -1,6 +1,7 @@
 """Instruction counts (callgrind) of the OCP QP solver against the condensed path.
 
     .venv/bin/python tests/ocp_callgrind.py [--N 10 20 50 100] [--steps 60] [--json FILE]
+                                            [--method eliminate|schur]
 
 Not a test (no ``test_`` prefix): the measurement behind the numbers quoted for
 se23gen.ocp_qp.  For each horizon N it
@@ -216,7 +217,7 @@ def callgrind(exe: Path, data: Path, mode: str, funcs) -> dict:
     return res
 
 
-def measure(N: int, steps: int, work: Path) -> dict:
+def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
     cfg = default_config().replace(horizon=N)
     cgc = codegen.CodegenConfig(name=f"mpc-n{N}", mpc=cfg, qp=codegen.QPSettings(max_iter=10000))
     gen = work / f"mpc-n{N}"
@@ -227,9 +228,10 @@ def measure(N: int, steps: int, work: Path) -> dict:
         ocg.dense_structure(12, 4))["factor"], "runs": {}}  # fmt: skip
     for name, scen in SCENARIOS.items():
         nc = 3 if scen["rows"] else 0
-        src = ch.render(work / f"ocp-n{N}-nc{nc}", st, N, nc, nc, tv_cost=False)
+        src = ch.render(work / f"ocp-n{N}-nc{nc}-{method}", st, N, nc, nc, tv_cost=False,
+                        method=method)  # fmt: skip
         so = ch.compile_so(src)
-        c = ch.COCP(so, st, N, nc, nc, tv_cost=False)
+        c = ch.COCP(so, st, N, nc, nc, tv_cost=False, method=method)
         probs = fly(N, scen, steps, c, nc)
         data = src / f"{name}.bin"
         dump(data, c, probs)
@@ -273,10 +275,12 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", default=None, help="work directory (default: a tmp dir)")
+    ap.add_argument("--method", default="eliminate", choices=["eliminate", "schur"],
+                    help="the C's method for the rows held as equalities (render option)")
     args = ap.parse_args(argv)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ocp-cg-"))
     work.mkdir(parents=True, exist_ok=True)
-    results = [measure(N, args.steps, work) for N in args.N]
+    results = [measure(N, args.steps, work, args.method) for N in args.N]
     print()
     print(
         "| N | run | OCP Ir first (cold) | OCP Ir / step | condensed Ir first | condensed Ir / step | iters first / mean / max |"

@@ -47,7 +47,8 @@ def build(tmp_path_factory):
             so = ch.compile_so(src, real=real, cc=cc, prefix=kw.get("prefix", "se23"))
             cache[key] = ch.COCP(so, st, N, nc, ncN, real=real, prefix=kw.get("prefix", "se23"),
                                  tv_cost=kw.get("tv_cost", True),
-                                 max_active=kw.get("max_active"))  # fmt: skip
+                                 max_active=kw.get("max_active"),
+                                 method=kw.get("method", "eliminate"))  # fmt: skip
         return cache[key]
 
     return get
@@ -61,7 +62,7 @@ def _euler(cfg):
 def _compare(c, qp, ws=None, *, warm_c=False, label=""):
     """Solve with the twin (from ws) and the C (its own workspace); assert the same
     steps and answers.  Returns the twin's result."""
-    r = oq.solve(qp, ws, max_active=c.max_active)
+    r = oq.solve(qp, ws, **c.twin)
     if not warm_c:
         c.init()
     u, x, status, it = c.solve(qp)
@@ -139,10 +140,15 @@ def closed_loop():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["default", "paper"])
-@pytest.mark.parametrize(("comps", "soft"), [(None, False), ((0, 1, 2), False), ((6, 7, 8), True)])
+@pytest.mark.parametrize(
+    ("comps", "soft"),
+    [(None, False), ((0, 1, 2), False), ((6, 7, 8), True), ((3, 4, 5), False), ((3, 4, 5), True)],
+)
 def test_closed_loop_euler_structure_c_equals_twin_warm(build, closed_loop, name, comps, soft):
     """The MPC's problems along a flight with the structure-specialised kernels,
-    warm-started through ..._ocp_shift (C) and ocp_qp.shift (twin)."""
+    warm-started through ..._ocp_shift (C) and ocp_qp.shift (twin); rows on xi_R,
+    xi_v (hard and soft: the xi_v rows are absorbed two stages back, through weak
+    couplings where boxes fix the rates) and xi_p."""
     cfg, probs = closed_loop[name]
     st = _euler(cfg.replace(horizon=10))
     nc = 0 if comps is None else len(comps)
@@ -171,11 +177,11 @@ def test_max_iter_and_null_outputs(build):
     done = 0
     for _ in range(30):
         qp = hz.random_ocp(rng, N=N, nx=nx, nu=nu, nc=nc, ncN=ncN, active=0.9)
-        full = oq.solve(qp, max_active=c.max_active)
+        full = oq.solve(qp, **c.twin)
         if full.status != oq.OK or full.iterations < 3:
             continue
         for cap in (0, 1, full.iterations - 1):
-            r = oq.solve(qp, max_iter=cap, max_active=c.max_active)
+            r = oq.solve(qp, max_iter=cap, **c.twin)
             c.init()
             u, x, status, it = c.solve(qp, max_iter=cap)
             assert (status, it) == (r.status, r.iterations) == (oq.MAX_ITER, cap)
@@ -220,7 +226,7 @@ def test_float_build_on_closed_loop(build, closed_loop):
         if k:
             c.shift()
         u, x, status, it = c.solve(qp)
-        r = oq.solve(qp)
+        r = oq.solve(qp, **c.twin)
         assert status == oq.OK
         lb32, ub32 = qp.lbu.astype(np.float32), qp.ubu.astype(np.float32)
         assert np.all((u >= lb32) & (u <= ub32)) and np.all(np.isfinite(x))
@@ -273,7 +279,7 @@ def test_bad_input_statuses_and_safe_outputs(build):
     before = c.state()
     for change in bad:
         q = oq.OCPQP.unvalidated(**{**f, **change})
-        r = oq.solve(q)
+        r = oq.solve(q, **c.twin)
         u, x, status, it = c.solve(q, check_structure=False)
         assert status == r.status == oq.INVALID_INPUT and it == 0
         assert np.all(np.isfinite(u)) and not np.any(x)
