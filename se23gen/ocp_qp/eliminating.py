@@ -225,7 +225,9 @@ class _EliminatingSolver(_Solver):
     def run_pass(self, eq, er, hom: bool, rrhs=None):
         """(x, u, grad, nu_E by flat row) of EQP(W) with extra gradients eq, er, made
         exact by iterative refinement (see :meth:`_pass`)."""
-        x, u, nus = self._pass(eq, er, hom, rrhs)
+        x, u, nus, grad = self._pass(eq, er, hom, rrhs)
+        if not self.ws.E:  # no rows held: the plain Riccati pass, exact as it stands
+            return x, u, grad, nus
         # refined whenever the exact residuals are not small: after a weak coupling
         # was handed down, and where a strong but ill-conditioned absorption (gains
         # of 1e6 on the xi_v rows) cost digits
@@ -233,7 +235,7 @@ class _EliminatingSolver(_Solver):
             lam, ru, rrow, grad, small = self._residuals(x, u, nus, eq, er, hom, rrhs)
             if small:
                 break
-            dx, du, dnu = self._pass(np.zeros_like(eq), ru, True, rrow)
+            dx, du, dnu, _ = self._pass(np.zeros_like(eq), ru, True, rrow)
             x, u = x + dx, u + du
             nus = {g: nus.get(g, 0.0) + dnu.get(g, 0.0) for g in set(nus) | set(dnu)}
         else:
@@ -278,8 +280,14 @@ class _EliminatingSolver(_Solver):
             Rt = qp.R[k] + dR
             gu = Rt @ u[k] + S @ x[k] + er[k] + B.T @ lam[k + 1]
             gx = (qp.Q[k] + dQ) @ x[k] + S.T @ u[k] + eq[k] + A.T @ lam[k + 1]
-            size = np.abs(Rt) @ np.abs(u[k]) + np.abs(S) @ np.abs(x[k]) + np.abs(er[k])
+            # the size of the terms, a penalised row's counted as Z |d| (|c||x| + |d||u|)
+            size = np.abs(qp.R[k]) @ np.abs(u[k]) + np.abs(er[k])
             size = size + np.abs(B.T) @ np.abs(lam[k + 1])
+            for g in self.rows_at(k):
+                if abs(int(self.ws.cstate[g])) == 2:
+                    ad = np.abs(self.gD[g])
+                    hs = self._aC[g] @ np.abs(x[k]) + ad @ np.abs(u[k])
+                    size = size + self.gZ[g] * ad * hs
             if not hom:
                 gu = gu + qp.r[k] + dr
                 gx = gx + qp.q[k] + dq
@@ -303,9 +311,11 @@ class _EliminatingSolver(_Solver):
         return lam, ru, rrow, grad, small
 
     def _pass(self, eq, er, hom: bool, rrhs=None):
-        """(x, u, nu_E by flat row): one backward and forward sweep of the factors, with
-        extra gradients eq, er; ``rrhs`` (hom only) adds right-hand sides to the rows of
-        E.  Exact unless a weak coupling was handed down (WEAK_FACTOR)."""
+        """(x, u, nu_E by flat row, grad): one backward and forward sweep of the factors,
+        with extra gradients eq, er; ``rrhs`` (hom only) adds right-hand sides to the rows
+        of E.  Exact unless a weak coupling was handed down (WEAK_FACTOR).  ``grad`` (the
+        Lagrangian's gradient on the fixed inputs, M u + G x + q_u from the adjoints) is
+        that of the pass when E is empty (else the residuals' is used)."""
         qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
         stages = self.stages
         term = self._term
@@ -356,6 +366,12 @@ class _EliminatingSolver(_Solver):
             x[k + 1] = qp.A[k] @ x[k] + qp.B[k] @ u[k]
             if not hom:
                 x[k + 1] += qp.b[k]
+        grad = np.zeros((N, nu))
+        for k in range(N):
+            st = stages[k]
+            if st.X.size:
+                g_k = st.M[:, st.F] @ u[k, st.F] + st.G @ x[k] + qfull[k]
+                grad[k, st.X] = g_k[st.X]
         # the multipliers, forward from stage 0 (nothing handed down to it)
         lam = {}
         mu_dep = np.zeros(0)
@@ -378,7 +394,7 @@ class _EliminatingSolver(_Solver):
             mu_dep = mu[m_own:]
         for g, v in zip(term[2], mu_dep):
             lam[g] = float(v)
-        return x, u, lam
+        return x, u, lam, grad
 
     def _betas(self, own, sig) -> np.ndarray:
         return np.array([s * self.beta(g, int(s)) for g, s in zip(own, sig)], dtype=float)
