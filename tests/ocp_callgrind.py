@@ -276,7 +276,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", default=None, help="work directory (default: a tmp dir)")
     ap.add_argument("--method", default="eliminate", choices=["eliminate", "schur"],
-                    help="the C's method for the rows held as equalities (render option)")
+                    help="the C's method for the rows held as equalities (render option)")  # fmt: skip
     args = ap.parse_args(argv)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ocp-cg-"))
     work.mkdir(parents=True, exist_ok=True)

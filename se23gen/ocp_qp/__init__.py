@@ -96,57 +96,73 @@ always finite and within [lbu, ubu] (INVALID_INPUT: clip(0) where the box is
 valid, else a finite bound, else 0; x = 0).
 
 The C (``se23_ocp.c``) runs the same decisions (same working sets and
-iteration counts); its Riccati kernels are generated for the known sparsity
-of A_k, B_k (:mod:`se23gen.ocp_codegen`), so results agree to round-off, not
-bitwise.
+iteration counts) as ``solve(method="eliminate")`` (:mod:`se23gen.ocp_qp.eliminating`:
+the rows of E eliminated stage by stage inside the Riccati recursion, every pass
+O(N) whatever |E|); ``ocp_codegen.render(method="schur")`` still renders the C of
+the Schur method, the twin's ``method="schur"`` (the default of :func:`solve`), kept
+as the reference the tests compare the elimination with.  Its Riccati kernels are
+generated for the known sparsity of A_k, B_k (:mod:`se23gen.ocp_codegen`), so
+results agree to round-off, not bitwise.  The eliminate C has one more capacity,
+``..._OCP_MAX_HANDED`` (rows handed down to one stage, default min(MAX_ACTIVE, nx +
+max(nc, ncN))): more is SOLVER_FAILED, in the twin too (``solve(max_handed=)``).
 
 Measurements (``tests/ocp_callgrind.py``; callgrind instructions per solve,
 gcc 12 -O2, the project's ``mpc`` weights, nx = 12, nu = 4, Euler structure,
 closed loops of 40 steps on the circle, warm-started through shift; the
 condensed path is se23_mpc_condense + se23_qp_solve of the generated MPC at the
-same horizon, warm, on the same QPs).  Flops per stage: factorisation 2189
-(the dense 12 x 4 stage: 8628), pass 400, Schur sweep 208.
+same horizon, warm, on the same QPs).  Flops per stage (no rows): factorisation
+2189 (the dense 12 x 4 stage: 8628), pass 400.  "elim" is the C of
+``method="eliminate"`` (the default render), "Schur" that of ``method="schur"``
+(warm; the same QPs up to the closed loop's own inputs).
 
-==== ============================ ============ ============ ===========
-N    run                          this, cold   this, warm   condensed
-==== ============================ ============ ============ ===========
-10   quiet (no bound binds)           93 k          94 k        153 k
-20   quiet                           187 k         187 k        689 k
-50   quiet                           466 k         466 k      7 090 k
-100  quiet                           975 k         974 k     49 179 k
-10   box (thrust, rates saturate)  2 342 k         106 k        103 k
-20   box                           9 109 k         229 k        382 k
-50   box                          37 423 k         619 k      3 281 k
-100  box                         107 768 k       1 551 k     24 857 k
-10   box + xi_v rows (fixed)       4 287 k         290 k          -
-50   box + xi_v rows (fixed)     144 937 k       3 450 k          -
-100  box + xi_v rows (fixed)     664 291 k      78 932 k          -
-==== ============================ ============ ============ ===========
+==== ============================ =========== =========== =========== ===========
+N    run                          elim, cold  elim, warm  Schur, warm condensed
+==== ============================ =========== =========== =========== ===========
+10   quiet (no bound binds)           100 k       100 k        94 k       153 k
+20   quiet                            200 k       200 k       187 k       689 k
+50   quiet                            500 k       500 k       466 k     7 090 k
+100  quiet                          1 026 k     1 025 k       974 k    49 180 k
+10   box (thrust, rates saturate)   2 302 k       111 k       106 k       103 k
+20   box                            8 953 k       241 k       229 k       382 k
+50   box                           36 897 k       646 k       619 k     3 281 k
+100  box                          103 962 k     1 567 k     1 551 k    24 857 k
+10   box + xi_v rows (fixed)        5 827 k       487 k       290 k          -
+20   box + xi_v rows (fixed)       33 311 k     1 309 k       865 k         -
+50   box + xi_v rows (fixed)      330 492 k     2 868 k     3 450 k          -
+100  box + xi_v rows (fixed)    1 638 768 k 1 081 536 k    78 932 k          -
+10   box + xi_v rows (moving)       5 827 k       480 k          -           -
+20   box + xi_v rows (moving)      33 311 k     1 914 k     1 019 k         -
+50   box + xi_v rows (moving)     330 492 k     9 445 k     8 000 k          -
+100  box + xi_v rows (moving)   1 638 768 k    42 069 k   SCHUR100M          -
+==== ============================ =========== =========== =========== ===========
 
 (warm = mean over steps 2..40; the rows: soft, exact-penalty weight, xi_v <=
-xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N with the first step's xi_v(0);
-they bind over most of the horizon, with the bound moving along with xi_v(0)
-instead 8.0 M at N = 50.)  The cost
-of one pass is linear in N (quiet: 974 k / 466 k = 2.09 from N = 50 to 100);
-a warm step costs about one factorisation plus a few partial refactorisations
-(box: 0.5-0.7 working-set changes per step).  Two costs are not linear: a
-cold start with many bounds to add (one partial refactorisation per bound,
-O(N) bounds), and the Schur set: every factorisation change re-sweeps the m
-rows held as equalities and rebuilds S_EE, O(m N + m^2 N), so rows that bind
-over most of the horizon (m ~ N; the last three lines) cost O(N^2) and more
-per solve.  An interior-point method on the same kernels would pay one
-factorisation and two passes per iteration, ~10-12 iterations on these
-problems (Clarabel's counts at 1e-8: 7 quiet, 10.6 box, 12 rows at N = 50),
-about 6-7 M instructions per step at N = 50 for every run.
+xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N, with the first step's xi_v(0)
+(fixed) or each step's (moving); they bind over most of the horizon.)  A pass
+costs O(N) in both methods when no row is held (quiet: 1 025 k / 500 k = 2.05
+from N = 50 to 100); a warm step costs about one factorisation plus a few
+partial refactorisations (box: 0.5-0.7 working-set changes per step).  With
+rows held the elimination's pass stays O(N) (the Schur method's S_EE is O(m N +
+m^2 N), m ~ N), but each pass is refined (1-2 corrections of a pass and its
+residuals on these rows) and each pending row costs a trial factorisation of
+W + the row, so at N = 10-20 the Schur method is the cheaper one.  Two costs are
+not linear in N in either method: a cold start adds O(N) rows one
+partial refactorisation each (O(N^2)), and the iterations a warm step takes grow
+with N where the rows move (moving rows: 7.0 a step at N = 50, 11.4 at 100).
 
-The second cost goes with ``solve(method="eliminate")``
-(:mod:`se23gen.ocp_qp.eliminating`): the rows of E are eliminated inside the
-Riccati factorisation, stage by stage (a stage absorbs what its free inputs
-can, hands the rest down to the stage before as constraints on its state), so
-every pass is O(N) whatever |E|, and a change of E at stage k refactors the
-stages <= k like a box change does.  It takes the same steps as the Schur
-method (same statuses, iterations and working sets on the tests' problems);
-the C still runs the Schur method.
+The N = 100 fixed-rows run shows a failure of the elimination's dependence test,
+not of its cost per pass: from step 13 on, the shifted working set (101 rows of
+E) is numerically dependent; the Schur method's pivot test (pivot <= DEP_FACTOR
+eps of the uncancelled size) detects it on entry and drops one row (10
+iterations), the elimination finds no row left at stage 0 (the near-dependent
+row is absorbed through a weak but not negligible coupling), its multipliers are
+ill-determined and it takes 780-850 iterations a step (the twin's
+``method="eliminate"`` takes the same 844 on step 13: the C is faithful).  A
+dependence test of the elimination equivalent to the Schur pivot test is the
+open item.  An interior-point method on the same kernels would pay one
+factorisation and two passes per iteration, ~10-12 iterations on these problems
+(Clarabel's counts at 1e-8: 7 quiet, 10.6 box, 12 rows at N = 50), about 6-7 M
+instructions per step at N = 50 for every run.
 """
 
 # The rooms: problem (statuses, tolerances, OCPQP, objective, simulate), working_set
