@@ -118,27 +118,29 @@ same horizon, warm, on the same QPs).  Flops per stage (no rows): factorisation
 ==== ============================ =========== =========== =========== ===========
 N    run                          elim, cold  elim, warm  Schur, warm condensed
 ==== ============================ =========== =========== =========== ===========
-10   quiet (no bound binds)           100 k       100 k        94 k       153 k
-20   quiet                            200 k       200 k       187 k       689 k
-50   quiet                            500 k       500 k       466 k     7 090 k
-100  quiet                          1 026 k     1 025 k       974 k    49 180 k
-10   box (thrust, rates saturate)   2 302 k       111 k       106 k       103 k
-20   box                            8 953 k       241 k       229 k       382 k
-50   box                           36 897 k       646 k       619 k     3 281 k
-100  box                          103 962 k     1 567 k     1 551 k    24 857 k
-10   box + xi_v rows (fixed)        5 827 k       487 k       290 k          -
-20   box + xi_v rows (fixed)       33 311 k     1 309 k       865 k         -
-50   box + xi_v rows (fixed)      330 492 k     2 868 k     3 450 k          -
-100  box + xi_v rows (fixed)    1 638 768 k 1 081 536 k    78 932 k          -
-10   box + xi_v rows (moving)       5 827 k       480 k          -           -
-20   box + xi_v rows (moving)      33 311 k     1 914 k     1 019 k         -
-50   box + xi_v rows (moving)     330 492 k     9 445 k     8 000 k          -
-100  box + xi_v rows (moving)   1 638 768 k    42 069 k   SCHUR100M          -
+10   quiet (no bound binds)             100 k       100 k        94 k       153 k
+20   quiet                              200 k       200 k       187 k       689 k
+50   quiet                              500 k       500 k       466 k     7 090 k
+100  quiet                            1 026 k     1 025 k       974 k    49 180 k
+10   box (thrust, rates saturate)     2 302 k       111 k       106 k       103 k
+20   box                              8 953 k       241 k       229 k       382 k
+50   box                             36 897 k       646 k       619 k     3 281 k
+100  box                            103 962 k     1 567 k     1 551 k    24 857 k
+10   box + xi_v rows (fixed)          5 827 k       487 k       290 k           -
+20   box + xi_v rows (fixed)         33 311 k     1 309 k       865 k           -
+50   box + xi_v rows (fixed)        330 492 k     2 868 k     3 450 k           -
+100  box + xi_v rows (fixed)      1 638 768 k 1 081 536 k    78 932 k           -
+10   box + xi_v rows (moving)         5 827 k       480 k           -           -
+20   box + xi_v rows (moving)        33 311 k     1 914 k     1 019 k           -
+50   box + xi_v rows (moving)       330 492 k     9 445 k     8 000 k           -
+100  box + xi_v rows (moving)     1 638 768 k    42 069 k    92 382 k           -
 ==== ============================ =========== =========== =========== ===========
 
 (warm = mean over steps 2..40; the rows: soft, exact-penalty weight, xi_v <=
 xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N, with the first step's xi_v(0)
-(fixed) or each step's (moving); they bind over most of the horizon.)  A pass
+(fixed) or each step's (moving); they bind over most of the horizon.  The Schur
+C cold, N = 10 / 20 / 50 / 100: box 2 342 k / 9 109 k / 37 423 k / 107 768 k, rows
+4 287 k / 20 923 k / 144 937 k / 664 291 k.)  A pass
 costs O(N) in both methods when no row is held (quiet: 1 025 k / 500 k = 2.05
 from N = 50 to 100); a warm step costs about one factorisation plus a few
 partial refactorisations (box: 0.5-0.7 working-set changes per step).  With
