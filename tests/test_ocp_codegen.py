@@ -111,6 +111,21 @@ def test_random_problems_c_equals_twin(build, dims):
         assert n_inf >= 5
 
 
+def test_schur_render_equals_the_schur_twin(build):
+    """The C of render(method="schur") (the Schur complement of E, kept as the
+    reference) takes the steps of the twin's method="schur" on random problems."""
+    N, nx, nu, nc, ncN = 4, 3, 2, 2, 1
+    c = build(ocg.dense_structure(nx, nu), N, nc, ncN, method="schur")
+    assert c.twin == {"max_active": c.max_active, "method": "schur"}
+    rng = np.random.default_rng(SEED + 9)
+    held = 0
+    for t in range(40):
+        qp = hz.random_ocp(rng, N=N, nx=nx, nu=nu, nc=nc, ncN=ncN, infeasible=(t % 10 == 0))
+        r = _compare(c, qp, label=f"schur #{t}")
+        held += len(r.ws.E)
+    assert held > 0
+
+
 @pytest.mark.slow
 def test_shared_cost_and_prefix(build):
     """tv_cost=False (one Q, one R) and another prefix: same answers as the twin."""
