@@ -335,25 +335,10 @@ def solve(
     defaults to :func:`default_max_iter`.  The arguments
     mirror ``se23_qp_solve``; see the module docstring for the algorithm.
     """
-    g = np.asarray(g, dtype=float).reshape(-1)
+    H, g, lb, ub, ws, max_iter, refused = _checked(H, g, lb, ub, ws_state, max_iter)
+    if refused is not None:
+        return refused
     n = g.size
-    lb = np.asarray(lb, dtype=float).reshape(-1)
-    ub = np.asarray(ub, dtype=float).reshape(-1)
-    H = np.asarray(H, dtype=float)
-    ws = init_state(n) if ws_state is None else ws_state.copy()
-    shapes_ok = H.shape == (n, n) and lb.size == n and ub.size == n and ws.state.size == n
-    if not shapes_ok:
-        return np.zeros(n), INVALID_INPUT, 0, ws
-    if max_iter is None:
-        max_iter = default_max_iter(n)
-    if (
-        not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)))
-        or not (np.all(np.isfinite(lb)) and np.all(np.isfinite(ub)))
-        or np.any(lb > ub)
-        or int(max_iter) < 0
-    ):
-        return _safe_point(lb, ub), INVALID_INPUT, 0, ws
-    max_iter = int(max_iter)
 
     state, x = _start(ws, lb, ub)
     Hdiag = np.diag(H).copy()
@@ -421,6 +406,31 @@ def solve(
             fresh, stuck = False, False
         else:
             fresh, stuck = True, not moved
+
+
+def _checked(H, g, lb, ub, ws_state, max_iter):
+    """The arrays as float64, the workspace state and the cap, and the INVALID_INPUT
+    result se23_qp_solve returns for a wrong shape, a non-finite entry, lb > ub or a
+    negative cap (None when the input is valid)."""
+    g = np.asarray(g, dtype=float).reshape(-1)
+    n = g.size
+    lb = np.asarray(lb, dtype=float).reshape(-1)
+    ub = np.asarray(ub, dtype=float).reshape(-1)
+    H = np.asarray(H, dtype=float)
+    ws = init_state(n) if ws_state is None else ws_state.copy()
+    refused = None
+    if not (H.shape == (n, n) and lb.size == n and ub.size == n and ws.state.size == n):
+        refused = (np.zeros(n), INVALID_INPUT, 0, ws)
+    else:
+        max_iter = default_max_iter(n) if max_iter is None else max_iter
+        if (
+            not (np.all(np.isfinite(H)) and np.all(np.isfinite(g)))
+            or not (np.all(np.isfinite(lb)) and np.all(np.isfinite(ub)))
+            or np.any(lb > ub)
+            or int(max_iter) < 0
+        ):
+            refused = (_safe_point(lb, ub), INVALID_INPUT, 0, ws)
+    return H, g, lb, ub, ws, None if refused else int(max_iter), refused
 
 
 def _start(ws: WorkspaceState, lb: np.ndarray, ub: np.ndarray):
