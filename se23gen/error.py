@@ -12,7 +12,10 @@ Implements the paper's Section III:
 * the closed-form ``A(ref)``, ``B(ref)`` with rotor drag (docs/CONVENTIONS.md's form,
   the paper's eq. low-level-A-elements without its typesetting errors), the
   integral-augmented 12-state form (eq. error-state-aug), and discretisation
-  (forward Euler, as in the paper, or exact zero-order hold).
+  (forward Euler, as in the paper, or exact zero-order hold);
+* the body-rate loop in the model (not in the paper): rate-lag states xi_w =
+  dR w_r - w with w' = (w_cmd - w) / tau, their exact dynamics and their
+  closed-form linearisation (:func:`with_rate_lag`, :func:`linearize_lag`).
 
 Exact error dynamics.  With ``dX = exp(xi)``, ``xi' = Jr(xi)^-1 vee(dX^-1 dX')``
 and, from the control model and ``R = R_r dR^T``, ``v = v_r - R dv``,
@@ -282,3 +285,96 @@ def error_dynamics(xi, du, R_r, v_r, a_r, f_r, w_r, mass, drag, g=9.81) -> np.nd
     """Numeric exact xi' (9,)."""
     out = error_dynamics_function()(xi, du, R_r, v_r, a_r, f_r, w_r, mass, drag, g)
     return np.asarray(out).reshape(9)
+
+
+# --------------------------------------------------------------------------------------
+# The body-rate loop in the model: rate-lag states
+# --------------------------------------------------------------------------------------
+#
+# The vehicle's rate loop as a first-order lag, w' = (w_cmd - w) / tau (tau the
+# vehicle's ``rate_time_constant``).  The actual body rate becomes a state and
+# the command an input.  The rate error is a state of the same form as the input
+# error of the base model, xi_w = dR w_r - w, and the rate input error is
+# du_w = dR w_cmd_r - w_cmd with the reference command w_cmd_r = w_r + tau w_r'
+# (the command under which the lagged rate follows w_r).  Then, exactly,
+#
+#     vee(dR^T dR') = dR^T xi_w                     (xi_w where the base model has du_w)
+#     xi_w'         = -skew(dR w_r) xi_w - (xi_w - du_w) / tau
+#
+# and the v and p rows keep their form with w = dR w_r - xi_w.  Linearised
+# about the reference, the rate columns of B become the coupling of theta to
+# xi_w and xi_w gets its own row: A_w = -skew(w_r) - I / tau, B_w = I / tau
+# (:func:`with_rate_lag`).  The rate states come last: (theta, v, p, [int], w).
+
+NXI_LAG = 3
+
+
+def reference_rate_command(w_r, w_r_dot, tau):
+    """w_cmd_r = w_r + tau w_r': the command under which the lagged rate follows w_r."""
+    return w_r + tau * w_r_dot
+
+
+def rate_input_from_error(du, f_r, w_cmd_r, dR):
+    """u = (f_r - du_f, dR w_cmd_r - du_w): the command for a controller's du (rate lag)."""
+    return input_from_error(du, f_r, w_cmd_r, dR)
+
+
+def error_dynamics_lag_expr(xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, mass, D, g, tau):
+    """(xi', xi_w') of the control model with drag D and the rate lag tau (exact).
+
+    ``xi`` (9) the SE_2(3) error, ``xi_w`` (3) the rate error dR w_r - w, ``du``
+    = (du_f, du_w) with du_w the error of the rate *command* (module text above)."""
+    e3 = ca.DM(E3)
+    dX = lie.se23_exp(xi)
+    dR, dv, dp = lie.se23_split(dX)
+    w = dR @ w_r - xi_w
+    f = f_r - du[0]
+    R = R_r @ dR.T
+    v = v_r - R @ dv
+    dv_dot = (
+        -ca.cross(w, dv) + dR @ (R_r.T @ (a_r + g * e3)) - f * e3 / mass + (D @ (R.T @ v)) / mass
+    )
+    dp_dot = -ca.cross(w, dp) + dv
+    body = ca.vertcat(dR.T @ xi_w, dR.T @ dv_dot, dR.T @ dp_dot)
+    xi_dot = lie.se23_right_jacobian_inv(xi) @ body
+    xi_w_dot = -ca.cross(dR @ w_r, xi_w) - (xi_w - du[1:4]) / tau
+    return xi_dot, xi_w_dot
+
+
+def with_rate_lag(A, B, w_r, tau):
+    """The model (9 or 12 states) with the rate-lag states appended, linearised.
+
+    The rate columns of B (they drive theta) become the coupling of theta to xi_w;
+    xi_w' = (-skew(w_r) - I / tau) xi_w + du_w / tau.  numpy or CasADi matrices."""
+    o = _o(A, B)
+    n = A.shape[0]
+    A_w = -skew(w_r) - o.eye(3, A) / tau
+    A_out = o.block([[A, B[:, 1:4]], [o.zeros(3, n, A), A_w]])
+    B_out = o.block([[B[:, 0:1], o.zeros(n, 3, B)], [o.zeros(3, 1, B), o.eye(3, B) / tau]])
+    return A_out, B_out
+
+
+@cache
+def error_dynamics_lag_function() -> ca.Function:
+    """``F(xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, mass, D, g, tau) -> (xi_dot, xi_w_dot)``."""
+    xi = ca.SX.sym("xi", 9)
+    xi_w = ca.SX.sym("xi_w", 3)
+    du = ca.SX.sym("du", 4)
+    R_r, v_r, _, a_r, f_r, w_r = _ref_symbols()
+    m, g, tau = ca.SX.sym("mass"), ca.SX.sym("g"), ca.SX.sym("tau")
+    D = ca.SX.sym("D", 3, 3)
+    xd, wd = error_dynamics_lag_expr(xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, m, D, g, tau)
+    return ca.Function(
+        "error_dynamics_lag",
+        [xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, m, D, g, tau],
+        [xd, wd],
+        ["xi", "xi_w", "du", "R_r", "v_r", "a_r", "f_r", "w_r", "mass", "D", "g", "tau"],
+        ["xi_dot", "xi_w_dot"],
+    )
+
+
+def linearize_lag(R_r, v_r, p_r, f_r, omega_r, mass, drag, tau):
+    """Numeric (A (12, 12), B (12, 4)) of the error dynamics with the rate lag tau."""
+    A, B = linearize(R_r, v_r, p_r, f_r, omega_r, mass, drag)
+    tau = validate.positive("linearize_lag.tau", tau, 1.0, unit="s")
+    return with_rate_lag(A, B, _vec3("linearize_lag.omega_r", omega_r), tau)

@@ -244,3 +244,119 @@ def test_linearize_rejects_bad_input():
         error.linearize(R, z, z, 9.81, z, 0.0, np.zeros((3, 3)))
     with pytest.raises(ConfigError, match=r"linearize\.v_r"):
         error.linearize(R, [np.nan, 0, 0], z, 9.81, z, 1.0, np.zeros((3, 3)))
+
+
+# --------------------------------------------------------------------------------------
+# The rate-lag states (the body-rate loop in the model)
+# --------------------------------------------------------------------------------------
+
+
+def _lag_F(r, tau):
+    f = error.error_dynamics_lag_function()
+
+    def F(xi, xi_w, du):
+        xd, wd = f(xi, xi_w, du, r["R_r"], r["v_r"], r["a_r"], r["f_r"], r["w_r"],
+                   r["mass"], r["D"], G, tau)  # fmt: skip
+        return np.concatenate([np.asarray(xd).ravel(), np.asarray(wd).ravel()])
+
+    return F
+
+
+def test_rate_lag_closed_form_equals_casadi_jacobian_and_finite_differences():
+    """with_rate_lag(A, B) is the Jacobian of the exact lagged error dynamics at the
+    reference (casadi.jacobian and central differences); F(0, 0, 0) = 0 there."""
+    rng = np.random.default_rng(SEED + 21)
+    xi, xi_w, du = ca.SX.sym("xi", 9), ca.SX.sym("xi_w", 3), ca.SX.sym("du", 4)
+    R_r, v_r, a_r, w_r = (
+        ca.SX.sym("R_r", 3, 3),
+        ca.SX.sym("v_r", 3),
+        ca.SX.sym("a_r", 3),
+        ca.SX.sym("w_r", 3),
+    )
+    f_r, m, tau = ca.SX.sym("f_r"), ca.SX.sym("m"), ca.SX.sym("tau")
+    D = ca.SX.sym("D", 3, 3)
+    xd, wd = error.error_dynamics_lag_expr(xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, m, D, G, tau)
+    state, F = ca.vertcat(xi, xi_w), ca.vertcat(xd, wd)
+    jac = ca.Function("lag_jacobians", [xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, m, D, tau],
+                      [ca.jacobian(F, state), ca.jacobian(F, du), F])  # fmt: skip
+    eps = 1e-6
+    for _ in range(30):
+        r = _random_reference(rng)
+        t = 0.01 + 0.09 * rng.random()
+        args = (r["R_r"], r["v_r"], r["a_r"], r["f_r"], r["w_r"], r["mass"], r["D"], t)
+        A_ad, B_ad, F0 = (np.asarray(x) for x in jac(np.zeros(9), np.zeros(3), np.zeros(4), *args))
+        A, B = error.linearize_lag(r["R_r"], r["v_r"], np.zeros(3), r["f_r"], r["w_r"],
+                                   r["mass"], r["D"], t)  # fmt: skip
+        assert A.shape == (12, 12) and B.shape == (12, 4)
+        np.testing.assert_allclose(A, A_ad, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(B, B_ad, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(F0.ravel(), 0.0, atol=1e-12)
+        Fn = _lag_F(r, t)
+        z9, z3, z4 = np.zeros(9), np.zeros(3), np.zeros(4)
+        cols = [(Fn(eps * e[:9], eps * e[9:], z4) - Fn(-eps * e[:9], -eps * e[9:], z4)) / (2 * eps)
+                for e in np.eye(12)]  # fmt: skip
+        np.testing.assert_allclose(A, np.column_stack(cols), atol=1e-6 / t)
+        cols = [(Fn(z9, z3, eps * e) - Fn(z9, z3, -eps * e)) / (2 * eps) for e in np.eye(4)]
+        np.testing.assert_allclose(B, np.column_stack(cols), atol=1e-6 / t)
+        # the blocks: theta driven by xi_w, xi_w' = (-skew(w_r) - I / tau) xi_w + du_w / tau
+        np.testing.assert_allclose(A[0:3, 9:12], np.eye(3))
+        np.testing.assert_allclose(A[9:12, 9:12], -lie.skew(r["w_r"]) - np.eye(3) / t)
+        np.testing.assert_allclose(B[9:12, 1:4], np.eye(3) / t)
+        np.testing.assert_allclose(B[0:9, 1:4], 0.0)
+
+
+def test_rate_lag_dynamics_reduce_to_the_base_model_when_the_rate_is_the_command():
+    """With xi_w = du_w (the rate equals its command), the SE_2(3) part of the lagged
+    dynamics is the base model's F(xi, du) exactly."""
+    rng = np.random.default_rng(SEED + 22)
+    for _ in range(10):
+        r = _random_reference(rng)
+        xi, du = rng.normal(size=9) * 0.5, rng.normal(size=4)
+        lag = _lag_F(r, 0.03)(xi, du[1:4], du)[:9]
+        base = error.error_dynamics(
+            xi, du, r["R_r"], r["v_r"], r["a_r"], r["f_r"], r["w_r"], r["mass"], r["D"], G
+        )
+        np.testing.assert_allclose(lag, base, atol=1e-12 * max(1.0, np.abs(base).max()))
+
+
+def test_rate_lag_dynamics_are_the_time_derivative_of_the_errors():
+    """Along the control model with a first-order rate loop (w' = (w_cmd - w) / tau)
+    for the vehicle and for the reference (commanded w_r + tau w_r'), d/dt of
+    (xi, dR w_r - w) is the exact lagged error dynamics, away from zero error."""
+    rng = np.random.default_rng(SEED + 23)
+    params = QuadrotorParams()
+    h, tau = 1e-6, 0.03
+    for _ in range(10):
+        r = _random_reference(rng)
+        p_r = rng.normal(size=3)
+        w_r_dot = rng.normal(size=3)
+        xi_true = np.concatenate([rng.normal(size=3) * 0.8, rng.normal(size=6)])
+        dR, dv, dp = lie.se23_split(lie.exp(xi_true))
+        R = r["R_r"] @ dR.T
+        v = r["v_r"] - R @ dv
+        p = p_r - R @ dp
+        xi_w = rng.normal(size=3)
+        w = dR @ r["w_r"] - xi_w
+        du = rng.normal(size=4)
+        w_cmd_r = error.reference_rate_command(r["w_r"], w_r_dot, tau)
+        u_cmd = error.rate_input_from_error(du, r["f_r"], w_cmd_r, dR)
+        prm = params.replace(mass=r["mass"])
+        x = state_vector(p, v, R)
+        x_r = state_vector(p_r, r["v_r"], r["R_r"])
+        # the models' derivatives at the current rates (f from the command, w the state)
+        xd = control_model(x, np.concatenate([[u_cmd[0]], w]), prm, drag=r["D"])
+        xd_r = control_model(x_r, np.concatenate([[r["f_r"]], r["w_r"]]), prm, drag=r["D"])
+        wd = (u_cmd[1:4] - w) / tau
+        wd_r = (w_cmd_r - r["w_r"]) / tau
+        np.testing.assert_allclose(wd_r, w_r_dot, atol=1e-12)
+
+        def errors_at(s):
+            xs, xrs = x + s * xd, x_r + s * xd_r
+            Rs, Rrs = xs[6:15].reshape(3, 3), xrs[6:15].reshape(3, 3)
+            xi_s = error.error_state(Rs, xs[3:6], xs[0:3], Rrs, xrs[3:6], xrs[0:3])
+            xw_s = (Rs.T @ Rrs) @ (r["w_r"] + s * wd_r) - (w + s * wd)
+            return np.concatenate([xi_s, xw_s])
+
+        fd = (errors_at(h) - errors_at(-h)) / (2 * h)
+        F = _lag_F(r, tau)(xi_true, xi_w, du)
+        np.testing.assert_allclose(F, fd, atol=2e-6 * max(1.0, np.abs(F).max()))
