@@ -641,3 +641,51 @@ def test_mpc_conditional_integration_band(hover_ref):
     assert np.all(np.isfinite(c.xi_int)) and np.linalg.norm(c.xi_int) > 0
     with pytest.raises(ConfigError, match="integral_band"):
         mpc_config_mod.MPCConfig(integral_band=-0.1)
+
+
+# --------------------------------------------------------------------------------------
+# The rate loop in the LQR's model (rate_lag)
+# --------------------------------------------------------------------------------------
+
+
+def test_rate_lag_lqr_states_gains_and_rate_commands():
+    """With rate_lag the LQR has 15 states (the rate errors of the measured rates last),
+    needs the measured rates (INVALID_INPUT and the fallback without them), and at
+    zero error on the reference (measured rates = w_r) commands w_r + tau w_r'."""
+    params = QuadrotorParams(rate_time_constant=0.03)
+    ref = reference.circle(radius=1.0, period=4.0, params=params)
+    c = TVLQR(ref, params, 0.002, duration=1.0, rate_lag=True)
+    assert c.nx == 15 and c.gains.shape[1:] == (4, 15) and c.n_stages == 2
+    t = 0.3
+    s0, s1 = ref.sample(t), ref.sample(t + 0.002)
+    window = np.stack([s0.stage(), s1.stage()])
+    state = np.concatenate([s0.p, s0.v, s0.R.reshape(9), s0.w])
+    u, info = c.step(t, state, window)
+    assert info.status == Status.OK
+    w_dot = (s1.w - s0.w) / 0.002
+    np.testing.assert_allclose(u[1:4], s0.w + 0.03 * w_dot, atol=1e-9)
+    np.testing.assert_allclose(u[0], s0.f, atol=1e-9)
+    u, info = c.step(t, state[:15], window)  # no measured rates
+    assert info.status == Status.INVALID_INPUT and np.all(np.isfinite(u))
+
+
+@pytest.mark.slow
+def test_rate_lag_keeps_the_lqr_on_the_fast_circle_of_the_realistic_scenario():
+    """The realistic chain (delay, noise, mass error, gust) with its 30 ms rate loop
+    known to the controller, on circle-fast: the LQR without the rate loop in its model
+    diverges, with it it tracks (seeded, deterministic)."""
+    from se23gen.sim import scenarios, simulate
+
+    sc = scenarios.realistic()
+    believed = sc.controller_params.replace(rate_time_constant=0.030)
+    sc = sc.replace(controller_params=believed)
+    ref = reference.named("circle-fast", believed, 6.0)
+    start = ref.sample(0.0)
+    hover = reference.hover(position=tuple(start.p), yaw=float(start.psi), params=believed)
+    out = {}
+    for lag in (False, True):
+        c = make_controller("lqr", ref, believed, dt=sc.dt, duration=6.0, rate_lag=lag)
+        pid = make_controller("pid", hover, believed, dt=sc.dt)
+        out[lag] = simulate(c, ref, sc, 6.0, 0, pid).metrics()
+    assert out[False]["diverged"]
+    assert not out[True]["diverged"] and out[True]["pos_err_rms_m"] < 0.6

@@ -151,7 +151,8 @@ def check_inputs(
     limits: InputLimits | None = None,
     h: float | None = None,
 ):
-    """(state (15+,), window (n_stages, 19)) as float arrays, or None if unusable.
+    """(state (15,) or (18,) with the measured rates, window (n_stages, 19)) as float
+    arrays, or None if unusable.
 
     Unusable: wrong shapes, a dtype that is not real (complex is refused, never
     truncated), non-finite entries, fewer than ``n_stages`` stages, or an
@@ -185,7 +186,7 @@ def check_inputs(
             return None
         if h is not None and not window_mass_plausible(w, h, params, limits):
             return None
-    return x[:15], w
+    return (x[:18] if x.size >= 18 else x[:15]), w
 
 
 def check_step(t, state, window, n_stages: int, params=None, limits=None, h=None):
@@ -304,8 +305,11 @@ def hover_stage(params: QuadrotorParams, position=(0.0, 0.0, 0.0)) -> np.ndarray
 
 
 @cache
-def stage_model_function(integral: bool, c1: float, h: float, method: str) -> ca.Function:
-    """CasADi ``(stage[19], mass, D) -> (A_d, B_d)``: linearise, augment, discretise."""
+def stage_model_function(
+    integral: bool, c1: float, h: float, method: str, rate_lag_tau: float | None = None
+) -> ca.Function:
+    """CasADi ``(stage[19], mass, D) -> (A_d, B_d)``: linearise, augment, append the
+    rate-lag states (``rate_lag_tau`` s; :func:`se23gen.error.with_rate_lag`), discretise."""
     s = ca.SX.sym("stage", STAGE_SIZE)
     mass = ca.SX.sym("mass")
     D = ca.SX.sym("D", 3, 3)
@@ -313,6 +317,8 @@ def stage_model_function(integral: bool, c1: float, h: float, method: str) -> ca
     A, B = error.linearization_function()(R_r, s[3:6], s[15], s[16:19], mass, D)
     if integral:
         A, B = error.augment(A, B, c1)
+    if rate_lag_tau is not None:
+        A, B = error.with_rate_lag(A, B, s[16:19], rate_lag_tau)
     Ad, Bd = error.discretize(A, B, h, method)
     return ca.Function(
         "se23_stage_model", [s, mass, D], [Ad, Bd], ["stage", "mass", "D"], ["A_d", "B_d"]
@@ -342,19 +348,23 @@ def stage_models(
     c1: float = PAPER_C1,
     h: float = 0.002,
     method: str = "euler",
+    rate_lag: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Discrete (A_k (n, nx, nx), B_k (n, nx, 4)) of n stages (n, 19), one mapped call.
 
-    nx = 12 with the integral state (eq:error-state-aug), else 9; discretised by
-    ``method`` ("euler", the paper's, or "zoh") with step h.
+    nx = 12 with the integral state (eq:error-state-aug), else 9, plus 3 with
+    ``rate_lag`` (the body-rate loop of time constant ``params.rate_time_constant``
+    in the model, the rate errors last); discretised by ``method`` ("euler", the
+    paper's, or "zoh") with step h.
     """
     S = np.asarray(stages, dtype=float).reshape(-1, STAGE_SIZE)
     n = S.shape[0]
-    nx = error.NXI_AUG if integral else error.NXI
+    nx = (error.NXI_AUG if integral else error.NXI) + (error.NXI_LAG if rate_lag else 0)
     h = validate.positive("stage_models.h", h, unit="s")
     if method not in ("euler", "zoh"):
         raise ConfigError("stage_models.method", "'euler' or 'zoh'", method)
-    fn = stage_model_function(bool(integral), float(c1), float(h), method)
+    tau = float(params.rate_time_constant) if rate_lag else None
+    fn = stage_model_function(bool(integral), float(c1), float(h), method, tau)
     D = model_drag_matrix(params, model_drag)
     A, B = _mapped(fn, n)(S.T, params.mass, D)
     As = np.asarray(A).reshape(nx, n, nx).transpose(1, 0, 2)

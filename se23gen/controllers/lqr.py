@@ -85,6 +85,9 @@ __all__ = [
 #: integral constant c1 = :data:`PAPER_C1` = 0.01.
 PAPER_LQR_Q = (10.0,) * 3 + (10.0,) * 3 + (100.0,) * 3 + (0.1,) * 3
 PAPER_LQR_R = (0.05, 2.5, 2.5, 2.5)
+#: weights of the rate errors (rad/s) when the rate loop is in the model: those of
+#: the rate inputs, so a rate error costs what the same rate command would
+RATE_LAG_Q = (2.5,) * 3
 
 
 class _ErrorStateLQR:
@@ -93,14 +96,25 @@ class _ErrorStateLQR:
     name = "lqr"
     n_stages = 1
 
-    def __init__(self, params, dt, Q, R, c1, integral, model_drag, integral_max=2.0, limits=None):
+    def __init__(
+        self, params, dt, Q, R, c1, integral, model_drag, integral_max=2.0, limits=None,
+        rate_lag=False,
+    ):  # fmt: skip
         if not isinstance(params, QuadrotorParams):
             raise ConfigError(f"{type(self).__name__}.params", "a QuadrotorParams", params)
         self.params = params
         self.dt = validate.positive(f"{type(self).__name__}.dt", dt, unit="s")
         self.window_step = self.dt
         self.integral = validate.boolean(f"{type(self).__name__}.integral", integral)
+        self.rate_lag = validate.boolean(f"{type(self).__name__}.rate_lag", rate_lag)
         self.nx = error.NXI_AUG if self.integral else error.NXI
+        if self.rate_lag:
+            # the rate errors xi_w = dR w_r - w (measured rates) are states; the step
+            # reads w_r' from the window's first two stages for the rate command
+            self.nx += error.NXI_LAG
+            self.n_stages = 2
+            if len(np.atleast_1d(Q)) == self.nx - error.NXI_LAG and np.ndim(Q) == 1:
+                Q = tuple(Q) + RATE_LAG_Q
         self.c1 = validate.positive(f"{type(self).__name__}.c1", c1)
         self.integral_max = validate.positive(
             f"{type(self).__name__}.integral_max", integral_max, 1e6, unit="m"
@@ -130,6 +144,7 @@ class _ErrorStateLQR:
             c1=self.c1,
             h=self.dt,
             method=discretization,
+            rate_lag=self.rate_lag,
         )
 
     def _gain(self, t: float) -> np.ndarray:  # pragma: no cover - abstract
@@ -142,11 +157,19 @@ class _ErrorStateLQR:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
         t, x, W = checked
+        if self.rate_lag and x.size < 18:  # the rate errors need the measured rates
+            u = fallback_input(window, self.params)
+            return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
         stage = W[0]
         xi, dR = error_and_rotation(x, stage)
         z = np.concatenate([xi, self.xi_int]) if self.integral else xi
+        w_r = stage[16:19]
+        if self.rate_lag:
+            z = np.concatenate([z, dR @ w_r - x[15:18]])
+            w_r_dot = (W[1, 16:19] - w_r) / self.window_step
+            w_r = error.reference_rate_command(w_r, w_r_dot, self.params.rate_time_constant)
         du = -(self._gain(t) @ z)
-        u_raw = error.input_from_error(du, stage[15], stage[16:19], dR)
+        u_raw = error.input_from_error(du, stage[15], w_r, dR)
         u = saturate(u_raw, self.params)
         self.saturated = bool(np.any(u != u_raw))
         if self.integral and not self.freeze_integral:
@@ -174,6 +197,11 @@ class TVLQR(_ErrorStateLQR):
         integral_max: anti-windup clamp of each |xi_int_i| (m), default 2.
         limits: :class:`~se23gen.controllers.base.InputLimits` (plausibility of the
             inputs; default limits).
+        rate_lag: the vehicle's body-rate loop (first order, ``params.rate_time_constant``)
+            in the model: three more states, the rate errors dR w_r - w of the
+            measured rates (weights :data:`RATE_LAG_Q` appended to a Q of 12 / 9
+            values), and rate commands w_r + tau w_r' (the window then has two
+            stages).  Python only: the generated C has no rate states yet.
 
     ``ref`` must have been built for ``params``' mass (ConfigError otherwise).
 
@@ -200,8 +228,9 @@ class TVLQR(_ErrorStateLQR):
         discretization: str = "euler",
         integral_max: float = 2.0,
         limits: InputLimits | None = None,
+        rate_lag: bool = False,
     ) -> None:
-        super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits)
+        super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits, rate_lag)
         check_reference_mass("TVLQR.ref", ref, params)
         T = (
             ref.duration
@@ -249,8 +278,9 @@ class DARELQR(_ErrorStateLQR):
         discretization: str = "euler",
         integral_max: float = 2.0,
         limits: InputLimits | None = None,
+        rate_lag: bool = False,
     ) -> None:
-        super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits)
+        super().__init__(params, dt, Q, R, c1, integral, model_drag, integral_max, limits, rate_lag)
         s = hover_stage(params) if stage is None else np.asarray(stage, float).reshape(STAGE_SIZE)
         As, Bs = self._stage_models(s, discretization)
         self.P = dare(As[0], Bs[0], self.Q, self.R)
