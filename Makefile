@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install test demo codegen montecarlo bench flight lint clean
+.PHONY: install test demo codegen montecarlo bench flight flight-loaded lint clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -65,6 +65,15 @@ flight: install
 	  kill $$sitl; wait $$sitl; \
 	  test $$rc -eq 0 && $(PY) -m se23gen plot-log report/flight/fly.npz --out report/flight; \
 	  exit $$rc
+
+# The same flight beside BUSY processes that keep a core busy each (at NICE), after a
+# quiet one in the same run: one row of the loop-under-load table each, printed.
+BUSY ?= 2
+NICE ?= 0
+DURATION ?= 60
+flight-loaded: install
+	$(PY) -m firmware_bridge.loaded_flight --busy $(BUSY) --nice $(NICE) \
+	  --duration $(DURATION) --quiet-too -- $(FLY)
 
 # ruff on the Python; clang-format (.clang-format) on the rendered C of generated/, as
 # written: the templates emit that style themselves (CasADi's se23_model.* are not ours).
