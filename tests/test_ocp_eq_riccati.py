@@ -1,12 +1,16 @@
 """se23gen.ocp_qp.eq_riccati: the Riccati recursion with equality rows eliminated
 stage by stage equals the dense KKT solution (primal, row multipliers, costates),
-and reports rows that depend on each other."""
+and reports rows that depend on each other; inside the active-set method
+(``solve(method="eliminate")``) it takes the Schur method's steps."""
 
 from __future__ import annotations
 
 import numpy as np
+import ocp_harness as hz
 import pytest
 
+from se23gen import ocp_qp as oq
+from se23gen.controllers.mpc import default_config
 from se23gen.ocp_qp import eq_riccati as er
 
 
@@ -172,3 +176,34 @@ def test_pure_state_rows_of_relative_degree_two_are_absorbed_two_stages_back():
     np.testing.assert_allclose(sol.x[4, 0], 0.3, atol=1e-12)
     np.testing.assert_allclose(sol.u, u, atol=1e-10)
     np.testing.assert_allclose(sol.nu[4], nus[4], atol=1e-9)
+
+
+def _rel_err(qp, u, v) -> float:
+    span = qp.ubu - qp.lbu
+    return float(np.max(np.abs(u - v) / np.where(span > 0, span, 1.0)))
+
+
+@pytest.mark.slow
+def test_the_two_methods_take_the_same_steps():
+    """The Schur complement and the stage-wise elimination are two ways of solving
+    the same EQP(W): on random problems (boxes, hard and soft rows, infeasible hard
+    rows) and on the closed-loop xi_v rows (absorbed two stages back, through weak
+    couplings where boxes fix the rates), the same status, the same number of steps,
+    the same working set and the same u."""
+    rng = np.random.default_rng(20240612 + 11)
+    probs = [hz.random_ocp(rng, infeasible=bool(i % 7 == 3)) for i in range(200)]
+    cl = hz.closed_loop_ocps(default_config().replace(horizon=10), 20, offset=1.0,
+                             rotvec=0.8, velocity=1.0)  # fmt: skip
+    probs += [hz.with_rows(qp, rng, comps=(3, 4, 5), z=1e6, Z=1.0) for qp, _ in cl[::4]]
+    held = 0
+    for qp in probs:
+        a = oq.solver.solve(qp, method="schur")
+        b = oq.solver.solve(qp, method="eliminate")
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        assert a.ws.E == b.ws.E
+        assert np.array_equal(a.ws.ustate, b.ws.ustate)
+        assert np.array_equal(a.ws.cstate, b.ws.cstate)
+        if a.status == oq.OK:
+            assert _rel_err(qp, a.u, b.u) <= 1e-9
+            held += len(a.ws.E)
+    assert held > 50  # the rows held as equalities were exercised

@@ -267,34 +267,6 @@ def test_exact_penalty_soft_rows_are_met_exactly_when_they_can_be():
     assert n_exact >= 50 and n_open >= 40
 
 
-@pytest.mark.slow
-def test_the_two_methods_take_the_same_steps(method):
-    """The Schur complement and the stage-wise elimination are two ways of solving
-    the same EQP(W): on random problems (boxes, hard and soft rows, infeasible hard
-    rows) and on the closed-loop xi_v rows (absorbed two stages back, through weak
-    couplings where boxes fix the rates), the same status, the same number of steps,
-    the same working set and the same u."""
-    if method != "schur":
-        pytest.skip("compares both methods itself")
-    rng = np.random.default_rng(SEED + 11)
-    probs = [hz.random_ocp(rng, infeasible=bool(i % 7 == 3)) for i in range(200)]
-    cl = hz.closed_loop_ocps(default_config().replace(horizon=10), 20, offset=1.0,
-                             rotvec=0.8, velocity=1.0)  # fmt: skip
-    probs += [hz.with_rows(qp, rng, comps=(3, 4, 5), z=1e6, Z=1.0) for qp, _ in cl[::4]]
-    held = 0
-    for qp in probs:
-        a = oq.solver.solve(qp, method="schur")
-        b = oq.solver.solve(qp, method="eliminate")
-        assert (a.status, a.iterations) == (b.status, b.iterations)
-        assert a.ws.E == b.ws.E
-        assert np.array_equal(a.ws.ustate, b.ws.ustate)
-        assert np.array_equal(a.ws.cstate, b.ws.cstate)
-        if a.status == oq.OK:
-            assert _rel_err(qp, a.u, b.u) <= 1e-9
-            held += len(a.ws.E)
-    assert held > 50  # the rows held as equalities were exercised
-
-
 # --------------------------------------------------------------------------------------
 # Closed-loop MPC problems
 # --------------------------------------------------------------------------------------
