@@ -44,6 +44,7 @@ __all__ = [
     "generated_root",
     "is_current",
     "library_path",
+    "prefix_of",
     "read_manifest",
     "recipe",
     "sha256_file",
@@ -133,6 +134,12 @@ def verify_sources(directory) -> dict:
                 "half-regenerated): run `make codegen` to regenerate"
             )
     return manifest
+
+
+def prefix_of(manifest: dict) -> str:
+    """The C prefix of a generated folder's symbols (``{prefix}_mpc_step``): the manifest's
+    ``prefix``; ``se23`` for a folder generated before prefixes (every symbol ``se23_*``)."""
+    return str(manifest.get("prefix") or "se23")
 
 
 def library_path(directory) -> Path:

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import tempfile
 from pathlib import Path
 
@@ -67,6 +68,7 @@ from se23gen.codegen_config import (
     CONFIG_DIR,
     CodegenConfig,
     QPSettings,
+    c_prefix,
     config_from_dict,
     load_config,
     packaged_configs,
@@ -84,6 +86,7 @@ __all__ = [
     "CodegenConfig",
     "QPSettings",
     "bounds_function",
+    "c_prefix",
     "config_from_dict",
     "generate",
     "generate_all",
@@ -103,14 +106,20 @@ TEMPLATES = {
     "se23_lqr.h": "se23_lqr.h.j2",
     "se23_lqr.c": "se23_lqr.c.j2",
     "se23_timer_posix.c": "se23_timer_posix.c.j2",
+    "example.c": "example.c.j2",
+    "CMakeLists.txt": "CMakeLists.txt.j2",
 }
 #: Every template file read: the rendered ones and the Jinja2 macro file they import
 #: (the kernels and workspace lifecycle the C files share); manifest.json hashes each.
 TEMPLATE_FILES = tuple(sorted({*TEMPLATES.values(), "se23_kernels.j2"}))
 #: CasADi-generated files.
 CASADI_FILES = ("se23_model.c", "se23_model.h")
+#: The prefix's #defines (:func:`names_sources`): written from the other files' names.
+NAME_FILES = ("se23_names.h", "se23_unnames.h")
+#: The headers whose names get the prefix: the public API and CasADi's.
+PREFIXED_HEADERS = ("se23_types.h", "se23_qp.h", "se23_mpc.h", "se23_lqr.h")
 #: Every generated source file (manifest.json lists them with their sha256).
-GENERATED_FILES = tuple(sorted((*TEMPLATES, *CASADI_FILES)))
+GENERATED_FILES = tuple(sorted((*TEMPLATES, *CASADI_FILES, *NAME_FILES)))
 
 _NU = 4
 
@@ -125,7 +134,7 @@ def _rowmajor(M) -> ca.SX:
     return ca.reshape(M.T, r * c, 1)
 
 
-def bounds_function(params: QuadrotorParams, horizon: int) -> ca.Function:
+def bounds_function(params: QuadrotorParams, horizon: int, name: str = "se23_bounds"):
     """``se23_bounds(window[(N+1)*19], dR[9] row-major) -> (lb[4N], ub[4N])``.
 
     The box of :func:`se23gen.controllers.mpc.qp_bounds` as a CasADi
@@ -149,7 +158,7 @@ def bounds_function(params: QuadrotorParams, horizon: int) -> ca.Function:
             lb.append(c[a] - rm[a])
             ub.append(c[a] + rm[a])
     return ca.Function(
-        "se23_bounds", [W, dRv], [ca.vertcat(*lb), ca.vertcat(*ub)], ["window", "dR"], ["lb", "ub"]
+        name, [W, dRv], [ca.vertcat(*lb), ca.vertcat(*ub)], ["window", "dR"], ["lb", "ub"]
     )
 
 
@@ -227,7 +236,11 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
 
     mc, params = cfg.mpc, cfg.params
     nx = mc.nx
-    f_error = common.error_function()  # se23_error(x, stage) -> (xi, dR row-major)
+    pfx = cfg.prefix
+    f_err = common.error_function()  # (x, stage) -> (xi, dR row-major)
+    f_error = ca.Function(
+        f"{pfx}_error", f_err.sx_in(), f_err.call(f_err.sx_in()), f_err.name_in(), f_err.name_out()
+    )
     fn = common.stage_model_function(mc.integral, mc.c1, mc.step, mc.discretization)
     s = ca.SX.sym("stage", STAGE_SIZE)
     D = common.model_drag_matrix(params, mc.model_drag)
@@ -238,25 +251,25 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
         blocks = ca.vertcat(
             _rowmajor(Ad[3:6, 0:3]), _rowmajor(Ad[3:6, 3:6]), _rowmajor(Ad[6:9, 6:9])
         )
-        f_stage = ca.Function("se23_stage_model", [s], [blocks], ["stage"], ["blocks"])
+        f_stage = ca.Function(f"{pfx}_stage_model", [s], [blocks], ["stage"], ["blocks"])
         derived["n_model"] = 27
     else:
         f_stage = ca.Function(
-            "se23_stage_model", [s], [_rowmajor(Ad), _rowmajor(Bd)], ["stage"], ["A_d", "B_d"]
+            f"{pfx}_stage_model", [s], [_rowmajor(Ad), _rowmajor(Bd)], ["stage"], ["A_d", "B_d"]
         )
         derived["n_model"] = nx * nx + nx * _NU
-    f_bounds = bounds_function(params, mc.horizon)
+    f_bounds = bounds_function(params, mc.horizon, name=f"{pfx}_bounds")
     if mc.terminal == "dare-hover":
         P = hover_terminal_cost(mc, params)
     else:
         P = np.diag(np.asarray(mc.Q, dtype=float))
     f_term = ca.Function(
-        "se23_terminal_cost", [], [ca.DM(np.ascontiguousarray(P).reshape(-1))], [], ["P"]
+        f"{pfx}_terminal_cost", [], [ca.DM(np.ascontiguousarray(P).reshape(-1))], [], ["P"]
     )
     derived["P"] = [float(x) for x in np.asarray(P).reshape(-1)]
     fns = [f_error, f_stage, f_bounds, f_term]
     derived["work"] = {
-        f.name(): {
+        f.name().replace(pfx, "se23", 1): {
             "arg": int(f.sz_arg()),
             "res": int(f.sz_res()),
             "iw": int(f.sz_iw()),
@@ -291,11 +304,11 @@ def c_real(x) -> str:
     return r
 
 
-def _casadi_sources(fns: list[ca.Function], header: str) -> dict[str, str]:
+def _casadi_sources(fns: list[ca.Function], header: str, pfx: str) -> dict[str, str]:
     opts = {
-        "casadi_real": "se23_real",
+        "casadi_real": f"{pfx}_real",
         "casadi_int": "int",
-        "prefix": "se23_model",
+        "prefix": f"{pfx}_model",
         "with_header": True,
         "with_export": False,
         "verbose": False,
@@ -319,6 +332,59 @@ def _casadi_sources(fns: list[ca.Function], header: str) -> dict[str, str]:
         "se23_model.c": f"/* {header} */\n{pragma}{c_text}",
         "se23_model.h": f"/* {header} */\n{h_text}",
     }
+
+
+_COMMENT = re.compile(r"/\*.*?\*/|//[^\n]*|\"[^\"\n]*\"", re.S)
+
+
+def names_sources(files: dict[str, str], pfx: str, header: str) -> dict[str, str]:
+    """``se23_names.h`` / ``se23_unnames.h``: the prefix as ``#define``s, read off the headers.
+
+    The templates spell every exported name ``se23_X`` and every macro a header
+    defines ``SE23_X``, and the text stays that whatever the prefix, so its
+    layout (and its .clang-format style) does not depend on the prefix's
+    length.  ``se23_names.h`` maps each ``se23_X`` that the code of the public
+    headers (:data:`PREFIXED_HEADERS`, comments and strings aside) names to
+    ``PFX_X`` (lower case: functions, types), each ``se23_X`` of CasADi's
+    ``PFX_X`` names in ``se23_model.h`` likewise, and each ``SE23_X`` to
+    the macro ``PFX_X`` (upper case) a header defines under its prefixed
+    name; ``se23_unnames.h`` undefines them all.  Each header includes
+    the first after its own includes and the second at its end (an
+    application sees only the prefixed names, so two folders' headers go in
+    one file), each .c file includes the first after its includes.
+    """
+    up = pfx.upper()
+    lower: set[str] = set()
+    upper: set[str] = set()
+    for fname in PREFIXED_HEADERS:
+        code = _COMMENT.sub(" ", files[fname])
+        lower.update(re.findall(r"\bse23_(\w+)", code))
+        for m in re.findall(rf"^#define {up}_(\w+)", code, re.M):
+            if not m.endswith("_H"):  # include guards stay the headers' own
+                upper.add(m)
+    model = _COMMENT.sub(" ", files["se23_model.h"])
+    lower.update(re.findall(rf"\b{pfx}_(\w+)", model))
+    pairs = [(f"se23_{n}", f"{pfx}_{n}") for n in sorted(lower)]
+    pairs += [(f"SE23_{n}", f"{up}_{n}") for n in sorted(upper)]
+    if pfx == "se23":
+        pairs = []
+    names = (
+        f"/* {header} */\n"
+        f"/* se23_names.h: the prefix {pfx} of this folder's names.  The generated sources\n"
+        " * spell every exported function and type se23_X and every macro of a header SE23_X;\n"
+        " * these #defines make them the prefixed names that are compiled, linked and called.\n"
+        " * Every header includes this file after its own includes and se23_unnames.h at its\n"
+        " * end (an application sees only the prefixed names: the headers of two generated\n"
+        " * folders go in one file); every .c file includes it after its includes.  No include\n"
+        " * guard: identical definitions may repeat. */\n"
+        + "".join(f"#define {a} {b}\n" for a, b in pairs)
+    )
+    unnames = (
+        f"/* {header} */\n"
+        "/* se23_unnames.h: undoes se23_names.h at the end of every header. */\n"
+        + "".join(f"#undef {a}\n" for a, _ in pairs)
+    )
+    return {"se23_names.h": names, "se23_unnames.h": unnames}
 
 
 def _render(tdir: Path, context: dict) -> dict[str, str]:
@@ -365,6 +431,7 @@ def context_of(cfg: CodegenConfig, derived: dict) -> dict:
     }
     return {
         "banner": h,
+        "prefix": cfg.prefix,
         "n": N * _NU,
         "config": json.loads(cfg.to_json()),
         "d": d,
@@ -386,7 +453,8 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
     fns, derived = model_functions(cfg)
     ctx = context_of(cfg, derived)
     files = _render(tdir, ctx)
-    files.update(_casadi_sources(fns, ctx["banner"]))
+    files.update(_casadi_sources(fns, ctx["banner"], cfg.prefix))
+    files.update(names_sources(files, cfg.prefix, ctx["banner"]))
     out.mkdir(parents=True, exist_ok=True)
     for fname in GENERATED_FILES:
         data = files[fname].encode()
@@ -403,6 +471,7 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
         },
         "config": json.loads(cfg.to_json()),
         "config_sha256": cfg.sha256(),
+        "prefix": cfg.prefix,
         "templates": {t: build.sha256_file(tdir / t) for t in TEMPLATE_FILES},
         "files": {f: build.sha256_hex(files[f].encode()) for f in GENERATED_FILES},
         "build": build.recipe(),

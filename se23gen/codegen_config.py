@@ -35,6 +35,7 @@ __all__ = [
     "CONFIG_DIR",
     "CodegenConfig",
     "QPSettings",
+    "c_prefix",
     "config_from_dict",
     "load_config",
     "packaged_configs",
@@ -110,6 +111,11 @@ class CodegenConfig:
             raise ConfigError("limits", "an InputLimits", self.limits)
 
     @property
+    def prefix(self) -> str:
+        """The C prefix of the generated symbols (:func:`c_prefix` of the name)."""
+        return c_prefix(self.name)
+
+    @property
     def nx(self) -> int:
         return self.mpc.nx
 
@@ -129,6 +135,20 @@ class CodegenConfig:
     def sha256(self) -> str:
         """The config's hash: sha256 of :meth:`to_json` (the manifest's and the C's)."""
         return sha256_hex(self.to_json().encode())
+
+
+def c_prefix(name: str) -> str:
+    """The C prefix of a config name: its C-identifier form (``mpc-paper`` -> ``mpc_paper``).
+
+    Every exported symbol and type of ``generated/NAME/`` starts with ``PREFIX_``
+    and every macro with its upper-case form (``mpc_paper_mpc_step``,
+    ``MPC_PAPER_MPC_N``).  A config name is lower-case letters, digits and '-'
+    starting with a letter, so the prefix is a C identifier and two names never
+    share one.
+    """
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
+        raise ConfigError("name", "lower-case letters, digits and '-', starting a-z", name)
+    return name.replace("-", "_")
 
 
 _SECTIONS = {"mpc", "params", "qp", "limits"}

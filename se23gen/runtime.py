@@ -12,7 +12,14 @@ checkout must hold the sources listed in its ``manifest.json`` with matching
 sha256, generated from the present ``se23gen/configs/NAME.toml`` and
 ``templates/`` (else :class:`~se23gen.build.GeneratedCodeError`: "run ``make
 codegen``"); a build that does not match the manifest (or none) is rebuilt
-automatically; the loaded library must report the manifest's config hash.
+automatically; the loaded library must report the manifest's config hash, and
+the memory layout of every struct mirrored here (:class:`_MPCInfo`,
+:class:`_LQRInfo`: sizeof, field count, each offsetof, as its
+``{prefix}_mpc_layout`` reports them) must be the ctypes copy's, else
+:class:`~se23gen.build.GeneratedCodeError` before any call.  Every symbol is
+looked up under the folder's C prefix (``manifest.json``'s ``prefix``,
+``mpc_paper`` for ``generated/mpc-paper/``): :class:`GeneratedLibrary` names
+them without it (``lib.mpc_step`` is ``mpc_paper_mpc_step``).
 The config and the templates are read through :mod:`se23gen.codegen_config`:
 loading a generated library never imports the generator (:mod:`se23gen.codegen`).
 The controller params passed must equal the ones baked into the config.
@@ -54,6 +61,7 @@ __all__ = [
     "CMPC",
     "ClosedError",
     "GeneratedCodeError",
+    "GeneratedLibrary",
     "InputError",
     "load_library",
     "make_c_controller",
@@ -92,6 +100,64 @@ class _LQRInfo(ctypes.Structure):
         ("saturated", ctypes.c_int),
         ("solve_time_ns", ctypes.c_longlong),
     ]
+
+
+#: The structs mirrored here, by the ``which`` of ``{prefix}_mpc_layout(which, field)``.
+MIRRORED_STRUCTS = {0: _MPCInfo, 1: _LQRInfo}
+
+
+class GeneratedLibrary:
+    """A loaded generated library: its C functions by name without the folder's prefix.
+
+    ``lib.mpc_step`` is the C ``{prefix}_mpc_step`` (``mpc_paper_mpc_step`` for
+    ``generated/mpc-paper/``); ``prefix``, ``path`` and ``cdll`` (the
+    :class:`ctypes.CDLL`) are attributes.
+    """
+
+    def __init__(self, cdll: ctypes.CDLL, prefix: str, path) -> None:
+        self.cdll = cdll
+        self.prefix = prefix
+        self.path = Path(path)
+
+    def symbol(self, name: str) -> str:
+        """The C symbol of ``name`` (``mpc_step`` -> ``{prefix}_mpc_step``)."""
+        return f"{self.prefix}_{name}"
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        try:
+            fn = getattr(self.cdll, self.symbol(name))
+        except AttributeError as exc:
+            raise GeneratedCodeError(
+                f"{self.path}: no symbol {self.symbol(name)} (the library was not generated "
+                f"with the prefix {self.prefix!r}): run `make codegen`"
+            ) from exc
+        setattr(self, name, fn)
+        return fn
+
+
+def check_layout(lib: GeneratedLibrary) -> None:
+    """GeneratedCodeError unless every mirrored struct has the C layout (sizeof, offsets)."""
+    try:
+        layout = lib.mpc_layout
+    except GeneratedCodeError as exc:
+        raise GeneratedCodeError(
+            f"{lib.path}: reports no struct layout ({lib.symbol('mpc_layout')} missing): "
+            "run `make codegen`"
+        ) from exc
+    for which, struct in MIRRORED_STRUCTS.items():
+        fields = struct._fields_
+        want = [ctypes.sizeof(struct), len(fields)]
+        want += [getattr(struct, f).offset for f, _ in fields]
+        got = [layout(which, -1), layout(which, -2)]
+        got += [layout(which, k) for k in range(len(fields))]
+        if got != want:
+            raise GeneratedCodeError(
+                f"{lib.path}: the C layout of struct {which} (sizeof, fields, offsets {got}) is "
+                f"not the ctypes mirror {struct.__name__}'s ({want}): the library and "
+                "se23gen.runtime disagree; regenerate (`make codegen`) or update the mirror"
+            )
 
 
 # --------------------------------------------------------------------------------------
@@ -133,7 +199,7 @@ def _check_fresh(name: str, d: Path, manifest: dict) -> None:
 
 
 def load_library(name: str | None = "mpc", *, directory=None, check_fresh: bool = True):
-    """(ctypes.CDLL, manifest) of a generated configuration, rebuilt if its build is stale.
+    """(:class:`GeneratedLibrary`, manifest) of a generated configuration, rebuilt if stale.
 
     ``name`` is the configuration (``generated/NAME/`` of the checkout) unless
     ``directory`` points elsewhere.  ``check_fresh``: also require the sources
@@ -151,25 +217,27 @@ def load_library(name: str | None = "mpc", *, directory=None, check_fresh: bool 
         _check_fresh(name, d, manifest)
     lib_path = build.ensure_built(d)
     try:
-        lib = ctypes.CDLL(str(lib_path))
+        cdll = ctypes.CDLL(str(lib_path))
     except OSError as exc:
         raise GeneratedCodeError(
             f"{lib_path}: cannot be loaded ({exc}): run `se23gen build {d}`"
         ) from exc
+    lib = GeneratedLibrary(cdll, build.prefix_of(manifest), lib_path)
     _declare(lib)
-    got = lib.se23_mpc_config_sha256().decode()
+    check_layout(lib)
+    got = lib.mpc_config_sha256().decode()
     if got != manifest["config_sha256"]:
         raise GeneratedCodeError(
             f"{lib_path} was built from config sha256 {got[:12]}.., not the manifest's "
             f"{manifest['config_sha256'][:12]}..: run `se23gen build {d}`"
         )
-    if lib.se23_model_casadi_real_size() != 8:
+    if lib.model_casadi_real_size() != 8:
         raise GeneratedCodeError(f"{lib_path}: se23_real is not double; rebuild it")
     return lib, manifest
 
 
 def _declare(lib) -> None:
-    """argtypes / restype of the library's API: se23_mpc_*, se23_lqr_*, se23_qp_*, the
+    """argtypes / restype of the library's API: PREFIX_mpc_*, PREFIX_lqr_*, PREFIX_qp_*, the
     CasADi-generated model functions and the timer hook (not CasADi's meta functions)."""
     P = _REAL_P
     PP = ctypes.POINTER(_REAL_P)
@@ -178,30 +246,31 @@ def _declare(lib) -> None:
     cd = ctypes.c_double
     casadi_fn = (ci, [PP, PP, vp, P, ci])  # f(arg, res, iw, w, mem)
     sigs = {
-        "se23_error": casadi_fn,
-        "se23_stage_model": casadi_fn,
-        "se23_bounds": casadi_fn,
-        "se23_terminal_cost": casadi_fn,
-        "se23_qp_init": (None, [vp]),
-        "se23_qp_shift": (None, [vp, ci]),
-        "se23_qp_solve": (ci, [vp, P, P, P, P, P, ci, ctypes.POINTER(ci)]),
-        "se23_now_ns": (ctypes.c_longlong, []),
-        "se23_mpc_create": (vp, []),
-        "se23_mpc_free": (None, [vp]),
-        "se23_mpc_reset": (None, [vp]),
-        "se23_mpc_set_integral_frozen": (None, [vp, ci]),
-        "se23_mpc_step": (ci, [vp, P, P, cd, P, P, ctypes.POINTER(_MPCInfo)]),
-        "se23_mpc_get_qp": (ci, [vp, P, P, P, P, P]),
-        "se23_mpc_get_integral": (ci, [vp, P]),
-        "se23_mpc_condense": (ci, [vp, P, P, P, P]),
-        "se23_mpc_config_sha256": (ctypes.c_char_p, []),
-        "se23_lqr_create": (vp, [P, ci, ci, cd, cd, cd, cd]),
-        "se23_lqr_free": (None, [vp]),
-        "se23_lqr_reset": (None, [vp]),
-        "se23_lqr_set_integral_frozen": (None, [vp, ci]),
-        "se23_lqr_get_integral": (ci, [vp, P]),
-        "se23_lqr_step": (ci, [vp, cd, P, P, cd, P, P, ctypes.POINTER(_LQRInfo)]),
-        "se23_model_casadi_real_size": (ci, []),
+        "error": casadi_fn,
+        "stage_model": casadi_fn,
+        "bounds": casadi_fn,
+        "terminal_cost": casadi_fn,
+        "qp_init": (None, [vp]),
+        "qp_shift": (None, [vp, ci]),
+        "qp_solve": (ci, [vp, P, P, P, P, P, ci, ctypes.POINTER(ci)]),
+        "now_ns": (ctypes.c_longlong, []),
+        "mpc_create": (vp, []),
+        "mpc_free": (None, [vp]),
+        "mpc_reset": (None, [vp]),
+        "mpc_set_integral_frozen": (None, [vp, ci]),
+        "mpc_step": (ci, [vp, P, P, cd, P, P, ctypes.POINTER(_MPCInfo)]),
+        "mpc_get_qp": (ci, [vp, P, P, P, P, P]),
+        "mpc_get_integral": (ci, [vp, P]),
+        "mpc_condense": (ci, [vp, P, P, P, P]),
+        "mpc_config_sha256": (ctypes.c_char_p, []),
+        "lqr_create": (vp, [P, ci, ci, cd, cd, cd, cd]),
+        "lqr_free": (None, [vp]),
+        "lqr_reset": (None, [vp]),
+        "lqr_set_integral_frozen": (None, [vp, ci]),
+        "lqr_get_integral": (ci, [vp, P]),
+        "lqr_step": (ci, [vp, cd, P, P, cd, P, P, ctypes.POINTER(_LQRInfo)]),
+        "model_casadi_real_size": (ci, []),
+        "mpc_layout": (ci, [ci, ci]),
     }
     for sym, (res, args) in sigs.items():
         fn = getattr(lib, sym)
@@ -258,7 +327,7 @@ def _check_params(field: str, params, baked: dict) -> None:
 class _CWorkspace:
     """Lifecycle and integral state shared by the wrappers of one C workspace.
 
-    Subclasses set ``_lib``, ``_ws`` and ``_prefix`` ("se23_mpc" or "se23_lqr"),
+    Subclasses set ``_lib``, ``_ws`` and ``_prefix`` ("mpc" or "lqr": ``{prefix}_mpc_*``),
     whose ``_reset``, ``_free``, ``_set_integral_frozen`` and ``_get_integral``
     symbols :func:`_declare` declares.
     """
@@ -337,7 +406,7 @@ class CMPC(_CWorkspace):
     ``freeze_integral`` (settable), ``xi_int``.
     """
 
-    _prefix = "se23_mpc"
+    _prefix = "mpc"
 
     def __init__(
         self,
@@ -377,10 +446,12 @@ class CMPC(_CWorkspace):
         self._u, self._p_u = _buffer(4)
         self._info = _MPCInfo()
         self._p_info = ctypes.pointer(self._info)
-        self._step = self._lib.se23_mpc_step
-        ws = self._lib.se23_mpc_create()
+        self._step = self._lib.mpc_step
+        ws = self._lib.mpc_create()
         if not ws:
-            raise Se23genError(f"se23_mpc_create failed for {self.name!r} (out of memory)")
+            raise Se23genError(
+                f"{self._lib.symbol('mpc_create')} failed for {self.name!r} (out of memory)"
+            )
         self._ws = ctypes.c_void_p(ws)
         self._dt_step = self.dt
         self._frozen = False
@@ -468,7 +539,7 @@ class CMPC(_CWorkspace):
         lb, plb = _buffer(self.nv)
         ub, pub = _buffer(self.nv)
         x0, px0 = _buffer(self.nx)
-        if self._lib.se23_mpc_get_qp(self._open(), pH, pg, plb, pub, px0) != 0:
+        if self._lib.mpc_get_qp(self._open(), pH, pg, plb, pub, px0) != 0:
             return None
         return {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0}
 
@@ -486,7 +557,7 @@ class CMPC(_CWorkspace):
         x = np.ascontiguousarray(_as_f8("xi0", xi0, (self.nx,)))
         H, pH = _buffer(self.nv, self.nv)
         g, pg = _buffer(self.nv)
-        st = self._lib.se23_mpc_condense(
+        st = self._lib.mpc_condense(
             self._open(), m.ctypes.data_as(_REAL_P), x.ctypes.data_as(_REAL_P), pH, pg
         )
         if st != 0:
@@ -515,7 +586,7 @@ class CLQR(_CWorkspace):
     """
 
     n_stages = 1
-    _prefix = "se23_lqr"
+    _prefix = "lqr"
 
     def __init__(
         self,
@@ -556,7 +627,7 @@ class CLQR(_CWorkspace):
         self.integral_max = validate.number(
             "CLQR.integral_max", integral_max, 0.0, 1e6, lo_open=True, unit="m"
         )
-        ws = self._lib.se23_lqr_create(
+        ws = self._lib.lqr_create(
             G.ctypes.data_as(_REAL_P),
             int(G.shape[0]),
             self.nx,
@@ -578,7 +649,7 @@ class CLQR(_CWorkspace):
         self._u, self._p_u = _buffer(4)
         self._info = _LQRInfo()
         self._p_info = ctypes.pointer(self._info)
-        self._step = self._lib.se23_lqr_step
+        self._step = self._lib.lqr_step
         self._frozen = False
         self.saturated = False
 

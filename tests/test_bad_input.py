@@ -154,23 +154,24 @@ def test_python_mpc_failed_steps_do_not_integrate_and_reset_after_a_run_of_failu
 
 _FAIL_HOOK = r"""
 #include "se23_qp.h"
-int se23_test_fail = 0;
-int se23_test_qp_solve(se23_qp_workspace* ws, const se23_real* H, const se23_real* g,
-                       const se23_real* lb, const se23_real* ub, se23_real* U, int max_iter,
+int mpc_test_fail = 0;
+int mpc_test_qp_solve(mpc_qp_workspace* ws, const mpc_real* H, const mpc_real* g,
+                       const mpc_real* lb, const mpc_real* ub, mpc_real* U, int max_iter,
                        int* iterations) {
-  if (se23_test_fail) {
+  if (mpc_test_fail) {
     *iterations = 0;
-    return SE23_SOLVER_FAILED;
+    return MPC_SOLVER_FAILED;
   }
-  return se23_qp_solve(ws, H, g, lb, ub, U, max_iter, iterations);
+  return mpc_qp_solve(ws, H, g, lb, ub, U, max_iter, iterations);
 }
 """
 
 
 @pytest.fixture(scope="module")
 def failing_c(tmp_path_factory):
-    """The committed generated/mpc with its QP solve behind a switch (se23_test_fail):
-    se23_mpc.c compiled with -Dse23_qp_solve=se23_test_qp_solve, nothing else changed."""
+    """The committed generated/mpc with its QP solve behind a switch (mpc_test_fail):
+    se23_mpc.c compiled with -Dmpc_qp_solve=mpc_test_qp_solve (its prefix: mpc), nothing else
+    changed."""
     d = build.generated_root() / "mpc"
     out = tmp_path_factory.mktemp("failc")
     (out / "hook.c").write_text(_FAIL_HOOK)
@@ -178,7 +179,7 @@ def failing_c(tmp_path_factory):
     flags += ["-DSE23_NO_TIMER", f"-I{d}"]
     objs = []
     for src, extra in (
-        (d / "se23_mpc.c", ["-Dse23_qp_solve=se23_test_qp_solve"]),
+        (d / "se23_mpc.c", ["-Dmpc_qp_solve=mpc_test_qp_solve"]),
         (d / "se23_qp.c", []),
         (d / "se23_model.c", []),
         (out / "hook.c", []),
@@ -190,12 +191,12 @@ def failing_c(tmp_path_factory):
     subprocess.run(["gcc", "-shared", "-o", str(so), *objs, "-lm"], check=True)
     lib = ctypes.CDLL(str(so))
     vp, Pd = ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)
-    lib.se23_mpc_create.restype = vp
-    lib.se23_mpc_create.argtypes = []
-    lib.se23_mpc_free.argtypes = [vp]
-    lib.se23_mpc_step.restype = ctypes.c_int
-    lib.se23_mpc_step.argtypes = [vp, Pd, Pd, ctypes.c_double, Pd, Pd, vp]
-    lib.se23_mpc_get_integral.argtypes = [vp, Pd]
+    lib.mpc_mpc_create.restype = vp
+    lib.mpc_mpc_create.argtypes = []
+    lib.mpc_mpc_free.argtypes = [vp]
+    lib.mpc_mpc_step.restype = ctypes.c_int
+    lib.mpc_mpc_step.argtypes = [vp, Pd, Pd, ctypes.c_double, Pd, Pd, vp]
+    lib.mpc_mpc_get_integral.argtypes = [vp, Pd]
     return lib
 
 
@@ -203,21 +204,21 @@ def _c_step(lib, ws, x, W, u):
     P_ = ctypes.POINTER(ctypes.c_double)
     x = np.ascontiguousarray(x[:15])
     W = np.ascontiguousarray(W)
-    return lib.se23_mpc_step(
+    return lib.mpc_mpc_step(
         ws, x.ctypes.data_as(P_), None, 0.002, W.ctypes.data_as(P_), u.ctypes.data_as(P_), None
     )
 
 
 def _c_integral(lib, ws):
     out = np.zeros(3)
-    lib.se23_mpc_get_integral(ws, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
+    lib.mpc_mpc_get_integral(ws, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double)))
     return out
 
 
 def test_c_mpc_failed_steps_do_not_integrate_and_reset_after_a_run_of_failures(failing_c):
     lib = failing_c
-    flag = ctypes.c_int.in_dll(lib, "se23_test_fail")
-    ws, twin = lib.se23_mpc_create(), lib.se23_mpc_create()
+    flag = ctypes.c_int.in_dll(lib, "mpc_test_fail")
+    ws, twin = lib.mpc_mpc_create(), lib.mpc_mpc_create()
     u, u2 = np.zeros(4), np.zeros(4)
     c = runtime.CMPC("mpc", params=P, dt=0.002)  # only for n_stages / window_step
     try:
@@ -238,8 +239,8 @@ def test_c_mpc_failed_steps_do_not_integrate_and_reset_after_a_run_of_failures(f
             assert _c_step(lib, ws, x, W, u) == 0 and _c_step(lib, twin, x, W, u2) == 0
             np.testing.assert_allclose(u, u2, rtol=0, atol=1e-12)
     finally:
-        lib.se23_mpc_free(ws)
-        lib.se23_mpc_free(twin)
+        lib.mpc_mpc_free(ws)
+        lib.mpc_mpc_free(twin)
 
 
 # --------------------------------------------------------------------------------------

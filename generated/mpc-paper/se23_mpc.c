@@ -20,13 +20,16 @@
  *   a_pv = 0.002, b_w = 0.002, b_f = 0.002.
  */
 #include "se23_mpc.h"
+#include "se23_lqr.h"
 #include "se23_model.h"
 
 #include <math.h>
+#include <stddef.h>
 #include <string.h>
 #ifndef SE23_STATIC_WORKSPACE
 #include <stdlib.h>
 #endif
+#include "se23_names.h" /* se23_X and SE23_X: mpc_paper_X and MPC_PAPER_X */
 
 #define NX SE23_MPC_NX
 #define NU SE23_MPC_NU
@@ -79,7 +82,54 @@ static const se23_real se23_mpc_rate_max[3] = {
 #define SE23_MPC_CW_W \
     (1 + se23_error_SZ_W + se23_stage_model_SZ_W + se23_bounds_SZ_W + se23_terminal_cost_SZ_W)
 
-const char* se23_mpc_config_sha256(void) { return SE23_MPC_CONFIG_SHA256; }
+/* The config hash (manifest.json's config_sha256). */
+static const char se23_mpc_config_hash[] =
+    "f7a9ed041088799f617d1e96a8874213f1fcb69995bb550db0037169d872682e";
+
+const char* se23_mpc_config_sha256(void) { return se23_mpc_config_hash; }
+
+/* se23_mpc_layout: sizeof, number of fields and offsetof of each field, in declaration order. */
+#define SE23_MPC_LAYOUT_MPC_INFO_FIELDS 5
+#define SE23_MPC_LAYOUT_LQR_INFO_FIELDS 4
+
+int se23_mpc_layout(int which, int field)
+{
+    static const size_t mpc_info[SE23_MPC_LAYOUT_MPC_INFO_FIELDS] = {
+        offsetof(se23_mpc_info, status),        offsetof(se23_mpc_info, qp_status),
+        offsetof(se23_mpc_info, iterations),    offsetof(se23_mpc_info, saturated),
+        offsetof(se23_mpc_info, solve_time_ns),
+    };
+    static const size_t lqr_info[SE23_MPC_LAYOUT_LQR_INFO_FIELDS] = {
+        offsetof(se23_lqr_info, status),
+        offsetof(se23_lqr_info, row),
+        offsetof(se23_lqr_info, saturated),
+        offsetof(se23_lqr_info, solve_time_ns),
+    };
+    const size_t* table;
+    int n;
+    size_t size;
+    if (which == 0) {
+        table = mpc_info;
+        n = SE23_MPC_LAYOUT_MPC_INFO_FIELDS;
+        size = sizeof(se23_mpc_info);
+    } else if (which == 1) {
+        table = lqr_info;
+        n = SE23_MPC_LAYOUT_LQR_INFO_FIELDS;
+        size = sizeof(se23_lqr_info);
+    } else {
+        return -1;
+    }
+    if (field == -1) {
+        return (int)size;
+    }
+    if (field == -2) {
+        return n;
+    }
+    if (field < 0 || field >= n) {
+        return -1;
+    }
+    return (int)table[field];
+}
 
 /* ------------------------------------------------------------------------------------ */
 /* Small kernels                                                                         */

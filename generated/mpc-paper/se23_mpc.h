@@ -21,44 +21,48 @@
  * create returns a pointer into static storage instead (one instance; a second
  * create before se23_mpc_free returns NULL) and stdlib.h is not needed.
  */
-#ifndef SE23_MPC_H
-#define SE23_MPC_H
+#ifndef MPC_PAPER_MPC_H
+#define MPC_PAPER_MPC_H
 
 #include "se23_types.h"
 #include "se23_qp.h"
+/* se23_X and SE23_X below are this folder's prefixed names (se23_names.h):
+ * mpc_paper_X and MPC_PAPER_X. */
+#include "se23_names.h"
 
 #ifdef __cplusplus
 extern "C" {
 #endif
 
 /* Dimensions: the horizon N and the error state xi (9). */
-#define SE23_MPC_N 10
-#define SE23_MPC_NX 9
-#define SE23_MPC_NU 4                          /* inputs (f, w) */
-#define SE23_MPC_NV (SE23_MPC_N * SE23_MPC_NU) /* QP variables U */
-#define SE23_MPC_NSTATE 15                     /* [p, v, R] */
-#define SE23_MPC_NRATES 3                      /* measured body rates */
-#define SE23_MPC_NSTAGE 19                     /* one reference stage */
-#define SE23_MPC_NSTAGES (SE23_MPC_N + 1)
-#define SE23_MPC_NWINDOW (SE23_MPC_NSTAGES * SE23_MPC_NSTAGE)
+#define MPC_PAPER_MPC_N 10
+#define MPC_PAPER_MPC_NX 9
+/* inputs (f, w), QP variables U = (du_0, .., du_{N-1}) */
+#define MPC_PAPER_MPC_NU 4
+#define MPC_PAPER_MPC_NV (MPC_PAPER_MPC_N * MPC_PAPER_MPC_NU)
+/* a state [p, v, R], the measured body rates, one reference stage, the window */
+#define MPC_PAPER_MPC_NSTATE 15
+#define MPC_PAPER_MPC_NRATES 3
+#define MPC_PAPER_MPC_NSTAGE 19
+#define MPC_PAPER_MPC_NSTAGES (MPC_PAPER_MPC_N + 1)
+#define MPC_PAPER_MPC_NWINDOW (MPC_PAPER_MPC_NSTAGES * MPC_PAPER_MPC_NSTAGE)
 /* Per-stage model values: Euler, the blocks (h A21, I + h A22, I + h A33), 3 x 9 row-major. */
-#define SE23_MPC_NMODEL 27
-#define SE23_MPC_INTEGRAL 0
-#define SE23_MPC_EULER 1
+#define MPC_PAPER_MPC_NMODEL 27
+#define MPC_PAPER_MPC_INTEGRAL 0
+#define MPC_PAPER_MPC_EULER 1
 /* The prediction step h = the stage spacing (s) and the QP iterations per step. */
-#define SE23_MPC_STEP 0.002
-#define SE23_MPC_QP_MAX_ITER 200
-#define SE23_MPC_CONFIG_SHA256 "f7a9ed041088799f617d1e96a8874213f1fcb69995bb550db0037169d872682e"
+#define MPC_PAPER_MPC_STEP 0.002
+#define MPC_PAPER_MPC_QP_MAX_ITER 200
 
 /* Input checks of se23_mpc_step (override with -D).  The attitude R must be a
  * rotation: max |R^T R - I| <= SE23_MPC_ORTHO_TOL and det R > 0 (the tolerance
  * of the Python controllers, se23gen.controllers.lqr.ORTHONORMALITY_TOL); the
  * elapsed time dt must be finite and in [0, SE23_MPC_MAX_ELAPSED] s. */
-#ifndef SE23_MPC_ORTHO_TOL
-#define SE23_MPC_ORTHO_TOL 1e-3
+#ifndef MPC_PAPER_MPC_ORTHO_TOL
+#define MPC_PAPER_MPC_ORTHO_TOL 1e-3
 #endif
-#ifndef SE23_MPC_MAX_ELAPSED
-#define SE23_MPC_MAX_ELAPSED 1.0
+#ifndef MPC_PAPER_MPC_MAX_ELAPSED
+#define MPC_PAPER_MPC_MAX_ELAPSED 1.0
 #endif
 
 /* Plausibility of the inputs (the config's [limits]; se23gen.controllers.base.InputLimits):
@@ -69,23 +73,23 @@ extern "C" {
  *   the window flyable by the baked mass m: with a = (v_r,N - v_r,0) / (N h),
  *   |m (a + g e3) - mean_{k<N} f_r,k R_r,k e3| <= SE23_MPC_THRUST_MASS_TOL m g
  *   (a reference built for another vehicle is refused). */
-#ifndef SE23_MPC_SPEED_MAX
-#define SE23_MPC_SPEED_MAX 20.0
+#ifndef MPC_PAPER_MPC_SPEED_MAX
+#define MPC_PAPER_MPC_SPEED_MAX 20.0
 #endif
-#ifndef SE23_MPC_POSITION_MAX
-#define SE23_MPC_POSITION_MAX 100.0
+#ifndef MPC_PAPER_MPC_POSITION_MAX
+#define MPC_PAPER_MPC_POSITION_MAX 100.0
 #endif
-#ifndef SE23_MPC_THRUST_MASS_TOL
-#define SE23_MPC_THRUST_MASS_TOL 0.25
+#ifndef MPC_PAPER_MPC_THRUST_MASS_TOL
+#define MPC_PAPER_MPC_THRUST_MASS_TOL 0.25
 #endif
 /* Anti-windup: every |xi_int_i| <= SE23_MPC_INT_MAX (the config's mpc.integral_max, m). */
-#define SE23_MPC_INT_MAX 2.0
+#define MPC_PAPER_MPC_INT_MAX 2.0
 /* Recovery: after this many SE23_SOLVER_FAILED steps in a row the step resets the
  * workspace by itself (integral 0, cold QP, no previous solution; the frozen flag is
  * kept) and counts it in auto_resets, so the controller recovers once the inputs are
  * sane (se23gen.controllers.base.RESET_AFTER_FAILS). */
-#ifndef SE23_MPC_RESET_AFTER_FAILS
-#define SE23_MPC_RESET_AFTER_FAILS 25
+#ifndef MPC_PAPER_MPC_RESET_AFTER_FAILS
+#define MPC_PAPER_MPC_RESET_AFTER_FAILS 25
 #endif
 
 /* What one step reports (besides its returned status). */
@@ -182,8 +186,15 @@ int se23_mpc_condense(se23_mpc_workspace* ws, const se23_real* model, const se23
 /* The config hash this library was generated from (manifest.json's config_sha256). */
 const char* se23_mpc_config_sha256(void);
 
+/* The memory layout of the structs a foreign-function binding mirrors (se23gen.runtime
+ * checks its ctypes copies against it when it loads the library).  which: 0 se23_mpc_info,
+ * 1 se23_lqr_info; field: -1 the struct's sizeof, -2 its number of fields, 0 .. n-1 the
+ * offsetof of each field in declaration order.  -1 for any other which or field. */
+int se23_mpc_layout(int which, int field);
+
 #ifdef __cplusplus
 } /* extern "C" */
 #endif
+#include "se23_unnames.h"
 
-#endif /* SE23_MPC_H */
+#endif /* MPC_PAPER_MPC_H */

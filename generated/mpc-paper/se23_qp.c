@@ -39,6 +39,7 @@
 
 #include <float.h>
 #include <math.h>
+#include "se23_names.h" /* se23_X and SE23_X: mpc_paper_X and MPC_PAPER_X */
 
 #if SE23_QP_N != 40
 #error "se23_qp.c and se23_qp.h were generated for different n"

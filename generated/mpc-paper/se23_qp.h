@@ -14,17 +14,24 @@
  * Plain C99, no malloc (the workspace holds fixed arrays sized by SE23_QP_N:
  * (n + 7) n se23_real, n int, n char), deterministic, never aborts.  Link
  * with -lm.  Do not compile with -ffast-math (it folds the finiteness tests). */
-#ifndef SE23_QP_H
-#define SE23_QP_H
+#ifndef MPC_PAPER_QP_H
+#define MPC_PAPER_QP_H
 
 #include "se23_types.h"
+/* se23_X and SE23_X below are this folder's prefixed names (se23_names.h):
+ * mpc_paper_X and MPC_PAPER_X. */
+#include "se23_names.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
 
 /* Number of variables (4 N for the MPC). */
-#define SE23_QP_N 40
+#define MPC_PAPER_QP_N 40
 
 /* A generous iteration cap for se23_qp_solve's max_iter: a cold start takes
  * about (number of active bounds) + (number of dropped bounds) steps. */
-#define SE23_QP_DEFAULT_MAX_ITER (10 * SE23_QP_N)
+#define MPC_PAPER_QP_DEFAULT_MAX_ITER (10 * MPC_PAPER_QP_N)
 
 /* Tolerances, in units of the machine epsilon eps of se23_real (fixed: the
  * twin se23gen/qp.py uses the same).  With d_i = sqrt(H_ii) and
@@ -33,8 +40,8 @@
  * wrong sign when it exceeds tau_i (Jacobi-scaled: |H_ij| <= d_i d_j bounds the
  * round-off of grad_i = (H U + g)_i).  A new pivot L_jj^2 <=
  * SE23_QP_PIVOT_FACTOR eps H_jj means H_FF is not positive definite. */
-#define SE23_QP_TOL_FACTOR 64
-#define SE23_QP_PIVOT_FACTOR 64
+#define MPC_PAPER_QP_TOL_FACTOR 64
+#define MPC_PAPER_QP_PIVOT_FACTOR 64
 
 /* The solver's memory.  Call se23_qp_init once before the first solve.
  * Between solves it remembers the working set and the solution (the warm
@@ -91,4 +98,9 @@ int se23_qp_solve(se23_qp_workspace* ws, const se23_real* H, const se23_real* g,
                   const se23_real* lb, const se23_real* ub, se23_real* U, int max_iter,
                   int* iterations);
 
-#endif /* SE23_QP_H */
+#ifdef __cplusplus
+} /* extern "C" */
+#endif
+#include "se23_unnames.h"
+
+#endif /* MPC_PAPER_QP_H */

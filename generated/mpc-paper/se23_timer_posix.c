@@ -7,6 +7,7 @@
 #include <time.h>
 
 #include "se23_types.h"
+#include "se23_names.h" /* se23_X and SE23_X: mpc_paper_X and MPC_PAPER_X */
 
 #ifndef SE23_NO_TIMER
 long long se23_now_ns(void)

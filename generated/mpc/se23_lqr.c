@@ -8,6 +8,7 @@
 #ifndef SE23_STATIC_WORKSPACE
 #include <stdlib.h>
 #endif
+#include "se23_names.h" /* se23_X and SE23_X: mpc_X and MPC_X */
 
 /* The vehicle's input limits (the config's params): thrust in [THRUST_MIN, THRUST_MAX] N,
  * |w_i| <= rate_max_i rad/s; hover is (m g, 0). */

@@ -20,29 +20,32 @@
  * malloc in create, or static storage with -DSE23_STATIC_WORKSPACE.  Status
  * codes as se23_types.h; never aborts; u always finite and within the limits.
  */
-#ifndef SE23_LQR_H
-#define SE23_LQR_H
+#ifndef MPC_LQR_H
+#define MPC_LQR_H
 
 #include "se23_types.h"
+/* se23_X and SE23_X below are this folder's prefixed names (se23_names.h):
+ * mpc_X and MPC_X. */
+#include "se23_names.h"
 
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-#define SE23_LQR_NU 4
-#define SE23_LQR_NSTATE 15
-#define SE23_LQR_NSTAGE 19
-#ifndef SE23_LQR_ORTHO_TOL
-#define SE23_LQR_ORTHO_TOL 1e-3 /* max |R^T R - I| accepted, as se23_mpc.h */
+#define MPC_LQR_NU 4
+#define MPC_LQR_NSTATE 15
+#define MPC_LQR_NSTAGE 19
+#ifndef MPC_LQR_ORTHO_TOL
+#define MPC_LQR_ORTHO_TOL 1e-3 /* max |R^T R - I| accepted, as se23_mpc.h */
 #endif
-#ifndef SE23_LQR_MAX_ELAPSED
-#define SE23_LQR_MAX_ELAPSED 1.0 /* s, largest elapsed time accepted */
+#ifndef MPC_LQR_MAX_ELAPSED
+#define MPC_LQR_MAX_ELAPSED 1.0 /* s, largest elapsed time accepted */
 #endif
-#ifndef SE23_LQR_SPEED_MAX
-#define SE23_LQR_SPEED_MAX 20.0 /* m/s, |v| and |v_r| */
+#ifndef MPC_LQR_SPEED_MAX
+#define MPC_LQR_SPEED_MAX 20.0 /* m/s, |v| and |v_r| */
 #endif
-#ifndef SE23_LQR_POSITION_MAX
-#define SE23_LQR_POSITION_MAX 100.0 /* m, every |p_i|, |p_r,i| */
+#ifndef MPC_LQR_POSITION_MAX
+#define MPC_LQR_POSITION_MAX 100.0 /* m, every |p_i|, |p_r,i| */
 #endif
 
 typedef struct se23_lqr_info {
@@ -90,5 +93,6 @@ int se23_lqr_step(se23_lqr_workspace* ws, se23_real t, const se23_real* state,
 #ifdef __cplusplus
 } /* extern "C" */
 #endif
+#include "se23_unnames.h"
 
-#endif /* SE23_LQR_H */
+#endif /* MPC_LQR_H */

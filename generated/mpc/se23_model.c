@@ -21,14 +21,14 @@ extern "C" {
   #define _CASADI_NAMESPACE_CONCAT(NS, ID) NS ## ID
   #define CASADI_PREFIX(ID) CASADI_NAMESPACE_CONCAT(CODEGEN_PREFIX, ID)
 #else
-  #define CASADI_PREFIX(ID) se23_model_ ## ID
+  #define CASADI_PREFIX(ID) mpc_model_ ## ID
 #endif
 
 #include <math.h>
 #include "se23_types.h"
 
 #ifndef casadi_real
-#define casadi_real se23_real
+#define casadi_real mpc_real
 #endif
 
 #ifndef casadi_int
@@ -52,13 +52,13 @@ extern "C" {
 casadi_real casadi_sq(casadi_real x) { return x*x;}
 
 /* Configuration this file was compiled with */
-void se23_model_casadi_version(int* major, int* minor, int* patch) {
+void mpc_model_casadi_version(int* major, int* minor, int* patch) {
   *major = 3;
   *minor = 8;
   *patch = 2;
 }
-int se23_model_casadi_int_size(void) { return (int) sizeof(casadi_int); }
-int se23_model_casadi_real_size(void) { return (int) sizeof(casadi_real); }
+int mpc_model_casadi_int_size(void) { return (int) sizeof(casadi_int); }
+int mpc_model_casadi_real_size(void) { return (int) sizeof(casadi_real); }
 
 static const casadi_int casadi_s0[3] = {15, 1, 1};
 static const casadi_int casadi_s1[3] = {19, 1, 1};
@@ -68,7 +68,7 @@ static const casadi_int casadi_s4[3] = {209, 1, 1};
 static const casadi_int casadi_s5[3] = {40, 1, 1};
 static const casadi_int casadi_s6[3] = {144, 1, 1};
 
-/* se23_error:(x[15],stage[19])->(xi[9],dR[9]) */
+/* mpc_error:(x[15],stage[19])->(xi[9],dR[9]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -542,34 +542,34 @@ static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-int se23_error(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+int mpc_error(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
   return casadi_f0(arg, res, iw, w, mem);
 }
 
-int se23_error_checkout(void) {
+int mpc_error_checkout(void) {
   return 0;
 }
 
-void se23_error_release(int mem) {
+void mpc_error_release(int mem) {
 }
 
-void se23_error_incref(void) {
+void mpc_error_incref(void) {
 }
 
-void se23_error_decref(void) {
+void mpc_error_decref(void) {
 }
 
-casadi_int se23_error_n_in(void) { return 2;}
+casadi_int mpc_error_n_in(void) { return 2;}
 
-casadi_int se23_error_n_out(void) { return 2;}
+casadi_int mpc_error_n_out(void) { return 2;}
 
-casadi_real se23_error_default_in(casadi_int i) {
+casadi_real mpc_error_default_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-const char* se23_error_name_in(casadi_int i) {
+const char* mpc_error_name_in(casadi_int i) {
   switch (i) {
     case 0: return "x";
     case 1: return "stage";
@@ -577,7 +577,7 @@ const char* se23_error_name_in(casadi_int i) {
   }
 }
 
-const char* se23_error_name_out(casadi_int i) {
+const char* mpc_error_name_out(casadi_int i) {
   switch (i) {
     case 0: return "xi";
     case 1: return "dR";
@@ -585,7 +585,7 @@ const char* se23_error_name_out(casadi_int i) {
   }
 }
 
-const casadi_int* se23_error_sparsity_in(casadi_int i) {
+const casadi_int* mpc_error_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s0;
     case 1: return casadi_s1;
@@ -593,7 +593,7 @@ const casadi_int* se23_error_sparsity_in(casadi_int i) {
   }
 }
 
-const casadi_int* se23_error_sparsity_out(casadi_int i) {
+const casadi_int* mpc_error_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s2;
     case 1: return casadi_s2;
@@ -601,7 +601,7 @@ const casadi_int* se23_error_sparsity_out(casadi_int i) {
   }
 }
 
-int se23_error_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_error_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 2;
   if (sz_res) *sz_res = 2;
   if (sz_iw) *sz_iw = 0;
@@ -609,7 +609,7 @@ int se23_error_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, c
   return 0;
 }
 
-int se23_error_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_error_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 2*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
@@ -617,7 +617,7 @@ int se23_error_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz
   return 0;
 }
 
-/* se23_stage_model:(stage[19])->(blocks[27]) */
+/* mpc_stage_model:(stage[19])->(blocks[27]) */
 static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5;
   a0=0.;
@@ -678,62 +678,62 @@ static int casadi_f1(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-int se23_stage_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+int mpc_stage_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
   return casadi_f1(arg, res, iw, w, mem);
 }
 
-int se23_stage_model_checkout(void) {
+int mpc_stage_model_checkout(void) {
   return 0;
 }
 
-void se23_stage_model_release(int mem) {
+void mpc_stage_model_release(int mem) {
 }
 
-void se23_stage_model_incref(void) {
+void mpc_stage_model_incref(void) {
 }
 
-void se23_stage_model_decref(void) {
+void mpc_stage_model_decref(void) {
 }
 
-casadi_int se23_stage_model_n_in(void) { return 1;}
+casadi_int mpc_stage_model_n_in(void) { return 1;}
 
-casadi_int se23_stage_model_n_out(void) { return 1;}
+casadi_int mpc_stage_model_n_out(void) { return 1;}
 
-casadi_real se23_stage_model_default_in(casadi_int i) {
+casadi_real mpc_stage_model_default_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-const char* se23_stage_model_name_in(casadi_int i) {
+const char* mpc_stage_model_name_in(casadi_int i) {
   switch (i) {
     case 0: return "stage";
     default: return 0;
   }
 }
 
-const char* se23_stage_model_name_out(casadi_int i) {
+const char* mpc_stage_model_name_out(casadi_int i) {
   switch (i) {
     case 0: return "blocks";
     default: return 0;
   }
 }
 
-const casadi_int* se23_stage_model_sparsity_in(casadi_int i) {
+const casadi_int* mpc_stage_model_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s1;
     default: return 0;
   }
 }
 
-const casadi_int* se23_stage_model_sparsity_out(casadi_int i) {
+const casadi_int* mpc_stage_model_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s3;
     default: return 0;
   }
 }
 
-int se23_stage_model_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_stage_model_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 1;
   if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
@@ -741,7 +741,7 @@ int se23_stage_model_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz
   return 0;
 }
 
-int se23_stage_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_stage_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 1*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
@@ -749,7 +749,7 @@ int se23_stage_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_i
   return 0;
 }
 
-/* se23_bounds:(window[209],dR[9])->(lb[40],ub[40]) */
+/* mpc_bounds:(window[209],dR[9])->(lb[40],ub[40]) */
 static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
   casadi_real a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
@@ -986,34 +986,34 @@ static int casadi_f2(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-int se23_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+int mpc_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
   return casadi_f2(arg, res, iw, w, mem);
 }
 
-int se23_bounds_checkout(void) {
+int mpc_bounds_checkout(void) {
   return 0;
 }
 
-void se23_bounds_release(int mem) {
+void mpc_bounds_release(int mem) {
 }
 
-void se23_bounds_incref(void) {
+void mpc_bounds_incref(void) {
 }
 
-void se23_bounds_decref(void) {
+void mpc_bounds_decref(void) {
 }
 
-casadi_int se23_bounds_n_in(void) { return 2;}
+casadi_int mpc_bounds_n_in(void) { return 2;}
 
-casadi_int se23_bounds_n_out(void) { return 2;}
+casadi_int mpc_bounds_n_out(void) { return 2;}
 
-casadi_real se23_bounds_default_in(casadi_int i) {
+casadi_real mpc_bounds_default_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-const char* se23_bounds_name_in(casadi_int i) {
+const char* mpc_bounds_name_in(casadi_int i) {
   switch (i) {
     case 0: return "window";
     case 1: return "dR";
@@ -1021,7 +1021,7 @@ const char* se23_bounds_name_in(casadi_int i) {
   }
 }
 
-const char* se23_bounds_name_out(casadi_int i) {
+const char* mpc_bounds_name_out(casadi_int i) {
   switch (i) {
     case 0: return "lb";
     case 1: return "ub";
@@ -1029,7 +1029,7 @@ const char* se23_bounds_name_out(casadi_int i) {
   }
 }
 
-const casadi_int* se23_bounds_sparsity_in(casadi_int i) {
+const casadi_int* mpc_bounds_sparsity_in(casadi_int i) {
   switch (i) {
     case 0: return casadi_s4;
     case 1: return casadi_s2;
@@ -1037,7 +1037,7 @@ const casadi_int* se23_bounds_sparsity_in(casadi_int i) {
   }
 }
 
-const casadi_int* se23_bounds_sparsity_out(casadi_int i) {
+const casadi_int* mpc_bounds_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s5;
     case 1: return casadi_s5;
@@ -1045,7 +1045,7 @@ const casadi_int* se23_bounds_sparsity_out(casadi_int i) {
   }
 }
 
-int se23_bounds_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_bounds_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 2;
   if (sz_res) *sz_res = 2;
   if (sz_iw) *sz_iw = 0;
@@ -1053,7 +1053,7 @@ int se23_bounds_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, 
   return 0;
 }
 
-int se23_bounds_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_bounds_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 2*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 2*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);
@@ -1061,7 +1061,7 @@ int se23_bounds_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *s
   return 0;
 }
 
-/* se23_terminal_cost:()->(P[144]) */
+/* mpc_terminal_cost:()->(P[144]) */
 static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
   casadi_real a0, a1, a2, a3, a4, a5, a6, a7, a8, a9;
   a0=1.3176154836592585e+04;
@@ -1232,60 +1232,60 @@ static int casadi_f3(const casadi_real** arg, casadi_real** res, casadi_int* iw,
   return 0;
 }
 
-int se23_terminal_cost(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
+int mpc_terminal_cost(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem){
   return casadi_f3(arg, res, iw, w, mem);
 }
 
-int se23_terminal_cost_checkout(void) {
+int mpc_terminal_cost_checkout(void) {
   return 0;
 }
 
-void se23_terminal_cost_release(int mem) {
+void mpc_terminal_cost_release(int mem) {
 }
 
-void se23_terminal_cost_incref(void) {
+void mpc_terminal_cost_incref(void) {
 }
 
-void se23_terminal_cost_decref(void) {
+void mpc_terminal_cost_decref(void) {
 }
 
-casadi_int se23_terminal_cost_n_in(void) { return 0;}
+casadi_int mpc_terminal_cost_n_in(void) { return 0;}
 
-casadi_int se23_terminal_cost_n_out(void) { return 1;}
+casadi_int mpc_terminal_cost_n_out(void) { return 1;}
 
-casadi_real se23_terminal_cost_default_in(casadi_int i) {
+casadi_real mpc_terminal_cost_default_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-const char* se23_terminal_cost_name_in(casadi_int i) {
+const char* mpc_terminal_cost_name_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-const char* se23_terminal_cost_name_out(casadi_int i) {
+const char* mpc_terminal_cost_name_out(casadi_int i) {
   switch (i) {
     case 0: return "P";
     default: return 0;
   }
 }
 
-const casadi_int* se23_terminal_cost_sparsity_in(casadi_int i) {
+const casadi_int* mpc_terminal_cost_sparsity_in(casadi_int i) {
   switch (i) {
     default: return 0;
   }
 }
 
-const casadi_int* se23_terminal_cost_sparsity_out(casadi_int i) {
+const casadi_int* mpc_terminal_cost_sparsity_out(casadi_int i) {
   switch (i) {
     case 0: return casadi_s6;
     default: return 0;
   }
 }
 
-int se23_terminal_cost_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_terminal_cost_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 0;
   if (sz_res) *sz_res = 1;
   if (sz_iw) *sz_iw = 0;
@@ -1293,7 +1293,7 @@ int se23_terminal_cost_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *
   return 0;
 }
 
-int se23_terminal_cost_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
+int mpc_terminal_cost_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if (sz_arg) *sz_arg = 0*sizeof(const casadi_real*);
   if (sz_res) *sz_res = 1*sizeof(casadi_real*);
   if (sz_iw) *sz_iw = 0*sizeof(casadi_int);

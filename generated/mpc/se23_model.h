@@ -11,88 +11,88 @@ extern "C" {
 #endif
 
 #ifndef casadi_real
-#define casadi_real se23_real
+#define casadi_real mpc_real
 #endif
 
 #ifndef casadi_int
 #define casadi_int int
 #endif
 
-int se23_error(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int se23_error_checkout(void);
-void se23_error_release(int mem);
-void se23_error_incref(void);
-void se23_error_decref(void);
-casadi_int se23_error_n_in(void);
-casadi_int se23_error_n_out(void);
-casadi_real se23_error_default_in(casadi_int i);
-const char* se23_error_name_in(casadi_int i);
-const char* se23_error_name_out(casadi_int i);
-const casadi_int* se23_error_sparsity_in(casadi_int i);
-const casadi_int* se23_error_sparsity_out(casadi_int i);
-int se23_error_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-int se23_error_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define se23_error_SZ_ARG 2
-#define se23_error_SZ_RES 2
-#define se23_error_SZ_IW 0
-#define se23_error_SZ_W 0
-int se23_stage_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int se23_stage_model_checkout(void);
-void se23_stage_model_release(int mem);
-void se23_stage_model_incref(void);
-void se23_stage_model_decref(void);
-casadi_int se23_stage_model_n_in(void);
-casadi_int se23_stage_model_n_out(void);
-casadi_real se23_stage_model_default_in(casadi_int i);
-const char* se23_stage_model_name_in(casadi_int i);
-const char* se23_stage_model_name_out(casadi_int i);
-const casadi_int* se23_stage_model_sparsity_in(casadi_int i);
-const casadi_int* se23_stage_model_sparsity_out(casadi_int i);
-int se23_stage_model_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-int se23_stage_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define se23_stage_model_SZ_ARG 1
-#define se23_stage_model_SZ_RES 1
-#define se23_stage_model_SZ_IW 0
-#define se23_stage_model_SZ_W 0
-int se23_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int se23_bounds_checkout(void);
-void se23_bounds_release(int mem);
-void se23_bounds_incref(void);
-void se23_bounds_decref(void);
-casadi_int se23_bounds_n_in(void);
-casadi_int se23_bounds_n_out(void);
-casadi_real se23_bounds_default_in(casadi_int i);
-const char* se23_bounds_name_in(casadi_int i);
-const char* se23_bounds_name_out(casadi_int i);
-const casadi_int* se23_bounds_sparsity_in(casadi_int i);
-const casadi_int* se23_bounds_sparsity_out(casadi_int i);
-int se23_bounds_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-int se23_bounds_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define se23_bounds_SZ_ARG 2
-#define se23_bounds_SZ_RES 2
-#define se23_bounds_SZ_IW 0
-#define se23_bounds_SZ_W 0
-int se23_terminal_cost(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int se23_terminal_cost_checkout(void);
-void se23_terminal_cost_release(int mem);
-void se23_terminal_cost_incref(void);
-void se23_terminal_cost_decref(void);
-casadi_int se23_terminal_cost_n_in(void);
-casadi_int se23_terminal_cost_n_out(void);
-casadi_real se23_terminal_cost_default_in(casadi_int i);
-const char* se23_terminal_cost_name_in(casadi_int i);
-const char* se23_terminal_cost_name_out(casadi_int i);
-const casadi_int* se23_terminal_cost_sparsity_in(casadi_int i);
-const casadi_int* se23_terminal_cost_sparsity_out(casadi_int i);
-int se23_terminal_cost_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-int se23_terminal_cost_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
-#define se23_terminal_cost_SZ_ARG 0
-#define se23_terminal_cost_SZ_RES 1
-#define se23_terminal_cost_SZ_IW 0
-#define se23_terminal_cost_SZ_W 0
-void se23_model_casadi_version(int* major, int* minor, int* patch);
-int se23_model_casadi_int_size(void);
-int se23_model_casadi_real_size(void);
+int mpc_error(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int mpc_error_checkout(void);
+void mpc_error_release(int mem);
+void mpc_error_incref(void);
+void mpc_error_decref(void);
+casadi_int mpc_error_n_in(void);
+casadi_int mpc_error_n_out(void);
+casadi_real mpc_error_default_in(casadi_int i);
+const char* mpc_error_name_in(casadi_int i);
+const char* mpc_error_name_out(casadi_int i);
+const casadi_int* mpc_error_sparsity_in(casadi_int i);
+const casadi_int* mpc_error_sparsity_out(casadi_int i);
+int mpc_error_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int mpc_error_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define mpc_error_SZ_ARG 2
+#define mpc_error_SZ_RES 2
+#define mpc_error_SZ_IW 0
+#define mpc_error_SZ_W 0
+int mpc_stage_model(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int mpc_stage_model_checkout(void);
+void mpc_stage_model_release(int mem);
+void mpc_stage_model_incref(void);
+void mpc_stage_model_decref(void);
+casadi_int mpc_stage_model_n_in(void);
+casadi_int mpc_stage_model_n_out(void);
+casadi_real mpc_stage_model_default_in(casadi_int i);
+const char* mpc_stage_model_name_in(casadi_int i);
+const char* mpc_stage_model_name_out(casadi_int i);
+const casadi_int* mpc_stage_model_sparsity_in(casadi_int i);
+const casadi_int* mpc_stage_model_sparsity_out(casadi_int i);
+int mpc_stage_model_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int mpc_stage_model_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define mpc_stage_model_SZ_ARG 1
+#define mpc_stage_model_SZ_RES 1
+#define mpc_stage_model_SZ_IW 0
+#define mpc_stage_model_SZ_W 0
+int mpc_bounds(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int mpc_bounds_checkout(void);
+void mpc_bounds_release(int mem);
+void mpc_bounds_incref(void);
+void mpc_bounds_decref(void);
+casadi_int mpc_bounds_n_in(void);
+casadi_int mpc_bounds_n_out(void);
+casadi_real mpc_bounds_default_in(casadi_int i);
+const char* mpc_bounds_name_in(casadi_int i);
+const char* mpc_bounds_name_out(casadi_int i);
+const casadi_int* mpc_bounds_sparsity_in(casadi_int i);
+const casadi_int* mpc_bounds_sparsity_out(casadi_int i);
+int mpc_bounds_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int mpc_bounds_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define mpc_bounds_SZ_ARG 2
+#define mpc_bounds_SZ_RES 2
+#define mpc_bounds_SZ_IW 0
+#define mpc_bounds_SZ_W 0
+int mpc_terminal_cost(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int mpc_terminal_cost_checkout(void);
+void mpc_terminal_cost_release(int mem);
+void mpc_terminal_cost_incref(void);
+void mpc_terminal_cost_decref(void);
+casadi_int mpc_terminal_cost_n_in(void);
+casadi_int mpc_terminal_cost_n_out(void);
+casadi_real mpc_terminal_cost_default_in(casadi_int i);
+const char* mpc_terminal_cost_name_in(casadi_int i);
+const char* mpc_terminal_cost_name_out(casadi_int i);
+const casadi_int* mpc_terminal_cost_sparsity_in(casadi_int i);
+const casadi_int* mpc_terminal_cost_sparsity_out(casadi_int i);
+int mpc_terminal_cost_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+int mpc_terminal_cost_work_bytes(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w);
+#define mpc_terminal_cost_SZ_ARG 0
+#define mpc_terminal_cost_SZ_RES 1
+#define mpc_terminal_cost_SZ_IW 0
+#define mpc_terminal_cost_SZ_W 0
+void mpc_model_casadi_version(int* major, int* minor, int* patch);
+int mpc_model_casadi_int_size(void);
+int mpc_model_casadi_real_size(void);
 #ifdef __cplusplus
 } /* extern "C" */
 #endif

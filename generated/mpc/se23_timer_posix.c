@@ -7,6 +7,7 @@
 #include <time.h>
 
 #include "se23_types.h"
+#include "se23_names.h" /* se23_X and SE23_X: mpc_X and MPC_X */
 
 #ifndef SE23_NO_TIMER
 long long se23_now_ns(void)

@@ -6,6 +6,10 @@
  *   harness IN.bin OUT.bin K   IN: K records of 15 state + 3 rates + 1 dt +
  *                              SE23_MPC_NWINDOW window doubles; OUT: K int64 ns,
  *                              then 4K doubles u, K int32 status, K int32 iterations
+ *
+ * The library's names carry its folder's prefix (mpc_paper_mpc_step, MPC_PAPER_MPC_N):
+ * steps.py passes it as -DSE23_PREFIX=mpc_paper -DSE23_PREFIX_UPPER=MPC_PAPER, and P(x) /
+ * PU(x) below spell PREFIX_x / PREFIX_UPPER_x.
  */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -14,6 +18,15 @@
 #include <time.h>
 
 #include "se23_mpc.h"
+
+#ifndef SE23_PREFIX
+#define SE23_PREFIX se23
+#define SE23_PREFIX_UPPER SE23
+#endif
+#define H_CAT2(a, b) a##_##b
+#define H_CAT(a, b) H_CAT2(a, b)
+#define P(x) H_CAT(SE23_PREFIX, x)
+#define PU(x) H_CAT(SE23_PREFIX_UPPER, x)
 
 static long long bench_now_ns(void) {
   struct timespec ts;
@@ -28,14 +41,14 @@ int main(int argc, char** argv) {
   double* u;
   int *status, *iters;
   FILE* f;
-  se23_mpc_workspace* ws;
-  se23_mpc_info info;
+  P(mpc_workspace)* ws;
+  P(mpc_info) info;
   if (argc == 2 && strcmp(argv[1], "--sizes") == 0) {
     printf("{\"N\": %d, \"NX\": %d, \"NV\": %d, \"NWINDOW\": %d, \"qp_workspace_bytes\": %lu, "
            "\"mpc_workspace_bytes\": %lu, \"real_bytes\": %lu, \"qp_max_iter\": %d}\n",
-           SE23_MPC_N, SE23_MPC_NX, SE23_MPC_NV, SE23_MPC_NWINDOW,
-           (unsigned long)sizeof(se23_qp_workspace), (unsigned long)sizeof(se23_mpc_workspace),
-           (unsigned long)sizeof(se23_real), SE23_MPC_QP_MAX_ITER);
+           PU(MPC_N), PU(MPC_NX), PU(MPC_NV), PU(MPC_NWINDOW),
+           (unsigned long)sizeof(P(qp_workspace)), (unsigned long)sizeof(P(mpc_workspace)),
+           (unsigned long)sizeof(P(real)), PU(MPC_QP_MAX_ITER));
     return 0;
   }
   if (argc != 4) {
@@ -43,7 +56,7 @@ int main(int argc, char** argv) {
     return 2;
   }
   K = atol(argv[3]);
-  rec = 15 + 3 + 1 + SE23_MPC_NWINDOW;
+  rec = 15 + 3 + 1 + PU(MPC_NWINDOW);
   if (K <= 0) return 2;
   in = (double*)malloc(sizeof(double) * (size_t)(K * rec));
   ns = (long long*)malloc(sizeof(long long) * (size_t)K);
@@ -58,18 +71,18 @@ int main(int argc, char** argv) {
   }
   fclose(f);
   memset(u, 0, sizeof(double) * (size_t)(4 * K)); /* no page faults inside the timed calls */
-  ws = se23_mpc_create();
+  ws = P(mpc_create)();
   if (!ws) return 5;
   for (k = 0; k < K; ++k) {
     const double* r = in + k * rec;
     long long t0 = bench_now_ns();
-    int st = se23_mpc_step(ws, r, r + 15, r[18], r + 19, u + 4 * k, &info);
+    int st = P(mpc_step)(ws, r, r + 15, r[18], r + 19, u + 4 * k, &info);
     long long t1 = bench_now_ns();
     ns[k] = t1 - t0;
     status[k] = st;
     iters[k] = info.iterations;
   }
-  se23_mpc_free(ws);
+  P(mpc_free)(ws);
   f = fopen(argv[2], "wb");
   if (!f) return 6;
   if (fwrite(ns, sizeof(long long), (size_t)K, f) != (size_t)K ||

@@ -53,12 +53,13 @@ class GeneratedQP:
         from se23gen import build
 
         self.lib = ctypes.CDLL(str(build.library_path(lib_dir)))
+        pfx = build.prefix_of(build.read_manifest(lib_dir))  # {prefix}_qp_solve
         vp = ctypes.c_void_p
-        self._init = self.lib.se23_qp_init
+        self._init = getattr(self.lib, f"{pfx}_qp_init")
         self._init.argtypes, self._init.restype = [vp], None
-        self._shift = self.lib.se23_qp_shift
+        self._shift = getattr(self.lib, f"{pfx}_qp_shift")
         self._shift.argtypes, self._shift.restype = [vp, ctypes.c_int], None
-        self._solve = self.lib.se23_qp_solve
+        self._solve = getattr(self.lib, f"{pfx}_qp_solve")
         self._solve.argtypes = [vp, vp, vp, vp, vp, vp, ctypes.c_int, ctypes.POINTER(ctypes.c_int)]
         self._solve.restype = ctypes.c_int
         self._ws_buf = ctypes.create_string_buffer(int(qp_workspace_bytes) + 64)

@@ -44,12 +44,15 @@ def build_harness(lib_dir: Path, work: Path, tag: str) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     exe = d / "se23_bench_harness"
     libdir = build.library_path(lib_dir).parent
+    pfx = build.prefix_of(build.read_manifest(lib_dir))
     cmd = [
         build.compiler(),
         "-O2",
         "-std=c99",
         "-Wall",
         "-Wextra",
+        f"-DSE23_PREFIX={pfx}",
+        f"-DSE23_PREFIX_UPPER={pfx.upper()}",
         f"-I{lib_dir}",
         "-o",
         str(exe),
