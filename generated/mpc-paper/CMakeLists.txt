@@ -2,7 +2,7 @@
 #
 # The generated controller "mpc-paper" as a C library, target mpc_paper_se23
 # (static; shared with -DBUILD_SHARED_LIBS=ON), every symbol prefixed mpc_paper_.
-# Alone:      cmake -S . -B build && cmake --build build && ./build/mpc_paper_example
+# Alone:      cmake -S . -B build/cmake && cmake --build build/cmake && build/cmake/mpc_paper_example
 # Embedded:   add_subdirectory(path/to/generated/mpc-paper) and link mpc_paper_se23;
 #             several folders link into one image (their prefixes differ).
 # Options:    SE23_REAL (double | float), SE23_STATIC_WORKSPACE (no malloc), SE23_NO_TIMER
