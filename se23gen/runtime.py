@@ -2,7 +2,7 @@
 
 * :class:`CMPC` -- one generated MPC library (``generated/NAME/build/libse23_mpc.so``)
   behind the controller interface of :mod:`se23gen.controllers.base`;
-* :class:`CLQR` -- the TV-LQR gain-table law of the same library (``se23_lqr_*``),
+* :class:`CLQR` -- the TV-LQR gain-table law of the same library (``PREFIX_lqr_*``),
   with the table computed offline by :class:`se23gen.controllers.lqr.TVLQR`;
 * :func:`make_c_controller` -- ``"mpc"``, ``"mpc-paper"``, ``"lqr"`` by name, as
   :func:`se23gen.controllers.make_controller` does for the Python backend.
@@ -571,7 +571,7 @@ class CMPC(_CWorkspace):
 
 
 class CLQR(_CWorkspace):
-    """The C TV-LQR law (``se23_lqr_*``) over a gain table, behind the controller interface.
+    """The C TV-LQR law (``PREFIX_lqr_*``) over a gain table, behind the controller interface.
 
     ``step(t, state, window)`` looks the gain up at ``t`` and, as TVLQR,
     advances the integral state by ``dt`` per step.
