@@ -689,3 +689,30 @@ def test_rate_lag_keeps_the_lqr_on_the_fast_circle_of_the_realistic_scenario():
         out[lag] = simulate(c, ref, sc, 6.0, 0, pid).metrics()
     assert out[False]["diverged"]
     assert not out[True]["diverged"] and out[True]["pos_err_rms_m"] < 0.6
+
+
+def test_mpc_solver_choice_is_validated(hover_ref):
+    with pytest.raises(ConfigError, match="SE23MPC.solver"):
+        make_controller("mpc", hover_ref, PARAMS, solver="qpoases")
+
+
+@pytest.mark.slow
+def test_mpc_stagewise_solver_flies_the_condensed_qps_answer():
+    """solver="riccati" (the OCP twin on the stage-wise QP, warm-started) and the
+    Clarabel reference on the condensed QP give the same inputs, step by step, on a
+    closed loop that saturates the rates (circle-fast from a 0.3 m / 0.3 rad offset)."""
+    from se23gen.sim import scenarios, simulate
+
+    sc = scenarios.paper(init_pos_offset_m=(0.3, 0.0, 0.0), init_att_offset_rad=(0.3, 0.0, 0.0))
+    ref = reference.named("circle-fast", sc.controller_params, 2.0)
+    runs = {}
+    for solver in ("clarabel", "riccati"):
+        c = make_controller("mpc", ref, sc.controller_params, dt=sc.dt, solver=solver)
+        runs[solver] = simulate(c, ref, sc, 1.0, 0)
+    a, b = runs["clarabel"], runs["riccati"]
+    saturated = np.any(
+        np.abs(a.u[:, 1:]) >= 0.99 * np.asarray(sc.controller_params.rate_max), axis=1
+    )
+    assert saturated.sum() >= 10
+    np.testing.assert_allclose(b.u, a.u, atol=1e-8)
+    assert b.metrics()["diverged"] is False

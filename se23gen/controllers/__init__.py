@@ -69,6 +69,7 @@ _MPC_FIELDS = {f.name for f in dataclasses.fields(MPCConfig)}
 def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MPC:
     config = options.pop("config", None)
     limits = options.pop("limits", None)
+    solver = options.pop("solver", "clarabel")
     if config is None:
         overrides = {k: options.pop(k) for k in list(options) if k in _MPC_FIELDS}
         overrides.setdefault("step", dt)  # h = dt unless told otherwise
@@ -76,10 +77,10 @@ def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MP
     if options:
         raise ConfigError(
             f"make_controller({name!r}).options",
-            f"config= or MPCConfig fields ({', '.join(sorted(_MPC_FIELDS))})",
+            f"config=, solver= or MPCConfig fields ({', '.join(sorted(_MPC_FIELDS))})",
             sorted(options),
         )
-    return SE23MPC(config, params, dt, name=name, limits=limits)
+    return SE23MPC(config, params, dt, name=name, limits=limits, solver=solver)
 
 
 def make_controller(

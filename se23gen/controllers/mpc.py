@@ -248,6 +248,12 @@ def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
 # --------------------------------------------------------------------------------------
 
 
+#: the Python MPC's QP solvers: the Clarabel reference on the condensed QP, or the
+#: stage-wise OCP twin (:mod:`se23gen.ocp_qp`, the Riccati recursion) on the same QP
+QP_SOLVERS = ("clarabel", "riccati")
+_OCP_STATUS = {0: Status.OK, 1: Status.MAX_ITER, 3: Status.SOLVER_FAILED, 4: Status.INFEASIBLE}
+
+
 def _status_of(res: BoxQPResult) -> Status:
     """The step's status from the QP's: OK (solved or KKT-certified), MAX_ITER (Clarabel
     stopped at its cap, U its last iterate), INFEASIBLE, else SOLVER_FAILED."""
@@ -290,6 +296,12 @@ class SE23MPC:
     once the inputs are sane again.
     ``StepInfo.solve_time_s`` is the whole step (model, condensing, QP).
 
+    ``solver``: "clarabel" (default: the reference interior point on the condensed
+    QP) or "riccati" (the same QP in its stage-wise form, solved by the OCP twin
+    :mod:`se23gen.ocp_qp`, warm-started from the shifted working set: the solver
+    the long-horizon and state-constrained MPC will use; its statuses map to the
+    step's, its ``last_result`` is a :class:`BoxQPResult` with ``status`` "ocp:K").
+
     Attributes after a step: ``saturated`` (a bound on du_0 is active, i.e.
     the applied input sits at a vehicle limit), ``last_qp`` (H, g, lb, ub, xi0,
     dR of the QP) and ``last_result`` (:class:`BoxQPResult`).
@@ -303,8 +315,10 @@ class SE23MPC:
         *,
         name: str = "mpc",
         limits: InputLimits | None = None,
+        solver: str = "clarabel",
     ) -> None:
         self.config = default_config() if config is None else config
+        self.solver = validate.one_of("SE23MPC.solver", solver, QP_SOLVERS)
         if not isinstance(self.config, MPCConfig):
             raise ConfigError("SE23MPC.config", "an MPCConfig", config)
         self.params = QuadrotorParams() if params is None else params
@@ -336,6 +350,7 @@ class SE23MPC:
         self._prev_t = None
         self.failures = 0  # consecutive SOLVER_FAILED / INFEASIBLE steps
         self.auto_resets = 0  # times the failure rule reset the controller
+        self._ocp_ws = None  # the stage-wise solver's working set (solver="riccati")
 
     # -- pieces, public for tests and the C comparison --------------------------------
 
@@ -414,11 +429,14 @@ class SE23MPC:
             return u, StepInfo(Status.SOLVER_FAILED, time.perf_counter() - t_start, 0)
         self.last_qp = {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0, "dR": dR}
         c = self.config
-        res = solve_box_qp(
-            H, g, lb, ub, tight=c.tight, polish=c.polish, tol=c.tol, max_iter=c.max_iter
-        )
+        if self.solver == "riccati":
+            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub)
+        else:
+            res = solve_box_qp(
+                H, g, lb, ub, tight=c.tight, polish=c.polish, tol=c.tol, max_iter=c.max_iter
+            )
+            status = _status_of(res)
         self.last_result = res
-        status = _status_of(res)
         if res.usable:
             u_raw = error.input_from_error(res.U[:4], stage[15], stage[16:19], dR)
             u = saturate(u_raw, self.params)
@@ -438,6 +456,31 @@ class SE23MPC:
         else:
             self._failed()  # a failed step never advances the integral
         return u, StepInfo(status, time.perf_counter() - t_start, res.iterations)
+
+    def _solve_stagewise(self, As, Bs, P, x0, lb, ub) -> tuple[BoxQPResult, Status]:
+        """The same QP in its stage-wise form (x_{k+1} = A_k x_k + B_k du_k, stage costs
+        2 Q (k >= 1), 2 R, terminal 2 P: the condensed H, g are its Hessian and
+        gradient), solved by the OCP twin, warm-started from the shifted working set."""
+        from se23gen import ocp_qp
+
+        t0 = time.perf_counter()
+        N = self.N
+        qp = ocp_qp.OCPQP(
+            A=As[:N], B=Bs[:N], x0=x0, Q=2.0 * self.Q, R=2.0 * self.R,
+            P=2.0 * (self.Q if P is None else P),
+            lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
+        )  # fmt: skip
+        ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, 0)
+        r = ocp_qp.solve(qp, ws)
+        self._ocp_ws = r.ws if r.status in (ocp_qp.OK, ocp_qp.MAX_ITER) else None
+        status = _OCP_STATUS.get(r.status, Status.SOLVER_FAILED)
+        usable = status in (Status.OK, Status.MAX_ITER) and bool(np.all(np.isfinite(r.u)))
+        res = BoxQPResult(
+            U=r.u.reshape(-1), usable=usable, status=f"ocp:{r.status}", iterations=r.iterations,
+            kkt_certified=r.status == ocp_qp.OK, polish_iterations=0,
+            solve_time_s=time.perf_counter() - t0,
+        )  # fmt: skip
+        return res, status
 
     def _failed(self) -> None:
         """Count a failed step; after RESET_AFTER_FAILS in a row, reset (the C's rule)."""
