@@ -416,8 +416,12 @@ def render(
         (f"{prefix}_ocp.c", "se23_ocp.c.j2"),
         ("se23_types.h", "se23_types.h.j2"),
     ):
+        # se23_types.h as the OCP's sources spell it (se23_real, SE23_OK, ...): the OCP's
+        # templates prefix their own names, the shared header keeps the default's (the
+        # MPC folders' prefixed form needs their se23_names.h, which the OCP has not)
+        tctx = {**ctx, "prefix": "se23"} if tname == "se23_types.h.j2" else ctx
         try:
-            text = env.get_template(tname).render(**ctx)
+            text = env.get_template(tname).render(**tctx)
         except Exception as exc:  # noqa: BLE001 - a template error names the template
             if type(exc).__name__ == "TemplateNotFound":
                 raise Se23genError(f"ocp_codegen: template {tdir / tname} is missing") from exc
