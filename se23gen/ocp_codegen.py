@@ -297,17 +297,21 @@ def render_context(
     banner: str = "",
     tv_cost: bool = True,
     max_active: int | None = None,
-    method: str = "eliminate",
+    method: str = "schur",
     max_handed: int | None = None,
 ) -> dict:
     """The Jinja2 context of the OCP templates (see templates/se23_ocp.h.j2).
 
-    ``method``: how the rows held as equalities (E) are imposed, "eliminate" (stage
-    by stage inside the Riccati recursion, O(N) a pass; the twin's
-    ``solve(method="eliminate")``) or "schur" (their Schur complement, the older
-    C; ``method="schur"``).  ``max_handed`` (eliminate): the capacity of the rows
-    handed down to one stage, default min(max_active, nx + max(nc, ncN)) (more
-    than nx rows on one state are dependent); more is SOLVER_FAILED."""
+    ``method``: how the rows held as equalities (E) are imposed, "schur" (their
+    Schur complement, the default; the twin's ``solve(method="schur")``) or
+    "eliminate" (stage by stage inside the Riccati recursion, O(N) a pass; the
+    twin's ``solve(method="eliminate")``).  Schur stays the default until the
+    elimination's dependence test matches the Schur pivot test (see
+    :mod:`se23gen.ocp_qp`: a numerically dependent shifted working set at N = 100
+    costs the elimination 844 iterations, the Schur method 10).  ``max_handed``
+    (eliminate): the capacity of the rows handed down to one stage, default
+    min(max_active, nx + max(nc, ncN)) (more than nx rows on one state are
+    dependent); more is SOLVER_FAILED."""
     if not isinstance(st, Structure):
         raise ConfigError("render.structure", "a Structure", st)
     for name, v, lo in (("N", N, 1), ("nc", nc, 0), ("ncN", ncN, 0)):
@@ -390,7 +394,7 @@ def render(
     banner: str | None = None,
     tv_cost: bool = True,
     max_active: int | None = None,
-    method: str = "eliminate",
+    method: str = "schur",
     max_handed: int | None = None,
     templates=None,
 ) -> dict[str, str]:

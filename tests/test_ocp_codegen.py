@@ -23,6 +23,7 @@ import numpy as np
 import ocp_c_harness as ch
 import ocp_harness as hz
 import pytest
+from conftest import need_compiler
 
 from se23gen import codegen
 from se23gen import ocp_codegen as ocg
@@ -43,6 +44,7 @@ def build(tmp_path_factory):
     def get(st, N, nc, ncN, real="double", cc="gcc", **kw):
         key = (st.digest(), N, nc, ncN, real, cc, tuple(sorted(kw.items())))
         if key not in cache:
+            kw.setdefault("method", "eliminate")  # the C and its twin: the same method
             src = ch.render(base / f"b{len(cache)}", st, N, nc, ncN, **kw)
             so = ch.compile_so(src, real=real, cc=cc, prefix=kw.get("prefix", "se23"))
             cache[key] = ch.COCP(so, st, N, nc, ncN, real=real, prefix=kw.get("prefix", "se23"),
@@ -159,7 +161,10 @@ def closed_loop():
     ("comps", "soft"),
     [(None, False), ((0, 1, 2), False), ((6, 7, 8), True), ((3, 4, 5), False), ((3, 4, 5), True)],
 )
-def test_closed_loop_euler_structure_c_equals_twin_warm(build, closed_loop, name, comps, soft):
+@pytest.mark.parametrize("method", ["eliminate", "schur"])
+def test_closed_loop_euler_structure_c_equals_twin_warm(
+    build, closed_loop, name, comps, soft, method
+):
     """The MPC's problems along a flight with the structure-specialised kernels,
     warm-started through ..._ocp_shift (C) and ocp_qp.shift (twin); rows on xi_R,
     xi_v (hard and soft: the xi_v rows are absorbed two stages back, through weak
@@ -167,7 +172,7 @@ def test_closed_loop_euler_structure_c_equals_twin_warm(build, closed_loop, name
     cfg, probs = closed_loop[name]
     st = _euler(cfg.replace(horizon=10))
     nc = 0 if comps is None else len(comps)
-    c = build(st, 10, nc, nc, tv_cost=False)
+    c = build(st, 10, nc, nc, tv_cost=False, method=method)
     c.init()
     rng = np.random.default_rng(SEED + 2)
     ws = None
@@ -341,11 +346,11 @@ SURFACE = [
 @pytest.mark.slow
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
-def test_compiles_without_warnings(tmp_path, cc, real):
-    if not ch.have(cc):
-        pytest.skip(f"{cc} not installed")
+@pytest.mark.parametrize("method", ["schur", "eliminate"])
+def test_compiles_without_warnings(tmp_path, cc, real, method):
+    need_compiler(cc)  # skips locally, fails in CI
     for j, (name, st, N, nc, ncN, kw) in enumerate(SURFACE):
-        src = ch.render(tmp_path / name, st(), N, nc, ncN, **kw)
+        src = ch.render(tmp_path / name, st(), N, nc, ncN, method=method, **kw)
         for opt in ("-O2", "-O0") if j % 2 == 0 else ("-O2",):
             res, _ = ch.compile_check(src, real, cc, opt=opt, prefix=kw.get("prefix", "se23"))
             assert res.returncode == 0 and not res.stderr.strip(), (name, opt, res.stderr)
@@ -353,12 +358,12 @@ def test_compiles_without_warnings(tmp_path, cc, real):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("real", ["float", "double"])
-def test_cross_compiles_for_cortex_m4(tmp_path, real):
+@pytest.mark.parametrize("method", ["schur", "eliminate"])
+def test_cross_compiles_for_cortex_m4(tmp_path, real, method):
     cc = "arm-none-eabi-gcc"
-    if not ch.have(cc):
-        pytest.skip(f"{cc} not installed")
+    need_compiler(cc)  # skips locally, fails in CI
     for j, (name, st, N, nc, ncN, kw) in enumerate(SURFACE):
-        src = ch.render(tmp_path / name, st(), N, nc, ncN, **kw)
+        src = ch.render(tmp_path / name, st(), N, nc, ncN, method=method, **kw)
         for opt in ("-O2", "-Os") if j == 0 else ("-Os",):
             res, _ = ch.compile_check(src, real, cc, extra=ch.ARM_FLAGS, opt=opt,
                                       prefix=kw.get("prefix", "se23"))  # fmt: skip
@@ -366,9 +371,10 @@ def test_cross_compiles_for_cortex_m4(tmp_path, real):
 
 
 @pytest.mark.slow
-def test_exports_only_prefixed_symbols_and_allocates_only_in_create(tmp_path):
+@pytest.mark.parametrize("method", ["schur", "eliminate"])
+def test_exports_only_prefixed_symbols_and_allocates_only_in_create(tmp_path, method):
     st = ocg.dense_structure(3, 2)
-    src = ch.render(tmp_path, st, 4, 2, 1, prefix="quad1")
+    src = ch.render(tmp_path, st, 4, 2, 1, prefix="quad1", method=method)
     for extra, alloc in (((), {"malloc", "calloc", "free"}), (("-DSE23_STATIC_WORKSPACE",), set())):
         res, obj = ch.compile_check(src, "double", "gcc", extra=extra, prefix="quad1")
         assert res.returncode == 0, res.stderr

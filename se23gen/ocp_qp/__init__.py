@@ -112,7 +112,7 @@ closed loops of 40 steps on the circle, warm-started through shift; the
 condensed path is se23_mpc_condense + se23_qp_solve of the generated MPC at the
 same horizon, warm, on the same QPs).  Flops per stage (no rows): factorisation
 2189 (the dense 12 x 4 stage: 8628), pass 400.  "elim" is the C of
-``method="eliminate"`` (the default render), "Schur" that of ``method="schur"``
+``method="eliminate"``, "Schur" that of ``method="schur"`` (the default render)
 (warm; the same QPs up to the closed loop's own inputs).
 
 ==== ============================ =========== =========== =========== ===========

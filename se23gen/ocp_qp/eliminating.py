@@ -21,7 +21,7 @@ whatever the size of E, and the multipliers of E come out of a forward sweep.
   that the stage-0 leftover combines.
 
 Status: tested against the Schur method and the tight references
-(tests/test_ocp_qp.py); the C (templates/se23_ocp_elim.c.j2, the default render)
+(tests/test_ocp_qp.py); the C (templates/se23_ocp_elim.c.j2, render(method="eliminate"))
 takes the same steps (tests/test_ocp_codegen.py).  No refinement when E is empty
 (the plain Riccati pass, its gradient from the adjoints).  Known limitation: the
 dependence test (rows left at stage 0) misses a numerically dependent set that
