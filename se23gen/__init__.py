@@ -13,6 +13,7 @@ The package is layered one way (docs/ARCHITECTURE.md is the map):
   ``montecarlo``, ``report``, ``verify``, ``bench``;
 * the shared rules -- ``validate``, ``exceptions``; the command -- ``cli``.
 """
+
 __version__ = "0.1.0"
 
 from se23gen.exceptions import ConfigError, Se23genError, TrajectoryError  # noqa: E402
