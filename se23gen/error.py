@@ -92,12 +92,12 @@ def error_dynamics_expr(xi, du, R_r, v_r, a_r, f_r, w_r, mass, D, g):
     trajectory of the same model (same D, mass) it equals
     ``-g e3 + f_r R_r e3 / m - R_r D R_r^T v_r / m`` and F(0, 0) = 0.
     """
-    return _xi_dot(xi, du[1:4], du[0], R_r, v_r, a_r, f_r, w_r, mass, D, g)
+    return _xi_dot(xi, du[1:4], du[0], R_r, v_r, a_r, f_r, w_r, mass, D, g)[0]
 
 
 def _xi_dot(xi, w_err, du_f, R_r, v_r, a_r, f_r, w_r, mass, D, g):
-    """xi' for the rate error ``w_err`` = dR w_r - w (the input error du_w of the base
-    model, the state xi_w with the rate lag) and the thrust error du_f."""
+    """(xi', dR) for the rate error ``w_err`` = dR w_r - w (the input error du_w of the
+    base model, the state xi_w with the rate lag) and the thrust error du_f."""
     e3 = ca.DM(E3)
     dX = lie.se23_exp(xi)
     dR, dv, dp = lie.se23_split(dX)
@@ -110,7 +110,7 @@ def _xi_dot(xi, w_err, du_f, R_r, v_r, a_r, f_r, w_r, mass, D, g):
     )
     dp_dot = -ca.cross(w, dp) + dv
     body = ca.vertcat(dR.T @ w_err, dR.T @ dv_dot, dR.T @ dp_dot)
-    return lie.se23_right_jacobian_inv(xi) @ body
+    return lie.se23_right_jacobian_inv(xi) @ body, dR
 
 
 def linearization_expr(R_r, v_r, f_r, w_r, mass, D):
@@ -330,8 +330,7 @@ def error_dynamics_lag_expr(xi, xi_w, du, R_r, v_r, a_r, f_r, w_r, mass, D, g, t
 
     ``xi`` (9) the SE_2(3) error, ``xi_w`` (3) the rate error dR w_r - w, ``du``
     = (du_f, du_w) with du_w the error of the rate *command* (module text above)."""
-    xi_dot = _xi_dot(xi, xi_w, du[0], R_r, v_r, a_r, f_r, w_r, mass, D, g)
-    dR = lie.se23_split(lie.se23_exp(xi))[0]
+    xi_dot, dR = _xi_dot(xi, xi_w, du[0], R_r, v_r, a_r, f_r, w_r, mass, D, g)
     xi_w_dot = -ca.cross(dR @ w_r, xi_w) - (xi_w - du[1:4]) / tau
     return xi_dot, xi_w_dot
 

@@ -93,31 +93,13 @@ class _EliminatingSolver(_Solver):
         self._trial = None  # (key, stages, dependent origin) of W + pending
 
     # -- factorisation ---------------------------------------------------------------
-    def _penalty(self, k: int, cstate):
-        nx, nu = self.nx, self.nu
-        dQ, S, dR = np.zeros((nx, nx)), np.zeros((nu, nx)), np.zeros((nu, nu))
-        dq, dr = np.zeros(nx), np.zeros(nu)
-        for g in self.rows_at(k):
-            cs = int(cstate[g])
-            if abs(cs) != 2:
-                continue
-            sg = 1 if cs > 0 else -1
-            c, d, Zg = self.gC[g], self.gD[g], self.gZ[g]
-            ell = sg * self.gz[g] - Zg * self.beta(g, sg)
-            dQ += Zg * np.outer(c, c)
-            S += Zg * np.outer(d, c)
-            dR += Zg * np.outer(d, d)
-            dq += ell * c
-            dr += ell * d
-        return dQ, S, dR, dq, dr
-
     def _own(self, k: int, cstate, Epos):
         own = [g for g in self.rows_at(k) if abs(int(cstate[g])) == 1]
         sig = np.array([1 if cstate[g] > 0 else -1 for g in own], dtype=float)
         return own, sig, np.array(own, dtype=int)
 
     def _terminal(self, cstate, Epos):
-        dQN, _, _, dqN, _ = self._penalty(self.N, cstate)
+        dQN, _, _, dqN, _ = self.penalty(self.N, cstate)
         own, sig, org = self._own(self.N, cstate, Epos)
         HN = sig[:, None] * self.gC[own] if own else np.zeros((0, self.nx))
         if self.max_handed is not None and HN.shape[0] > self.max_handed:
@@ -141,7 +123,7 @@ class _EliminatingSolver(_Solver):
             P, H, Horg = nxt.P, nxt.H, nxt.origin
         for k in range(kd, -1, -1):
             A, B = qp.A[k], qp.B[k]
-            dQ, S, dR, dq, dr = self._penalty(k, cstate)
+            dQ, S, dR, dq, dr = self.penalty(k, cstate)
             PB = P @ B
             Rt = qp.R[k] + dR
             M = Rt + B.T @ PB
@@ -280,7 +262,7 @@ class _EliminatingSolver(_Solver):
         for k in range(N - 1, -1, -1):
             st = stages[k]
             A, B = qp.A[k], qp.B[k]
-            dQ, S, dR, dq, dr = self._penalty(k, self.ws.cstate)
+            dQ, S, dR, dq, dr = self.penalty(k, self.ws.cstate)
             Rt = qp.R[k] + dR
             gu = Rt @ u[k] + S @ x[k] + er[k] + B.T @ lam[k + 1]
             gx = (qp.Q[k] + dQ) @ x[k] + S.T @ u[k] + eq[k] + A.T @ lam[k + 1]
@@ -489,7 +471,7 @@ class _EliminatingSolver(_Solver):
 
     def eqp(self, pend=None, lam_p: float = 0.0) -> _Sol:
         self.factor()
-        qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
+        N, nx, nu = self.N, self.nx, self.nu
         E = self.ws.E
         m = len(E)
         if m > self.max_active:
@@ -532,19 +514,5 @@ class _EliminatingSolver(_Solver):
         sol.dependent_p = dependent_p
         sol.dlamE = dlamE
         sol.dx, sol.du, sol.dgrad = ddx, ddu, ddg
-        if kind == "box":
-            _, k, i, sg = pend
-            bound = qp.lbu[k, i] if sg < 0 else qp.ubu[k, i]
-            sol.viol = float(sg * (u[k, i] - bound))
-        elif kind == "c":
-            _, g, sg = pend
-            sol.viol = self.h(g, sg, x, u)
-            if int(self.ws.cstate[g]) == 3:
-                sol.viol -= (lam_p - self.gz[g]) / self.gZ[g]
-        else:
-            cs = int(self.ws.cstate[g])
-            if abs(cs) == 2:
-                sol.viol = -self.h(g, 1 if cs > 0 else -1, x, u)
-            else:
-                sol.viol = (self.gz[g] - lam_p) / self.gZ[g]
+        sol.viol = self.pending_violation(pend, x, u, lam_p)
         return sol

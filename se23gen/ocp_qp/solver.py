@@ -163,13 +163,15 @@ class _Solver:
             return range(k * qp.nc, (k + 1) * qp.nc)
         return range(self.N * qp.nc, self.ng)
 
-    def penalty(self, k: int):
-        """(Q~ - Q, S~, R~ - R, q~ - q, r~ - r) of the penalised rows at stage k."""
+    def penalty(self, k: int, cstate=None):
+        """(Q~ - Q, S~, R~ - R, q~ - q, r~ - r) of the penalised rows at stage k (under the
+        working set's row states, or ``cstate``'s)."""
+        cstate = self.ws.cstate if cstate is None else cstate
         nx, nu = self.nx, self.nu
         dQ, S, dR = np.zeros((nx, nx)), np.zeros((nu, nx)), np.zeros((nu, nu))
         dq, dr = np.zeros(nx), np.zeros(nu)
         for g in self.rows_at(k):
-            cs = int(self.ws.cstate[g])
+            cs = int(cstate[g])
             if abs(cs) != 2:
                 continue
             sg = 1 if cs > 0 else -1
@@ -360,7 +362,7 @@ class _Solver:
         y_base the pass without multipliers, y_E the homogeneous pass of lam_E^0 =
         S_EE^-1 r_E and dy the direction (the homogeneous pass of a_p + A_E' dlam_E)."""
         self.factor()
-        qp, N, nx, nu = self.qp, self.N, self.nx, self.nu
+        N, nx, nu = self.N, self.nx, self.nu
         E = self.ws.E
         m = len(E)
         if m > self.max_active:
@@ -430,22 +432,27 @@ class _Solver:
         sol.dependent_p = dependent_p
         sol.dlamE = dlamE
         sol.dx, sol.du, sol.dgrad = ddx, ddu, ddg
+        sol.viol = self.pending_violation(pend, x, u, lam_p)
+        return sol
+
+    def pending_violation(self, pend, x, u, lam_p: float) -> float:
+        """How far the pending row is from met at (x, u) with its multiplier lam_p."""
+        qp = self.qp
+        kind = pend[0]
         if kind == "box":
             _, k, i, sg = pend
             bound = qp.lbu[k, i] if sg < 0 else qp.ubu[k, i]
-            sol.viol = float(sg * (u[k, i] - bound))
-        elif kind == "c":
-            _, g, sg = pend
-            sol.viol = self.h(g, sg, x, u)
-            if int(self.ws.cstate[g]) == 3:
-                sol.viol -= (lam_p - self.gz[g]) / self.gZ[g]
-        else:
-            cs = int(self.ws.cstate[g])
-            if abs(cs) == 2:
-                sol.viol = -self.h(g, 1 if cs > 0 else -1, x, u)
-            else:
-                sol.viol = (self.gz[g] - lam_p) / self.gZ[g]
-        return sol
+            return float(sg * (u[k, i] - bound))
+        g = pend[1]
+        cs = int(self.ws.cstate[g])
+        if kind == "c":
+            viol = self.h(g, pend[2], x, u)
+            if cs == 3:
+                viol -= (lam_p - self.gz[g]) / self.gZ[g]
+            return viol
+        if abs(cs) == 2:
+            return -self.h(g, 1 if cs > 0 else -1, x, u)
+        return (self.gz[g] - lam_p) / self.gZ[g]
 
     # -- members of W: multipliers, rates -------------------------------------------------
     def members(self, sol: _Sol, pend=None, lam_p: float = 0.0):
