@@ -47,6 +47,7 @@ __all__ = [
     "prefix_of",
     "read_manifest",
     "recipe",
+    "sources",
     "sha256_file",
     "sha256_hex",
     "verify_sources",
@@ -56,7 +57,8 @@ MANIFEST = "manifest.json"
 BUILD_DIR = "build"
 LIBRARY = "libse23_mpc.so"
 STAMP = "build.json"
-#: Sources of the host shared library, in link order.
+#: Sources of the host shared library, in link order (a "condensed" folder's; a
+#: "riccati" folder has se23_ocp.c in place of se23_qp.c: :func:`sources`).
 SOURCES = (
     "se23_model.c",
     "se23_qp.c",
@@ -64,6 +66,14 @@ SOURCES = (
     "se23_lqr.c",
     "se23_timer_posix.c",
 )
+
+
+def sources(solver: str = "condensed") -> tuple[str, ...]:
+    """The C sources of a folder whose step uses ``solver`` ("condensed" | "riccati")."""
+    qp = {"condensed": "se23_qp.c", "riccati": "se23_ocp.c"}[solver]
+    return tuple(qp if f == "se23_qp.c" else f for f in SOURCES)
+
+
 #: Flags of the host shared library (portable: no -march=native, no -ffast-math).
 CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
 LIBS = ("-lm",)
@@ -78,13 +88,13 @@ def generated_root() -> Path:
     return Path(__file__).resolve().parent.parent / "generated"
 
 
-def recipe() -> dict:
-    """The build recipe recorded in manifest.json."""
+def recipe(srcs=SOURCES) -> dict:
+    """The build recipe recorded in manifest.json (``srcs``: :func:`sources` of the folder)."""
     return {
         "cflags": list(CFLAGS),
         "libs": list(LIBS),
         "library": LIBRARY,
-        "sources": list(SOURCES),
+        "sources": list(srcs),
     }
 
 
@@ -181,7 +191,7 @@ def build(directory, *, cc: str | None = None, verify: bool = True) -> Path:
     d = Path(directory).resolve()
     manifest = verify_sources(d) if verify else read_manifest(d)
     rec = manifest.get("build") or recipe()
-    sources = list(rec.get("sources", SOURCES))
+    srcs = list(rec.get("sources", SOURCES))
     flags = _flags(manifest)
     libs = list(rec.get("libs", LIBS))
     cc = cc or compiler()
@@ -194,7 +204,7 @@ def build(directory, *, cc: str | None = None, verify: bool = True) -> Path:
     bdir.mkdir(exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".so", dir=bdir)
     os.close(fd)
-    cmd = [cc, *flags, "-o", tmp, *sources, *libs]
+    cmd = [cc, *flags, "-o", tmp, *srcs, *libs]
     try:
         proc = subprocess.run(cmd, cwd=d, capture_output=True, text=True)
         if proc.returncode != 0:

@@ -81,6 +81,7 @@ from se23gen.reference import STAGE_SIZE
 __all__ = [
     "CONFIG_DIR",
     "GENERATED_FILES",
+    "QP_TEMPLATES",
     "TEMPLATES",
     "TEMPLATE_FILES",
     "CodegenConfig",
@@ -90,17 +91,18 @@ __all__ = [
     "config_from_dict",
     "generate",
     "generate_all",
+    "generated_files",
     "load_config",
     "model_functions",
     "packaged_configs",
+    "qp_structure",
     "template_dir",
+    "template_files",
 ]
 
-#: Rendered templates: output file -> template file.
+#: Rendered templates: output file -> template file (both QP solvers).
 TEMPLATES = {
     "se23_types.h": "se23_types.h.j2",
-    "se23_qp.h": "se23_qp.h.j2",
-    "se23_qp.c": "se23_qp.c.j2",
     "se23_mpc.h": "se23_mpc.h.j2",
     "se23_mpc.c": "se23_mpc.c.j2",
     "se23_lqr.h": "se23_lqr.h.j2",
@@ -109,17 +111,56 @@ TEMPLATES = {
     "example.c": "example.c.j2",
     "CMakeLists.txt": "CMakeLists.txt.j2",
 }
-#: Every template file read: the rendered ones and the Jinja2 macro file they import
-#: (the kernels and workspace lifecycle the C files share); manifest.json hashes each.
-TEMPLATE_FILES = tuple(sorted({*TEMPLATES.values(), "se23_kernels.j2"}))
+#: The QP solver's files of each ``[qp] solver`` (output file -> template file):
+#: the condensed box QP, or the stage-wise OCP solver (se23gen.ocp_codegen, its
+#: Schur-complement method, rendered embedded in the folder).
+QP_TEMPLATES = {
+    "condensed": {"se23_qp.h": "se23_qp.h.j2", "se23_qp.c": "se23_qp.c.j2"},
+    "riccati": {"se23_ocp.h": "se23_ocp.h.j2", "se23_ocp.c": "se23_ocp.c.j2"},
+}
+#: Template files a rendered template includes or imports, per solver (manifest.json
+#: hashes them too).
+QP_TEMPLATE_PARTS = {
+    "condensed": (),
+    "riccati": (
+        "se23_ocp_stage.c.j2",
+        "se23_ocp_riccati.c.j2",
+        "se23_ocp_eqp.c.j2",
+        "se23_ocp_scan.c.j2",
+    ),  # fmt: skip
+}
 #: CasADi-generated files.
 CASADI_FILES = ("se23_model.c", "se23_model.h")
 #: The prefix's #defines (:func:`names_sources`): written from the other files' names.
 NAME_FILES = ("se23_names.h", "se23_unnames.h")
-#: The headers whose names get the prefix: the public API and CasADi's.
-PREFIXED_HEADERS = ("se23_types.h", "se23_qp.h", "se23_mpc.h", "se23_lqr.h")
-#: Every generated source file (manifest.json lists them with their sha256).
-GENERATED_FILES = tuple(sorted((*TEMPLATES, *CASADI_FILES, *NAME_FILES)))
+#: The public headers whose names get the prefix (besides CasADi's and the OCP's, which
+#: spell the prefixed names themselves).
+PUBLIC_HEADERS = ("se23_types.h", "se23_mpc.h", "se23_lqr.h")
+
+
+def template_files(solver: str = "condensed") -> tuple[str, ...]:
+    """Every template file a folder of ``solver`` reads (the rendered ones, their parts
+    and the Jinja2 macro file ``se23_kernels.j2``); manifest.json hashes each."""
+    return tuple(
+        sorted(
+            {
+                *TEMPLATES.values(),
+                *QP_TEMPLATES[solver].values(),
+                *QP_TEMPLATE_PARTS[solver],
+                "se23_kernels.j2",
+            }  # fmt: skip
+        )
+    )
+
+
+def generated_files(solver: str = "condensed") -> tuple[str, ...]:
+    """Every generated source file of a folder of ``solver`` (manifest.json lists them)."""
+    return tuple(sorted((*TEMPLATES, *QP_TEMPLATES[solver], *CASADI_FILES, *NAME_FILES)))
+
+
+#: The condensed folder's sets (the packaged configs' solver before [qp] solver existed).
+TEMPLATE_FILES = template_files("condensed")
+GENERATED_FILES = generated_files("condensed")
 
 _NU = 4
 
@@ -344,9 +385,10 @@ def names_sources(files: dict[str, str], pfx: str, header: str) -> dict[str, str
     defines ``SE23_X``, and the text stays that whatever the prefix, so its
     layout (and its .clang-format style) does not depend on the prefix's
     length.  ``se23_names.h`` maps each ``se23_X`` that the code of the public
-    headers (:data:`PREFIXED_HEADERS`, comments and strings aside) names to
-    ``PFX_X`` (lower case: functions, types), each ``se23_X`` of CasADi's
-    ``PFX_X`` names in ``se23_model.h`` likewise, and each ``SE23_X`` to
+    headers (:data:`PUBLIC_HEADERS` and the QP solver's, comments and strings
+    aside) names to ``PFX_X`` (lower case: functions, types), each ``se23_X`` of
+    the ``PFX_X`` names CasADi's ``se23_model.h`` and the OCP solver's
+    ``se23_ocp.h`` spell themselves likewise, and each ``SE23_X`` to
     the macro ``PFX_X`` (upper case) a header defines under its prefixed
     name; ``se23_unnames.h`` undefines them all.  Each header includes
     the first after its own includes and the second at its end (an
@@ -356,9 +398,13 @@ def names_sources(files: dict[str, str], pfx: str, header: str) -> dict[str, str
     up = pfx.upper()
     lower: set[str] = set()
     upper: set[str] = set()
-    for fname in PREFIXED_HEADERS:
+    spelled_prefixed = ("se23_model.h", "se23_ocp.h")
+    headers = [*PUBLIC_HEADERS, "se23_qp.h", "se23_ocp.h"]
+    for fname in (f for f in headers if f in files):
         code = _COMMENT.sub(" ", files[fname])
         lower.update(re.findall(r"\bse23_(\w+)", code))
+        if fname in spelled_prefixed:
+            lower.update(re.findall(rf"\b{pfx}_(\w+)", code))
         for m in re.findall(rf"^#define {up}_(\w+)", code, re.M):
             if not m.endswith("_H"):  # include guards stay the headers' own
                 upper.add(m)
@@ -387,7 +433,43 @@ def names_sources(files: dict[str, str], pfx: str, header: str) -> dict[str, str
     return {"se23_names.h": names, "se23_unnames.h": unnames}
 
 
-def _render(tdir: Path, context: dict) -> dict[str, str]:
+def qp_structure(cfg: CodegenConfig, derived: dict):
+    """The sparsity structure of the stage model A_k, B_k the OCP solver is generated for."""
+    from se23gen import ocp_codegen
+
+    if cfg.mpc.discretization == "euler":
+        return ocp_codegen.euler_structure(cfg.nx, derived)
+    return ocp_codegen.dense_structure(cfg.nx, _NU)
+
+
+def _state_rows(cfg: CodegenConfig) -> list[dict]:
+    """The template's view of ``[[qp.state_bounds]]``: index, C bounds (None: absent), weights."""
+    rows = []
+    for r in cfg.qp.state_bounds:
+        if r.index >= cfg.nx:
+            raise ConfigError(
+                f"qp.state_bounds: {r.state}",
+                "a component of the model's error state (int_* needs mpc.integral = true)",
+                r.state,
+            )
+        rows.append({"index": r.index, "name": r.state, "lower": r.lower, "upper": r.upper,
+                     "soft": r.soft, "l1": r.l1, "l2": r.l2})  # fmt: skip
+    return rows
+
+
+def _ocp_sources(cfg: CodegenConfig, derived: dict, tdir: Path, header: str) -> dict[str, str]:
+    """``se23_ocp.h`` / ``.c``: the stage-wise solver of a "riccati" folder (one row per
+    state bound at every stage, the same rows at the terminal stage)."""
+    from se23gen import ocp_codegen
+
+    n_rows = len(cfg.qp.state_bounds)
+    return ocp_codegen.render(
+        qp_structure(cfg, derived), cfg.mpc.horizon, n_rows, n_rows, prefix=cfg.prefix,
+        banner=header, tv_cost=False, embedded=True, templates=tdir,
+    )  # fmt: skip
+
+
+def _render(tdir: Path, context: dict, solver: str = "condensed") -> dict[str, str]:
     import jinja2
 
     env = jinja2.Environment(
@@ -398,7 +480,10 @@ def _render(tdir: Path, context: dict) -> dict[str, str]:
     )
     env.filters["c_real"] = c_real
     out = {}
-    for fname, tname in TEMPLATES.items():
+    templates = dict(TEMPLATES)
+    if solver == "condensed":
+        templates.update(QP_TEMPLATES["condensed"])
+    for fname, tname in templates.items():
         try:
             tmpl = env.get_template(tname)
         except jinja2.TemplateNotFound as exc:
@@ -438,6 +523,15 @@ def context_of(cfg: CodegenConfig, derived: dict) -> dict:
     }
 
 
+def resolved_solver(cfg: CodegenConfig, derived: dict) -> str:
+    """The QP solver of ``cfg``'s step: ``[qp] solver``, "auto" resolved by the flop model
+    (:func:`se23gen.ocp_codegen.choose_solver`)."""
+    from se23gen import ocp_codegen
+
+    st = qp_structure(cfg, derived)
+    return ocp_codegen.choose_solver(cfg.qp.solver, st, cfg.mpc.horizon, len(cfg.qp.state_bounds))
+
+
 def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -> dict:
     """Write every generated file of ``cfg`` into ``out`` (created); returns the manifest.
 
@@ -451,12 +545,20 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
     out = Path(out)
     tdir = Path(templates) if templates is not None else template_dir()
     fns, derived = model_functions(cfg)
+    solver = resolved_solver(cfg, derived)
+    derived["qp_solver"] = solver
+    derived["state_rows"] = _state_rows(cfg)
     ctx = context_of(cfg, derived)
-    files = _render(tdir, ctx)
+    files = _render(tdir, ctx, solver)
+    if solver == "riccati":
+        files.update(_ocp_sources(cfg, derived, tdir, ctx["banner"]))
     files.update(_casadi_sources(fns, ctx["banner"], cfg.prefix))
     files.update(names_sources(files, cfg.prefix, ctx["banner"]))
     out.mkdir(parents=True, exist_ok=True)
-    for fname in GENERATED_FILES:
+    for other in QP_TEMPLATES:  # the other solver's files of an earlier generation
+        for fname in set(QP_TEMPLATES[other]) - set(generated_files(solver)):
+            (out / fname).unlink(missing_ok=True)
+    for fname in generated_files(solver):
         data = files[fname].encode()
         target = out / fname
         if not target.is_file() or target.read_bytes() != data:
@@ -472,9 +574,10 @@ def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -
         "config": json.loads(cfg.to_json()),
         "config_sha256": cfg.sha256(),
         "prefix": cfg.prefix,
-        "templates": {t: build.sha256_file(tdir / t) for t in TEMPLATE_FILES},
-        "files": {f: build.sha256_hex(files[f].encode()) for f in GENERATED_FILES},
-        "build": build.recipe(),
+        "qp_solver": solver,
+        "templates": {t: build.sha256_file(tdir / t) for t in template_files(solver)},
+        "files": {f: build.sha256_hex(files[f].encode()) for f in generated_files(solver)},
+        "build": build.recipe(build.sources(solver)),
     }
     text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
     mpath = out / build.MANIFEST

@@ -34,7 +34,10 @@ from se23gen.model import QuadrotorParams
 __all__ = [
     "CONFIG_DIR",
     "CodegenConfig",
+    "ERROR_STATE_NAMES",
     "QPSettings",
+    "QP_SOLVERS",
+    "StateBound",
     "c_prefix",
     "config_from_dict",
     "load_config",
@@ -48,23 +51,130 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 _NAME_RE = re.compile(r"[a-z][a-z0-9-]{0,63}")  # fullmatch: no trailing newline
 
 
+#: The QP solvers a generated step can use (``[qp] solver``); "auto" picks one of
+#: the other two by the flop model of :func:`se23gen.qp_choice.choose_solver`.
+QP_SOLVERS = ("auto", "condensed", "riccati")
+
+#: The error-state components a ``[[qp.state_bounds]]`` row may bound, in the
+#: error's order (docs/CONVENTIONS.md): attitude, velocity, position, integral.
+ERROR_STATE_NAMES = tuple(
+    f"{blk}_{ax}" for blk in ("theta", "v", "p", "int") for ax in ("x", "y", "z")
+)
+
+
+@dataclass(frozen=True)
+class StateBound:
+    """One row of a tube around the reference: ``lower <= xi_k[state] <= upper``.
+
+    Imposed on the predicted error xi_k at stages k = 1 .. N (the measured xi_0
+    is not the solver's to change).  Fields (``[[qp.state_bounds]]``):
+
+        state: the component, one of :data:`ERROR_STATE_NAMES` ("p_z", "v_x", ...;
+            the ``int_*`` ones only with ``mpc.integral``).
+        lower, upper: the bounds (m, m/s, rad; None / absent: that side is free), at
+            least one given, lower < upper, each |value| <= 1e6.
+        soft: an exact-penalty soft row (default true): met exactly whenever it can
+            be, violated by the least the penalty allows when it cannot; a hard row
+            (false) that cannot be met makes the step SE23_SOLVER_FAILED (the
+            previous plan is flown).
+        l1, l2: the slack's penalty weights l1 s + 1/2 l2 s^2 of a soft row
+            (l1 in [0, 1e12], l2 in (0, 1e12]); l1 must exceed the row's
+            multiplier for the penalty to be exact (the default 1e6 is 1e4 times
+            the ``mpc`` config's largest state weight).
+    """
+
+    state: str
+    lower: float | None = None
+    upper: float | None = None
+    soft: bool = True
+    l1: float = 1e6
+    l2: float = 1e2
+
+    def validated(self, field: str) -> StateBound:
+        validate.choice(f"{field}.state", self.state, ERROR_STATE_NAMES)
+        lo = (
+            None if self.lower is None else validate.number(f"{field}.lower", self.lower, -1e6, 1e6)
+        )
+        hi = (
+            None if self.upper is None else validate.number(f"{field}.upper", self.upper, -1e6, 1e6)
+        )
+        if lo is None and hi is None:
+            raise ConfigError(f"{field}.lower / upper", "at least one of them", None)
+        if lo is not None and hi is not None and not lo < hi:
+            raise ConfigError(f"{field}.upper", f"> lower = {lo!r}", hi)
+        return StateBound(
+            state=self.state,
+            lower=lo,
+            upper=hi,
+            soft=validate.boolean(f"{field}.soft", self.soft),
+            l1=validate.number(f"{field}.l1", self.l1, 0.0, 1e12),
+            l2=validate.positive(f"{field}.l2", self.l2, 1e12),
+        )
+
+    @property
+    def index(self) -> int:
+        """The component's index in the error state."""
+        return ERROR_STATE_NAMES.index(self.state)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
 @dataclass(frozen=True)
 class QPSettings:
-    """Settings of the generated box-QP solver (``[qp]``).
+    """Settings of the generated QP solver (``[qp]``).
 
     Fields:
         max_iter: active-set iteration cap per control step, integer in [1, 10000].
+        solver: "condensed" (the dense box QP of the condensed problem: cost
+            cubic in N), "riccati" (the stage-wise OCP QP solver, cost linear in N,
+            state rows) or "auto" (default: "riccati" when there are state
+            bounds, else the cheaper of the two by the flop model,
+            :func:`se23gen.qp_choice.choose_solver`).
+        state_bounds: the :class:`StateBound` rows (``[[qp.state_bounds]]``;
+            "riccati" only), at most 24.
     """
 
     max_iter: int = 100
+    solver: str = "auto"
+    state_bounds: tuple = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(
             self, "max_iter", validate.integer("qp.max_iter", self.max_iter, 1, 10000)
         )
+        validate.choice("qp.solver", self.solver, QP_SOLVERS)
+        rows = self.state_bounds
+        if not isinstance(rows, (tuple, list)) or len(rows) > 24:
+            raise ConfigError("qp.state_bounds", "a list of at most 24 tables", rows)
+        out = []
+        for i, row in enumerate(rows):
+            field = f"qp.state_bounds[{i}]"
+            if isinstance(row, dict):
+                names = {f.name for f in dataclasses.fields(StateBound)}
+                bad = sorted(set(row) - names)
+                if bad:
+                    raise ConfigError(f"{field}.{bad[0]}", ", ".join(sorted(names)), row[bad[0]])
+                if "state" not in row:
+                    raise ConfigError(f"{field}.state", " | ".join(ERROR_STATE_NAMES), "missing")
+                row = StateBound(**row)
+            if not isinstance(row, StateBound):
+                raise ConfigError(field, "a table of StateBound fields", row)
+            out.append(row.validated(field))
+        object.__setattr__(self, "state_bounds", tuple(out))
+        if out and self.solver == "condensed":
+            raise ConfigError(
+                "qp.solver",
+                "'riccati' or 'auto' with state_bounds",
+                self.solver,
+                "the condensed box QP has no state rows",
+            )
 
     def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d = {"max_iter": self.max_iter, "solver": self.solver}
+        if self.state_bounds:  # absent when empty: the hash of the configs without rows stays
+            d["state_bounds"] = [r.to_dict() for r in self.state_bounds]
+        return d
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,10 @@ from se23gen.exceptions import ConfigError, Se23genError
 
 __all__ = [
     "Structure",
+    "choose_solver",
     "dense_structure",
+    "flops_condensed",
+    "flops_riccati",
     "euler_structure",
     "flops_per_stage",
     "render",
@@ -265,6 +268,55 @@ def flops_per_stage(st: Structure, *, nf: int | None = None, affine: bool = Fals
     }
 
 
+def flops_condensed(st: Structure, N: int) -> dict:
+    """Floating-point operations of one condensed step (se23_mpc.c's condensing + the box QP).
+
+    ``condense``: the structured Hessian recursion (per block row i: L_i B_i and
+    B_i'L B_i; per block (i, j < i): E A_{j+1} and E B_j; per stage the cost-to-go
+    L_i = Q + A'LA) and the gradient's forward / adjoint passes; ``qp``: one
+    Cholesky factorisation of the (N nu)^2 Hessian and two triangular solves (a
+    warm solve whose working set does not change; each change adds an update).
+    Counts follow the generated code (structural zeros skipped)."""
+    nx, nu = st.nx, st.nu
+    nzA, nzB = _nz(st.A_kind), _nz(st.B_kind)
+    L_B, Et_B = 2 * nx * nzB, 2 * nu * nzB
+    At_x4, At_xn = 2 * nzA * nu, 2 * nzA * nx
+    hessian = (
+        N * (L_B + Et_B + nu * nu) + N * (N - 1) // 2 * (At_x4 + Et_B) + (N - 1) * (2 * At_xn + nx)
+    )
+    gradient = N * (2 * nzA + 2 * nzB + 2 * nx) + 2 * nx * nx
+    nv = N * nu
+    qp = nv**3 // 3 + 2 * nv * nv
+    return {
+        "condense": int(hessian + gradient),
+        "qp": int(qp),
+        "total": int(hessian + gradient + qp),
+    }
+
+
+def flops_riccati(st: Structure, N: int) -> dict:
+    """Floating-point operations of one Riccati step: N stages of the factorisation and
+    two passes (the unconstrained minimiser and one direction); no row held."""
+    f = flops_per_stage(st)
+    return {"factor": N * f["factor"], "pass": 2 * N * f["pass"],
+            "total": N * (f["factor"] + 2 * f["pass"])}  # fmt: skip
+
+
+def choose_solver(requested: str, st: Structure, N: int, n_rows: int = 0) -> str:
+    """The QP solver of a generated step: ``requested`` unless it is "auto"; auto is
+    "riccati" with state rows (the condensed box QP has none), else the solver of
+    fewer flops by :func:`flops_condensed` / :func:`flops_riccati` (condensed on a tie:
+    the older path)."""
+    if requested not in ("auto", "condensed", "riccati"):
+        raise ConfigError("qp.solver", "'auto' | 'condensed' | 'riccati'", requested)
+    if requested != "auto":
+        return requested
+    if n_rows > 0:
+        return "riccati"
+    cheaper = flops_riccati(st, N)["total"] < flops_condensed(st, N)["total"]
+    return "riccati" if cheaper else "condensed"
+
+
 # --------------------------------------------------------------------------------------
 # Rendering
 # --------------------------------------------------------------------------------------
@@ -299,8 +351,14 @@ def render_context(
     max_active: int | None = None,
     method: str = "schur",
     max_handed: int | None = None,
+    embedded: bool = False,
 ) -> dict:
     """The Jinja2 context of the OCP templates (see templates/se23_ocp.h.j2).
+
+    ``embedded``: the solver of a generated MPC folder (``se23_ocp.h`` / ``.c``
+    beside ``se23_mpc.c``, whose workspace holds the solver's: no create / free;
+    the folder's ``se23_names.h`` gives ``se23_real`` and the status codes their
+    prefixed names).  Else a standalone solver, ``{prefix}_ocp.h`` / ``.c``.
 
     ``method``: how the rows held as equalities (E) are imposed, "schur" (their
     Schur complement, the default; the twin's ``solve(method="schur")``) or
@@ -368,6 +426,8 @@ def render_context(
         "max_active": max_active,
         "method": method,
         "max_handed": max_handed,
+        "embedded": bool(embedded),
+        "header": "se23_ocp.h" if embedded else f"{prefix}_ocp.h",
     }
 
 
@@ -396,15 +456,19 @@ def render(
     max_active: int | None = None,
     method: str = "schur",
     max_handed: int | None = None,
+    embedded: bool = False,
     templates=None,
 ) -> dict[str, str]:
-    """{file name: text} of ``{prefix}_ocp.h``, ``{prefix}_ocp.c`` and ``se23_types.h``.
+    """{file name: text} of ``{prefix}_ocp.h``, ``{prefix}_ocp.c`` and ``se23_types.h``
+    (``embedded``: ``se23_ocp.h`` and ``se23_ocp.c`` of an MPC folder, which has its
+    own ``se23_types.h``; see :func:`render_context`).
 
     ``banner`` defaults to a do-not-edit line with the generator version and the
     sha256 of the inputs (structure, dimensions, options); no timestamp."""
     tdir = Path(templates) if templates is not None else template_dir()
     ctx = render_context(st, N, nc, ncN, prefix=prefix, banner="", tv_cost=tv_cost,
-                         max_active=max_active, method=method, max_handed=max_handed)  # fmt: skip
+                         max_active=max_active, method=method, max_handed=max_handed,
+                         embedded=embedded)  # fmt: skip
     if banner is None:
         key = json.dumps({k: v for k, v in ctx.items() if k != "banner"}, sort_keys=True)
         digest = hashlib.sha256(key.encode()).hexdigest()
@@ -415,11 +479,11 @@ def render(
     ctx["banner"] = banner
     env = _env(tdir)
     out = {}
-    for fname, tname in (
-        (f"{prefix}_ocp.h", "se23_ocp.h.j2"),
-        (f"{prefix}_ocp.c", "se23_ocp.c.j2"),
-        ("se23_types.h", "se23_types.h.j2"),
-    ):
+    stem = "se23_ocp" if embedded else f"{prefix}_ocp"
+    files = [(f"{stem}.h", "se23_ocp.h.j2"), (f"{stem}.c", "se23_ocp.c.j2")]
+    if not embedded:
+        files.append(("se23_types.h", "se23_types.h.j2"))
+    for fname, tname in files:
         # se23_types.h as the OCP's sources spell it (se23_real, SE23_OK, ...): the OCP's
         # templates prefix their own names, the shared header keeps the default's (the
         # MPC folders' prefixed form needs their se23_names.h, which the OCP has not)

@@ -223,7 +223,7 @@ def load_library(name: str | None = "mpc", *, directory=None, check_fresh: bool 
             f"{lib_path}: cannot be loaded ({exc}): run `se23gen build {d}`"
         ) from exc
     lib = GeneratedLibrary(cdll, build.prefix_of(manifest), lib_path)
-    _declare(lib)
+    _declare(lib, manifest.get("qp_solver", "condensed"))
     check_layout(lib)
     got = lib.mpc_config_sha256().decode()
     if got != manifest["config_sha256"]:
@@ -236,8 +236,9 @@ def load_library(name: str | None = "mpc", *, directory=None, check_fresh: bool 
     return lib, manifest
 
 
-def _declare(lib) -> None:
-    """argtypes / restype of the library's API: PREFIX_mpc_*, PREFIX_lqr_*, PREFIX_qp_*, the
+def _declare(lib: GeneratedLibrary, qp_solver: str = "condensed") -> None:
+    """argtypes / restype of the library's API: PREFIX_mpc_*, PREFIX_lqr_*, the QP solver's
+    (PREFIX_qp_* of a "condensed" folder, PREFIX_ocp_* of a "riccati" one), the
     CasADi-generated model functions and the timer hook (not CasADi's meta functions)."""
     P = _REAL_P
     PP = ctypes.POINTER(_REAL_P)
@@ -250,9 +251,6 @@ def _declare(lib) -> None:
         "stage_model": casadi_fn,
         "bounds": casadi_fn,
         "terminal_cost": casadi_fn,
-        "qp_init": (None, [vp]),
-        "qp_shift": (None, [vp, ci]),
-        "qp_solve": (ci, [vp, P, P, P, P, P, ci, ctypes.POINTER(ci)]),
         "now_ns": (ctypes.c_longlong, []),
         "mpc_create": (vp, []),
         "mpc_free": (None, [vp]),
@@ -272,6 +270,14 @@ def _declare(lib) -> None:
         "model_casadi_real_size": (ci, []),
         "mpc_layout": (ci, [ci, ci]),
     }
+    if qp_solver == "riccati":  # the stage-wise OCP solver (se23_ocp.h)
+        sigs["ocp_init"] = (None, [vp])
+        sigs["ocp_shift"] = (None, [vp])
+        sigs["ocp_solve"] = (ci, [vp, vp, P, P, ci, ctypes.POINTER(ci)])
+    else:  # the condensed box QP (se23_qp.h)
+        sigs["qp_init"] = (None, [vp])
+        sigs["qp_shift"] = (None, [vp, ci])
+        sigs["qp_solve"] = (ci, [vp, P, P, P, P, P, ci, ctypes.POINTER(ci)])
     for sym, (res, args) in sigs.items():
         fn = getattr(lib, sym)
         fn.restype = res

@@ -42,6 +42,20 @@ STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 ARM_FLAGS = ["-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"]
 
 
+def folder_sources(directory) -> list[str]:
+    """The C sources of a generated folder, from its manifest (se23_qp.c of a "condensed"
+    folder, se23_ocp.c of a "riccati" one; se23gen.build.sources)."""
+    import json
+
+    manifest = json.loads((Path(directory) / "manifest.json").read_text())
+    return list(manifest["build"]["sources"])
+
+
+def folder_qp_source(directory) -> str:
+    """The QP solver's source of a generated folder: se23_qp.c or se23_ocp.c."""
+    return next(f for f in folder_sources(directory) if f in ("se23_qp.c", "se23_ocp.c"))
+
+
 def in_ci() -> bool:
     return bool(os.environ.get("CI"))
 

@@ -23,6 +23,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from conftest import folder_qp_source
 
 from se23gen import build, codegen, reference, runtime, validate
 from se23gen.controllers import RESET_AFTER_FAILS, make_controller
@@ -152,7 +153,8 @@ def test_python_mpc_failed_steps_do_not_integrate_and_reset_after_a_run_of_failu
         np.testing.assert_allclose(u, u2, rtol=0, atol=1e-9)
 
 
-_FAIL_HOOK = r"""
+_FAIL_HOOKS = {
+    "se23_qp.c": r"""
 #include "se23_qp.h"
 int mpc_test_fail = 0;
 int mpc_test_qp_solve(mpc_qp_workspace* ws, const mpc_real* H, const mpc_real* g,
@@ -164,23 +166,38 @@ int mpc_test_qp_solve(mpc_qp_workspace* ws, const mpc_real* H, const mpc_real* g
   }
   return mpc_qp_solve(ws, H, g, lb, ub, U, max_iter, iterations);
 }
-"""
+""",
+    "se23_ocp.c": r"""
+#include "se23_ocp.h"
+int mpc_test_fail = 0;
+int mpc_test_ocp_solve(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, mpc_real* u, mpc_real* x,
+                       int max_iter, int* iterations) {
+  if (mpc_test_fail) {
+    *iterations = 0;
+    return MPC_SOLVER_FAILED;
+  }
+  return mpc_ocp_solve(ws, qp, u, x, max_iter, iterations);
+}
+""",
+}
 
 
 @pytest.fixture(scope="module")
 def failing_c(tmp_path_factory):
     """The committed generated/mpc with its QP solve behind a switch (mpc_test_fail):
-    se23_mpc.c compiled with -Dmpc_qp_solve=mpc_test_qp_solve (its prefix: mpc), nothing else
-    changed."""
+    se23_mpc.c compiled with -Dmpc_qp_solve=mpc_test_qp_solve (or mpc_ocp_solve of a
+    "riccati" folder; its prefix: mpc), nothing else changed."""
     d = build.generated_root() / "mpc"
     out = tmp_path_factory.mktemp("failc")
-    (out / "hook.c").write_text(_FAIL_HOOK)
+    qp_src = folder_qp_source(d)
+    solve = "mpc_qp_solve" if qp_src == "se23_qp.c" else "mpc_ocp_solve"
+    (out / "hook.c").write_text(_FAIL_HOOKS[qp_src])
     flags = ["-O2", "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-fPIC"]
     flags += ["-DSE23_NO_TIMER", f"-I{d}"]
     objs = []
     for src, extra in (
-        (d / "se23_mpc.c", ["-Dmpc_qp_solve=mpc_test_qp_solve"]),
-        (d / "se23_qp.c", []),
+        (d / "se23_mpc.c", [f"-D{solve}={solve.replace('mpc_', 'mpc_test_', 1)}"]),
+        (d / qp_src, []),
         (d / "se23_model.c", []),
         (out / "hook.c", []),
     ):

@@ -14,7 +14,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
-from conftest import ARM_FLAGS, STRICT_FLAGS, need_compiler
+from conftest import ARM_FLAGS, STRICT_FLAGS, folder_qp_source, folder_sources, need_compiler
 
 from se23gen import build, codegen
 from se23gen.cli import main
@@ -30,7 +30,6 @@ GENERATED = REPO / "generated"
 PACKAGED = ("mpc", "mpc-paper")
 STRICT = STRICT_FLAGS
 ARM = ARM_FLAGS
-SOURCES = ["se23_model.c", "se23_qp.c", "se23_mpc.c", "se23_lqr.c"]
 
 
 def base_config(name="t", **mpc_changes) -> codegen.CodegenConfig:
@@ -154,16 +153,21 @@ def test_hover_terminal_cost_is_the_dare_of_the_hover_model():
 def test_round_trip_writes_the_expected_files_with_banners_and_a_manifest(variants):
     cfg, d, _ = variants["mpc"]
     names = sorted(p.name for p in d.iterdir() if p.is_file())
-    assert names == sorted([*codegen.GENERATED_FILES, build.MANIFEST])
     manifest = json.loads((d / build.MANIFEST).read_text())
+    solver = manifest["qp_solver"]
+    assert solver == "riccati"  # the mpc config at N = 10: "auto" by the flop model
+    files = codegen.generated_files(solver)
+    assert names == sorted([*files, build.MANIFEST])
+    assert "se23_ocp.c" in files and "se23_qp.c" not in files
     assert manifest["config_sha256"] == cfg.sha256()
     assert manifest["config"] == json.loads(cfg.to_json())
     assert manifest["versions"]["casadi"] == ca.__version__
     assert set(manifest["versions"]) == {"se23gen", "casadi", "jinja2"}
-    assert set(manifest["templates"]) == set(codegen.TEMPLATE_FILES)
+    assert set(manifest["templates"]) == set(codegen.template_files(solver))
     assert "se23_kernels.j2" in manifest["templates"]  # the imported macro file too
+    assert "se23_ocp_riccati.c.j2" in manifest["templates"]  # and the included parts
     stamp = re.compile(r"\d{4}-\d{2}-\d{2}|\d{2}:\d{2}:\d{2}")
-    for name in codegen.GENERATED_FILES:
+    for name in files:
         text = (d / name).read_text()
         first = text.splitlines()[0]
         opener = "# " if name == "CMakeLists.txt" else "/* "  # the comment of the language
@@ -192,7 +196,8 @@ def test_every_exported_symbol_starts_with_the_config_prefix(variants, key):
     assert syms and all(s.startswith(f"{p}_") for s in syms), [
         s for s in syms if not s.startswith(f"{p}_")
     ]
-    want = {"mpc_step", "mpc_layout", "lqr_step", "qp_solve", "now_ns", "error", "stage_model"}
+    qp = "qp" if folder_qp_source(d) == "se23_qp.c" else "ocp"
+    want = {"mpc_step", "mpc_layout", "lqr_step", f"{qp}_solve", "now_ns", "error", "stage_model"}
     assert {f"{p}_{s}" for s in want} <= set(syms)
 
 
@@ -420,7 +425,8 @@ def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
 @pytest.mark.parametrize("real", ["double", "float"])
 def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real):
-    """templates/se23_qp.c.j2 (the QP solver's owner) under the same flags, n = 40, 24, 4.
+    """The QP solver of each folder (templates/se23_qp.c.j2 or the OCP solver's
+    templates/se23_ocp.c.j2) under the same flags.
 
     (The one compile-hygiene test of the QP solver: test_qp.py tests its numbers.)"""
     path = need_compiler(cc)
@@ -428,7 +434,13 @@ def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real)
     for d in _variant_dirs(variants, "zoh", "paper-n1"):
         work = _sources_in(tmp_path, d)
         jobs += [(work, [*STRICT, opt, f"-DSE23_REAL={real}"]) for opt in ("-O0", "-O2")]
-    _compile_all(path, jobs, ["se23_qp.c"], tmp_path)
+    by_source: dict = {}  # each folder's own solver: the condensed QP or the OCP's
+    for work, flags in jobs:
+        by_source.setdefault(folder_qp_source(work), []).append((work, flags))
+    assert set(by_source) == {"se23_qp.c", "se23_ocp.c"}  # both solvers are compiled
+    for src, js in by_source.items():
+        (tmp_path / src).mkdir()
+        _compile_all(path, js, [src], tmp_path / src)
 
 
 @pytest.mark.slow
@@ -438,7 +450,7 @@ def test_generated_c_cross_compiles_for_cortex_m4(tmp_path, name, files):
     path = need_compiler("arm-none-eabi-gcc")
     work = _sources_in(tmp_path, GENERATED / name)
     flags = [*STRICT, *ARM, "-DSE23_REAL=float", "-DSE23_STATIC_WORKSPACE", "-DSE23_NO_TIMER"]
-    sources = MINE if files == "mine" else ["se23_qp.c"]
+    sources = MINE if files == "mine" else [folder_qp_source(work)]
     for opt in ("-O0", "-O2", "-Os"):
         _compile(path, work, [*flags, opt], sources, tmp_path)
 
@@ -510,7 +522,7 @@ def test_static_workspace_build_runs(tmp_path):
             "-o",
             str(exe),
             "main.c",
-            *SOURCES,
+            *[f for f in folder_sources(work) if f != "se23_timer_posix.c"],
             "-lm",
         ],
         cwd=work,

@@ -12,14 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import STRICT_FLAGS, need_compiler
+from conftest import STRICT_FLAGS, folder_qp_source, folder_sources, need_compiler
 
 from se23gen import build, runtime
 from se23gen.build import GeneratedCodeError
 
 GENERATED = Path(__file__).resolve().parent.parent / "generated"
 PACKAGED = ("mpc", "mpc-paper")
-SOURCES = ["se23_model.c", "se23_qp.c", "se23_mpc.c", "se23_lqr.c", "se23_timer_posix.c"]
 
 
 def _copy(name: str, root: Path) -> Path:
@@ -74,9 +73,10 @@ def test_the_prefix_is_in_the_manifest_and_on_every_name_of_the_headers():
         pfx = name.replace("-", "_")
         assert _manifest(name)["prefix"] == pfx
         names = (GENERATED / name / "se23_names.h").read_text()
-        for sym in ("mpc_step", "mpc_layout", "mpc_workspace", "real", "qp_solve", "lqr_step"):
+        qp = "qp" if folder_qp_source(GENERATED / name) == "se23_qp.c" else "ocp"
+        for sym in ("mpc_step", "mpc_layout", "mpc_workspace", "real", f"{qp}_solve", "lqr_step"):
             assert f"#define se23_{sym} {pfx}_{sym}\n" in names
-        for mac in ("OK", "MPC_N", "MPC_NWINDOW", "QP_N", "LQR_NSTAGE", "MPC_SPEED_MAX"):
+        for mac in ("OK", "MPC_N", "MPC_NWINDOW", f"{qp.upper()}_N", "LQR_NSTAGE", "MPC_SPEED_MAX"):
             assert f"#define SE23_{mac} {pfx.upper()}_{mac}\n" in names
         unnames = (GENERATED / name / "se23_unnames.h").read_text()
         defined = [ln.split()[1] for ln in names.splitlines() if ln.startswith("#define ")]
@@ -85,7 +85,8 @@ def test_the_prefix_is_in_the_manifest_and_on_every_name_of_the_headers():
 
 def test_every_header_has_extern_c():
     for name in PACKAGED:
-        for h in ("se23_types.h", "se23_qp.h", "se23_mpc.h", "se23_lqr.h", "se23_model.h"):
+        qp_h = folder_qp_source(GENERATED / name).replace(".c", ".h")
+        for h in ("se23_types.h", qp_h, "se23_mpc.h", "se23_lqr.h", "se23_model.h"):
             text = (GENERATED / name / h).read_text()
             assert 'extern "C" {' in text and '} /* extern "C" */' in text, (name, h)
 
@@ -224,7 +225,7 @@ def test_a_cpp_caller_links_the_c_of_both_configs(tmp_path):
     objs = []
     for name in PACKAGED:
         d = _copy(name, gen)
-        for src in SOURCES:
+        for src in folder_sources(d):
             obj = tmp_path / f"{name}-{src}.o"
             _run([cc, *STRICT_FLAGS, "-O2", "-c", d / src, "-o", obj])
             objs.append(obj)

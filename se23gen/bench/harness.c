@@ -44,11 +44,19 @@ int main(int argc, char** argv) {
   P(mpc_workspace)* ws;
   P(mpc_info) info;
   if (argc == 2 && strcmp(argv[1], "--sizes") == 0) {
+#if PU(MPC_RICCATI)
+#define QP_SOLVER "riccati"
+#define QP_WORKSPACE P(ocp_workspace)
+#else
+#define QP_SOLVER "condensed"
+#define QP_WORKSPACE P(qp_workspace)
+#endif
     printf("{\"N\": %d, \"NX\": %d, \"NV\": %d, \"NWINDOW\": %d, \"qp_workspace_bytes\": %lu, "
-           "\"mpc_workspace_bytes\": %lu, \"real_bytes\": %lu, \"qp_max_iter\": %d}\n",
+           "\"mpc_workspace_bytes\": %lu, \"real_bytes\": %lu, \"qp_max_iter\": %d, "
+           "\"qp_solver\": \"%s\"}\n",
            PU(MPC_N), PU(MPC_NX), PU(MPC_NV), PU(MPC_NWINDOW),
-           (unsigned long)sizeof(P(qp_workspace)), (unsigned long)sizeof(P(mpc_workspace)),
-           (unsigned long)sizeof(P(real)), PU(MPC_QP_MAX_ITER));
+           (unsigned long)sizeof(QP_WORKSPACE), (unsigned long)sizeof(P(mpc_workspace)),
+           (unsigned long)sizeof(P(real)), PU(MPC_QP_MAX_ITER), QP_SOLVER);
     return 0;
   }
   if (argc != 4) {

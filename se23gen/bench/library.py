@@ -34,7 +34,7 @@ def _cache_current(cfg, out: Path) -> bool:
         return False
     tdir = codegen.template_dir()
     tmpl = m.get("templates") or {}
-    if set(tmpl) != set(codegen.TEMPLATE_FILES):
+    if set(tmpl) != set(codegen.template_files(m.get("qp_solver", "condensed"))):
         return False
     return all(build.sha256_file(tdir / t) == d for t, d in tmpl.items())
 
@@ -54,11 +54,25 @@ def library_dir(config: str, N: int, work: Path) -> tuple[Path, object, str]:
         cfg = base
     else:
         cfg = dataclasses.replace(base, name=f"{config}-n{N}", mpc=base.mpc.replace(horizon=N))
+    out, origin = generated_dir(cfg, work)
+    return out, cfg, (f"{origin}; {note}" if note else origin)
+
+
+def with_solver(cfg, solver: str):
+    """``cfg`` with ``[qp] solver`` set (its name says so: the bench's cache key)."""
+    qp = dataclasses.replace(cfg.qp, solver=solver)
+    return dataclasses.replace(cfg, name=f"{cfg.name}-{solver}", qp=qp)
+
+
+def generated_dir(cfg, work: Path) -> tuple[Path, str]:
+    """(directory, origin) of a fresh generation of ``cfg`` under ``work/gen/``, cached."""
+    from se23gen import build, codegen
+
     out = Path(work) / "gen" / cfg.name
     if _cache_current(cfg, out):
         build.ensure_built(out)
     else:
-        log(f"generating {cfg.name} (N = {N}) into {out}")
+        log(f"generating {cfg.name} (N = {cfg.mpc.horizon}) into {out}")
         codegen.generate(cfg, out)
     origin = str(out.relative_to(ROOT)) if out.is_relative_to(ROOT) else str(out)
-    return out, cfg, (f"{origin}; {note}" if note else origin)
+    return out, origin

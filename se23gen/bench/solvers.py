@@ -368,7 +368,16 @@ class QPRow:
 
 
 def _generated(ctx: SolverContext, q: QPSet) -> GeneratedQP:
-    return GeneratedQP(ctx.lib_dir, ctx.sizes["qp_workspace_bytes"], q.n, ctx.sizes["qp_max_iter"])
+    """The generated condensed box-QP solver on the condensed QPs: the step's own library,
+    or, when the step uses the Riccati solver, the same config generated condensed."""
+    lib_dir, sizes = ctx.lib_dir, ctx.sizes
+    if sizes.get("qp_solver") == "riccati":
+        from se23gen.bench.library import generated_dir, with_solver
+        from se23gen.bench.steps import checked_harness
+
+        lib_dir, _ = generated_dir(with_solver(ctx.cfg, "condensed"), ctx.work)
+        _, sizes = checked_harness(lib_dir, sizes["N"], ctx.work, f"{ctx.cfg.name}-condensed")
+    return GeneratedQP(lib_dir, sizes["qp_workspace_bytes"], q.n, sizes["qp_max_iter"])
 
 
 #: The QP-level rows, in table order (they run in this order too).

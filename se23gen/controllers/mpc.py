@@ -254,6 +254,46 @@ QP_SOLVERS = ("clarabel", "riccati")
 _OCP_STATUS = {0: Status.OK, 1: Status.MAX_ITER, 3: Status.SOLVER_FAILED, 4: Status.INFEASIBLE}
 
 
+def _state_bounds(rows, config: MPCConfig, solver: str) -> tuple:
+    """The validated :class:`~se23gen.codegen_config.StateBound` rows of an SE23MPC."""
+    from se23gen.codegen_config import QPSettings
+
+    rows = QPSettings(solver="riccati", state_bounds=tuple(rows)).state_bounds
+    if rows and solver != "riccati":
+        raise ConfigError("SE23MPC.state_bounds", "empty unless solver = 'riccati'", rows)
+    for r in rows:
+        if r.index >= config.nx:
+            raise ConfigError(
+                "SE23MPC.state_bounds", "components of the error state (int_* needs integral)", r
+            )
+    return rows
+
+
+def _state_rows(rows, N: int, nx: int) -> dict:
+    """The OCP rows of state bounds (the generated step's, se23_mpc_ocp_constants): row j
+    of stage k is xi_k[index_j], imposed at stages 1 .. N (stage 0 is measured)."""
+    if not rows:
+        return {}
+    nc = len(rows)
+    C = np.zeros((N, nc, nx))
+    CN = np.zeros((nc, nx))
+    for j, r in enumerate(rows):
+        C[:, j, r.index] = 1.0
+        CN[j, r.index] = 1.0
+    lo = np.array([-np.inf if r.lower is None else r.lower for r in rows])
+    hi = np.array([np.inf if r.upper is None else r.upper for r in rows])
+    soft = np.array([r.soft for r in rows])
+    z = np.where(soft, [r.l1 for r in rows], 0.0)
+    Z = np.where(soft, [r.l2 for r in rows], 1.0)
+    lc, uc = np.tile(lo, (N, 1)), np.tile(hi, (N, 1))
+    lc[0], uc[0] = -np.inf, np.inf
+    return {
+        "C": C, "D": np.zeros((N, nc, 4)), "lc": lc, "uc": uc, "soft": np.tile(soft, (N, 1)),
+        "z": np.tile(z, (N, 1)), "Z": np.tile(Z, (N, 1)),
+        "CN": CN, "lcN": lo, "ucN": hi, "softN": soft, "zN": z, "ZN": Z,
+    }  # fmt: skip
+
+
 def _status_of(res: BoxQPResult) -> Status:
     """The step's status from the QP's: OK (solved or KKT-certified), MAX_ITER (Clarabel
     stopped at its cap, U its last iterate), INFEASIBLE, else SOLVER_FAILED."""
@@ -301,6 +341,9 @@ class SE23MPC:
     :mod:`se23gen.ocp_qp`, warm-started from the shifted working set: the solver
     the long-horizon and state-constrained MPC will use; its statuses map to the
     step's, its ``last_result`` is a :class:`BoxQPResult` with ``status`` "ocp:K").
+    ``state_bounds`` ("riccati" only): :class:`~se23gen.codegen_config.StateBound`
+    rows (or their tables) on the predicted error xi_1 .. xi_N, the generated
+    step's ``[[qp.state_bounds]]``.
 
     Attributes after a step: ``saturated`` (a bound on du_0 is active, i.e.
     the applied input sits at a vehicle limit), ``last_qp`` (H, g, lb, ub, xi0,
@@ -316,9 +359,11 @@ class SE23MPC:
         name: str = "mpc",
         limits: InputLimits | None = None,
         solver: str = "clarabel",
+        state_bounds=(),
     ) -> None:
         self.config = default_config() if config is None else config
         self.solver = validate.one_of("SE23MPC.solver", solver, QP_SOLVERS)
+        self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
         if not isinstance(self.config, MPCConfig):
             raise ConfigError("SE23MPC.config", "an MPCConfig", config)
         self.params = QuadrotorParams() if params is None else params
@@ -469,6 +514,7 @@ class SE23MPC:
             A=As[:N], B=Bs[:N], x0=x0, Q=2.0 * self.Q, R=2.0 * self.R,
             P=2.0 * (self.Q if P is None else P),
             lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
+            **_state_rows(self.state_bounds, N, self.nx),
         )  # fmt: skip
         ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, 0)
         r = ocp_qp.solve(qp, ws)

@@ -1,0 +1,230 @@
+"""The generated step on the stage-wise Riccati solver ([qp] solver = "riccati"): the config
+and its validation, the flop model's choice, the step against the condensed step and the
+Python MPC, and the state bounds ([[qp.state_bounds]]) against the Python twin."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from se23gen import codegen, ocp_codegen, reference, runtime
+from se23gen.codegen_config import QPSettings, StateBound, config_from_dict
+from se23gen.controllers.base import Status
+from se23gen.controllers.mpc import SE23MPC
+from se23gen.exceptions import ConfigError
+from se23gen.lie import so3_exp
+from se23gen.model import QuadrotorParams
+
+PARAMS = QuadrotorParams()
+SPAN = np.array([PARAMS.thrust_max - PARAMS.thrust_min, *(2 * np.array(PARAMS.rate_max))])
+LO = np.array([PARAMS.thrust_min, *(-np.array(PARAMS.rate_max))])
+HI = np.array([PARAMS.thrust_max, *PARAMS.rate_max])
+
+
+def _config(name: str, N: int, solver: str, rows=()) -> codegen.CodegenConfig:
+    base = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
+    qp = QPSettings(max_iter=500, solver=solver, state_bounds=tuple(rows))
+    return dataclasses.replace(base, name=name, mpc=base.mpc.replace(horizon=N), qp=qp)
+
+
+def _perturbed(rng, stage, scale):
+    x = np.zeros(18)
+    x[0:3] = stage[0:3] + rng.normal(0, scale, 3)
+    x[3:6] = stage[3:6] + rng.normal(0, 2 * scale, 3)
+    x[6:15] = (stage[6:15].reshape(3, 3) @ so3_exp(rng.normal(0, scale, 3))).reshape(9)
+    x[15:18] = stage[16:19]
+    return x
+
+
+@pytest.fixture(scope="module")
+def libs(tmp_path_factory):
+    """C controllers generated into a temporary directory, by key."""
+    root = tmp_path_factory.mktemp("riccati")
+    out = {}
+    rows = [
+        StateBound("p_x", -0.05, 0.05), StateBound("p_y", -0.05, 0.05),
+        StateBound("p_z", -0.05, 0.05), StateBound("v_z", None, 0.2, soft=False),
+    ]  # fmt: skip
+    for key, N, solver, r in (
+        ("n10-condensed", 10, "condensed", ()),
+        ("n40-riccati", 40, "riccati", ()),
+        ("n40-condensed", 40, "condensed", ()),
+        ("n20-rows", 20, "auto", rows),
+    ):
+        cfg = _config(f"t-{key}", N, solver, r)
+        m = codegen.generate(cfg, root / cfg.name)
+        out[key] = (runtime.CMPC(directory=root / cfg.name, params=PARAMS, dt=0.002), cfg, m)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Config and choice
+# --------------------------------------------------------------------------------------
+
+
+def test_qp_settings_validate_the_solver_and_the_state_bounds():
+    with pytest.raises(ConfigError, match=r"qp.solver = 'dense' is invalid: allowed 'auto'"):
+        QPSettings(solver="dense")
+    with pytest.raises(ConfigError, match=r"qp.state_bounds\[0\].state = 'p_w'"):
+        QPSettings(state_bounds=({"state": "p_w", "upper": 1.0},))
+    with pytest.raises(ConfigError, match=r"qp.state_bounds\[0\].lower / upper"):
+        QPSettings(state_bounds=({"state": "p_x"},))
+    with pytest.raises(
+        ConfigError, match=r"qp.state_bounds\[0\].upper = 0.5 is invalid: allowed > lower"
+    ):
+        QPSettings(state_bounds=({"state": "p_x", "lower": 1.0, "upper": 0.5},))
+    with pytest.raises(ConfigError, match=r"qp.state_bounds\[1\].l2 = 0.0"):
+        QPSettings(
+            state_bounds=({"state": "p_x", "upper": 1}, {"state": "v_x", "upper": 1, "l2": 0.0})
+        )
+    with pytest.raises(ConfigError, match=r"qp.state_bounds\[0\].upperr"):
+        QPSettings(state_bounds=({"state": "p_x", "upperr": 1.0},))
+    with pytest.raises(ConfigError, match=r"qp.solver = 'condensed'.*state_bounds"):
+        QPSettings(solver="condensed", state_bounds=({"state": "p_x", "upper": 1.0},))
+    with pytest.raises(ConfigError, match=r"lower = inf is invalid"):
+        QPSettings(state_bounds=({"state": "p_x", "lower": float("inf")},))
+    # a TOML config names the file and the field
+    data = {"name": "x", "mpc": {"terminal": "none"}, "qp": {"state_bounds": [{"state": 3}]}}
+    with pytest.raises(ConfigError, match=r"cfg: qp.state_bounds\[0\].state = 3"):
+        config_from_dict(data, source="cfg")
+
+
+def test_integral_bounds_need_the_integral_state(tmp_path):
+    cfg = dataclasses.replace(
+        _config("t-noint", 10, "auto", [StateBound("int_x", upper=1.0)]),
+    )
+    cfg = dataclasses.replace(
+        cfg, mpc=dataclasses.replace(cfg.mpc, integral=False, Q=cfg.mpc.Q[:9])
+    )
+    with pytest.raises(ConfigError, match=r"qp.state_bounds: int_x"):
+        codegen.generate(cfg, tmp_path / "x", compile=False)
+
+
+def test_auto_picks_by_the_flop_model():
+    st = ocp_codegen.euler_structure(12, {"a_pv": 0.002, "b_w": 0.002, "b_f": 0.002,
+                                          "a_iv": 0.002, "a_ip": 0.002})  # fmt: skip
+    for N in (1, 2, 5, 10, 20, 50, 100):
+        cheaper = (
+            "riccati"
+            if ocp_codegen.flops_riccati(st, N)["total"]
+            < ocp_codegen.flops_condensed(st, N)["total"]
+            else "condensed"
+        )
+        assert ocp_codegen.choose_solver("auto", st, N) == cheaper
+        assert ocp_codegen.choose_solver("auto", st, N, n_rows=1) == "riccati"
+        assert ocp_codegen.choose_solver("condensed", st, N) == "condensed"
+    # the condensed cost grows like N^3, the Riccati one like N
+    assert ocp_codegen.choose_solver("auto", st, 1) == "condensed"
+    assert ocp_codegen.choose_solver("auto", st, 100) == "riccati"
+    r = [ocp_codegen.flops_riccati(st, N)["total"] for N in (50, 100)]
+    assert r[1] == 2 * r[0]
+    c = [ocp_codegen.flops_condensed(st, N)["total"] for N in (50, 100)]
+    assert c[1] > 6 * c[0]
+
+
+def test_the_manifest_and_the_folder_name_the_solver(libs):
+    for key, (_, _, m) in libs.items():
+        want = "condensed" if key.endswith("condensed") else "riccati"
+        assert m["qp_solver"] == want
+        qp_c = "se23_qp.c" if want == "condensed" else "se23_ocp.c"
+        assert qp_c in m["build"]["sources"] and qp_c in m["files"]
+        other = "se23_ocp.c" if want == "condensed" else "se23_qp.c"
+        assert other not in m["files"]
+
+
+# --------------------------------------------------------------------------------------
+# The step
+# --------------------------------------------------------------------------------------
+
+
+def _compare(cs, py, rng, trials, refs):
+    """Max |u_i - u_py| / span over trials of 3 warm steps each; the statuses agree."""
+    worst = np.zeros(len(cs))
+    saturated = 0
+    for trial in range(trials):
+        ref = refs[trial % len(refs)]
+        t = float(rng.uniform(0, 20))
+        W = ref.window(t, py.n_stages, py.window_step)
+        x = _perturbed(rng, W[0], (0.02, 0.2, 1.0)[trial % 3])
+        for c in (*cs, py):
+            c.reset()
+        for k in range(3):
+            up, ip = py.step(t + 0.002 * k, x, W)
+            for i, c in enumerate(cs):
+                uc, ic = c.step(t + 0.002 * k, x, W)
+                assert ic.status == ip.status, (trial, k, ic, ip)
+                assert np.all(np.isfinite(uc)) and np.all(uc >= LO - 1e-12)
+                assert np.all(uc <= HI + 1e-12)
+                worst[i] = max(worst[i], float(np.max(np.abs(uc - up) / SPAN)))
+            saturated += bool(py.saturated)
+    return worst, saturated
+
+
+def test_the_riccati_step_equals_the_condensed_step_and_the_python_mpc(libs):
+    """Packaged mpc (N = 10, "auto" = riccati) and N = 40, against the same config on the
+    condensed solver and the tight Python reference; bounds active in a third of the steps."""
+    packaged = runtime.CMPC("mpc", params=PARAMS, dt=0.002)
+    assert packaged.manifest["qp_solver"] == "riccati"
+    refs = [reference.circle(params=PARAMS), reference.lemniscate(params=PARAMS)]
+    rng = np.random.default_rng(12)
+    for N, cs in ((10, [packaged, libs["n10-condensed"][0]]),
+                  (40, [libs["n40-riccati"][0], libs["n40-condensed"][0]])):  # fmt: skip
+        cfg = libs["n40-riccati"][1] if N == 40 else libs["n10-condensed"][1]
+        py = SE23MPC(cfg.mpc.replace(tight=True), PARAMS, 0.002)
+        worst, saturated = _compare(cs, py, rng, 30, refs)
+        assert saturated >= 10, saturated
+        assert np.all(worst <= 1e-9), (N, worst)
+        # the Riccati step's condensed QP (get_qp condenses on demand) is the condensed one's
+        qr, qc = cs[0].last_qp(), cs[1].last_qp()
+        for key in ("H", "g", "lb", "ub", "xi0"):
+            np.testing.assert_allclose(
+                qr[key], qc[key], rtol=1e-12, atol=1e-12 * np.abs(qc[key]).max()
+            )
+    packaged.close()
+
+
+def test_state_bounds_in_the_c_step_equal_the_python_twin(libs):
+    """A soft 5 cm tube on the position error and a hard bound on the vertical speed error:
+    the C step and SE23MPC(solver="riccati", state_bounds=...) agree, rows active."""
+    c, cfg, _ = libs["n20-rows"]
+    py = SE23MPC(cfg.mpc, PARAMS, 0.002, solver="riccati", state_bounds=cfg.qp.state_bounds)
+    py_free = SE23MPC(cfg.mpc, PARAMS, 0.002, solver="riccati")
+    rng = np.random.default_rng(7)
+    refs = [reference.circle(params=PARAMS)]
+    worst, _ = _compare([c], py, rng, 24, refs)
+    assert worst[0] <= 1e-8, worst
+    # the rows change the answer: the tube binds on these errors
+    changed = 0
+    for _trial in range(12):
+        t = float(rng.uniform(0, 20))
+        W = refs[0].window(t, py.n_stages, py.window_step)
+        x = _perturbed(rng, W[0], 0.2)
+        py.reset()
+        py_free.reset()
+        u1, i1 = py.step(t, x, W)
+        u2, _ = py_free.step(t, x, W)
+        if i1.status == Status.OK and np.max(np.abs(u1 - u2) / SPAN) > 1e-6:
+            changed += 1
+    assert changed >= 6, changed
+
+
+def test_hard_state_bounds_that_cannot_be_met_are_infeasible_then_recover(libs):
+    """A vertical speed error far beyond the hard bound's reach in one stage: the step says
+    INFEASIBLE, flies a finite input within the limits, and recovers once the error is sane."""
+    c, cfg, _ = libs["n20-rows"]
+    ref = reference.circle(params=PARAMS)
+    W = ref.window(1.0, c.n_stages, c.window_step)
+    x = _perturbed(np.random.default_rng(3), W[0], 0.0)
+    c.reset()
+    u0, i0 = c.step(1.0, x, W)
+    assert i0.status == Status.OK
+    bad = x.copy()
+    bad[5] -= 3.0  # 3 m/s downward: xi_v_z cannot fall below 0.2 m/s in one step
+    u, info = c.step(1.002, bad, W)
+    assert info.status == Status.INFEASIBLE
+    assert c.last_info["qp_status"] == 4
+    assert np.all(np.isfinite(u)) and np.all(u >= LO - 1e-12) and np.all(u <= HI + 1e-12)
+    u2, i2 = c.step(1.004, x, W)
+    assert i2.status == Status.OK
