@@ -219,7 +219,8 @@ def callgrind(exe: Path, data: Path, mode: str, funcs) -> dict:
 
 def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
     cfg = default_config().replace(horizon=N)
-    cgc = codegen.CodegenConfig(name=f"mpc-n{N}", mpc=cfg, qp=codegen.QPSettings(max_iter=10000))
+    qp = codegen.QPSettings(max_iter=10000, solver="condensed")  # the condensed path's C
+    cgc = codegen.CodegenConfig(name=f"mpc-n{N}", mpc=cfg, qp=qp)
     gen = work / f"mpc-n{N}"
     codegen.generate(cgc, gen, compile=False)
     _, derived = codegen.model_functions(cgc)

@@ -71,7 +71,7 @@ def _assert_kkt(qp, res, tol=KKT):
 
 
 @pytest.mark.slow
-def test_500_random_problems_match_the_tight_reference_and_certify():
+def test_1000_random_problems_match_the_tight_reference_and_certify():
     """Random stage-wise problems (time-varying A, B, affine b, PSD Q with zero
     eigenvalues, linear terms, box, stage and terminal rows hard and soft, one-
     and two-sided, a few equalities and fixed inputs), cold starts."""
@@ -79,7 +79,7 @@ def test_500_random_problems_match_the_tight_reference_and_certify():
     worst = 0.0
     n_box = n_E = n_pen = n_ref = 0
     iters = []
-    for _ in range(500):
+    for _ in range(1000):
         qp = _small(rng)
         res = oq.solve(qp)
         assert res.status == oq.OK
@@ -97,10 +97,10 @@ def test_500_random_problems_match_the_tight_reference_and_certify():
         n_E += bool(res.ws.E)
         n_pen += bool(np.any(np.abs(res.ws.cstate) == 2))
         iters.append(res.iterations)
-    assert n_ref >= 480
+    assert n_ref >= 960
     assert worst <= ACC
     # every part of the working set is exercised
-    assert n_box >= 200 and n_E >= 150 and n_pen >= 40, (n_box, n_E, n_pen)
+    assert n_box >= 400 and n_E >= 300 and n_pen >= 80, (n_box, n_E, n_pen)
     assert max(iters) >= 10 and np.mean(np.array(iters) == 0) >= 0.05
 
 
