@@ -220,7 +220,8 @@ def callgrind(exe: Path, data: Path, mode: str, funcs) -> dict:
 def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
     cfg = default_config().replace(horizon=N)
     qp = codegen.QPSettings(max_iter=10000, solver="condensed")  # the condensed path's C
-    cgc = codegen.CodegenConfig(name=f"mpc-n{N}", mpc=cfg, qp=qp)
+    # prefix se23: the driver spells the MPC's names se23_* like the standalone OCP's
+    cgc = codegen.CodegenConfig(name="se23", mpc=cfg, qp=qp)
     gen = work / f"mpc-n{N}"
     codegen.generate(cgc, gen, compile=False)
     _, derived = codegen.model_functions(cgc)
