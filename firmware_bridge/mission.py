@@ -156,7 +156,7 @@ class Mission:
                 t3,
                 track_ref,
                 track_ctrl,
-                WindowSampler(track_ref, track_ctrl.n_stages, track_ctrl.window_step),
+                WindowSampler.of(track_ref, track_ctrl),
             ),
             self._pid_phase("land", t3, t3 + T_land + LAND_SETTLE_S, ld_ref),
         ]
@@ -244,7 +244,7 @@ def _step_time_p90(ctrl, ref, x, period: float) -> float:
     warm up); the controller is reset afterwards."""
     from se23gen.sim.runner import WindowSampler
 
-    smp = WindowSampler(ref, ctrl.n_stages, ctrl.window_step)
+    smp = WindowSampler.of(ref, ctrl)
     times = []
     for k in range(60):
         w = smp(k * period)

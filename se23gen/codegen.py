@@ -286,8 +286,27 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     s = ca.SX.sym("stage", STAGE_SIZE)
     D = common.model_drag_matrix(params, mc.model_drag)
     Ad, Bd = fn(s, params.mass, ca.DM(D))
-    derived: dict = {}
-    if mc.discretization == "euler":
+    derived: dict = {"grid": not mc.uniform}
+    if not mc.uniform:
+        # a non-uniform grid: h is the stage function's second input, and the entries
+        # that depend on it (the Euler constants too) vary per stage: the OCP structure
+        # is read off the symbolic model (ZERO / CONST / VAR), Av and Bv its outputs
+        from se23gen import ocp_codegen
+
+        h = ca.SX.sym("h")
+        Ad, Bd = common.stage_model_expr(
+            s, params.mass, ca.DM(D), mc.integral, mc.c1, h, mc.discretization
+        )
+        st = ocp_codegen.structure_of(f"grid-{mc.discretization}", Ad, Bd, [s, h])
+        Av, Bv = ocp_codegen.varying_entries(st, Ad, Bd)
+        f_stage = ca.Function(f"{pfx}_stage_model", [s, h], [Av, Bv], ["stage", "h"], ["Av", "Bv"])
+        derived["structure"] = st
+        derived["n_av"], derived["n_bv"] = st.nav, st.nbv
+        derived["n_model"] = st.nav + st.nbv
+        derived["steps"] = [float(x) for x in mc.grid]
+        derived["offsets"] = [float(x) for x in mc.offsets]
+        derived["cost_scale"] = [float(x) for x in mc.cost_scale]
+    elif mc.discretization == "euler":
         derived.update(_euler_structure(Ad, Bd, s, nx))
         blocks = ca.vertcat(
             _rowmajor(Ad[3:6, 0:3]), _rowmajor(Ad[3:6, 3:6]), _rowmajor(Ad[6:9, 6:9])
@@ -437,6 +456,8 @@ def qp_structure(cfg: CodegenConfig, derived: dict):
     """The sparsity structure of the stage model A_k, B_k the OCP solver is generated for."""
     from se23gen import ocp_codegen
 
+    if derived.get("grid"):
+        return derived["structure"]
     if cfg.mpc.discretization == "euler":
         return ocp_codegen.euler_structure(cfg.nx, derived)
     return ocp_codegen.dense_structure(cfg.nx, _NU)
@@ -465,7 +486,7 @@ def _ocp_sources(cfg: CodegenConfig, derived: dict, tdir: Path, header: str) -> 
     n_rows = len(cfg.qp.state_bounds)
     return ocp_codegen.render(
         qp_structure(cfg, derived), cfg.mpc.horizon, n_rows, n_rows, prefix=cfg.prefix,
-        banner=header, tv_cost=False, embedded=True, templates=tdir,
+        banner=header, tv_cost=bool(derived.get("grid")), embedded=True, templates=tdir,
     )  # fmt: skip
 
 
@@ -509,7 +530,7 @@ def context_of(cfg: CodegenConfig, derived: dict) -> dict:
         "n_state": 15,
         "n_window": (N + 1) * STAGE_SIZE,
         "integral": mc.integral,
-        "euler": mc.discretization == "euler",
+        "euler": mc.discretization == "euler" and mc.uniform,  # the baked-constant kernels
         "config_sha256": cfg.sha256(),
         "hover_thrust": params.hover_thrust,
         **derived,
@@ -529,6 +550,13 @@ def resolved_solver(cfg: CodegenConfig, derived: dict) -> str:
     from se23gen import ocp_codegen
 
     st = qp_structure(cfg, derived)
+    if derived.get("grid"):
+        if cfg.qp.solver == "condensed":
+            raise ConfigError(
+                "qp.solver", "'riccati' or 'auto' with mpc.steps (a non-uniform grid)",
+                cfg.qp.solver, "the condensed step's kernels assume one step h",
+            )  # fmt: skip
+        return "riccati"
     return ocp_codegen.choose_solver(cfg.qp.solver, st, cfg.mpc.horizon, len(cfg.qp.state_bounds))
 
 

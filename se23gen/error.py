@@ -175,9 +175,11 @@ def discretize(A, B, h: float, method: str = "euler"):
     """(A_d, B_d) for step h: ``euler`` (A_d = I + h A, B_d = h B, the paper's) or ``zoh``.
 
     Works on numpy arrays or CasADi matrices; ``zoh`` is exact for piecewise
-    constant du: [[A_d, B_d], [0, I]] = exp(h [[A, B], [0, 0]]).
+    constant du: [[A_d, B_d], [0, I]] = exp(h [[A, B], [0, 0]]).  h may be a CasADi
+    symbol (a generated step's per-stage h on a non-uniform grid).
     """
-    validate.positive("discretize.h", h, allowed="a finite step > 0 s")
+    if not isinstance(h, ca.SX):
+        validate.positive("discretize.h", h, allowed="a finite step > 0 s")
     o = _o(A, B)
     n, m = A.shape[0], B.shape[1]
     if method == "euler":

@@ -37,6 +37,8 @@ from se23gen.exceptions import ConfigError, Se23genError
 __all__ = [
     "Structure",
     "choose_solver",
+    "structure_of",
+    "varying_entries",
     "dense_structure",
     "flops_condensed",
     "flops_riccati",
@@ -161,6 +163,49 @@ def dense_structure(nx: int, nu: int) -> Structure:
         np.zeros((nx, nu)),
         np.arange(nx * nu).reshape(nx, nu),
     )
+
+
+def structure_of(name: str, Ad, Bd, symbols) -> Structure:
+    """The structure of symbolic stage matrices (CasADi SX): an entry is ZERO when it is
+    structurally zero, CONST when it depends on none of ``symbols`` (its value baked),
+    VAR otherwise; the varying entries are numbered row-major, A's then B's (the order
+    of the stage function's ``Av``, ``Bv`` outputs: :func:`varying_entries`)."""
+    import casadi as ca
+
+    kinds, vals, idxs = [], [], []
+    for M in (Ad, Bd):
+        n, m = M.shape
+        kind = np.zeros((n, m), np.int8)
+        val = np.zeros((n, m))
+        idx = np.full((n, m), -1)
+        nv = 0
+        for i in range(n):
+            for j in range(m):
+                e = M[i, j]
+                if e.is_zero():
+                    continue
+                if any(ca.depends_on(e, sym) for sym in symbols):
+                    kind[i, j], idx[i, j] = VAR, nv
+                    nv += 1
+                    continue
+                v = float(ca.evalf(e))
+                if v != 0.0:
+                    kind[i, j], val[i, j] = CONST, v
+        kinds.append(kind)
+        vals.append(val)
+        idxs.append(idx)
+    return _structure(name, kinds[0], vals[0], idxs[0], kinds[1], vals[1], idxs[1])
+
+
+def varying_entries(st: Structure, Ad, Bd):
+    """(Av, Bv): the VAR entries of symbolic Ad, Bd in the structure's index order."""
+    import casadi as ca
+
+    out = []
+    for M, kind, idx in ((Ad, st.A_kind, st.A_idx), (Bd, st.B_kind, st.B_idx)):
+        order = sorted((int(idx[i, j]), i, j) for i, j in zip(*np.nonzero(kind == VAR)))
+        out.append(ca.vertcat(*[M[i, j] for _, i, j in order]) if order else ca.SX(0, 1))
+    return out[0], out[1]
 
 
 def euler_structure(nx: int, consts: dict) -> Structure:

@@ -261,6 +261,7 @@ def _declare(lib: GeneratedLibrary, qp_solver: str = "condensed") -> None:
         "mpc_get_integral": (ci, [vp, P]),
         "mpc_condense": (ci, [vp, P, P, P, P]),
         "mpc_config_sha256": (ctypes.c_char_p, []),
+        "mpc_get_offsets": (None, [P]),
         "lqr_create": (vp, [P, ci, ci, cd, cd, cd, cd]),
         "lqr_free": (None, [vp]),
         "lqr_reset": (None, [vp]),
@@ -433,6 +434,12 @@ class CMPC(_CWorkspace):
         self.nv = 4 * self.N
         self.n_stages = self.N + 1
         self.window_step = float(mc["step"])
+        #: the window's stage times after stage 0 on a non-uniform grid (mpc.steps), else None
+        self.window_offsets = (
+            None
+            if mc.get("steps") is None
+            else np.concatenate([[0.0], np.cumsum(np.asarray(mc["steps"], dtype=float))])
+        )
         self.params = QuadrotorParams(**cfg["params"])
         _check_params(f"CMPC({self.name!r}).params", params, cfg["params"])
         if dt is not None:

@@ -4,6 +4,7 @@ compile hygiene, and the structured C condensing against the dense Python formul
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import json
 import os
 import re
@@ -56,7 +57,20 @@ VARIANTS = {
     "paper-n20": lambda: paper_base("v-paper-n20", horizon=20),
     "zoh": lambda: base_config("v-zoh", discretization="zoh", horizon=6),
     "drag": lambda: base_config("v-drag", model_drag=True, horizon=4),
+    # a non-uniform grid (mpc.steps: the OCP solver, per-stage weights) with state bounds
+    "grid": lambda: grid_config("v-grid", "euler"),
+    "grid-zoh": lambda: grid_config("v-grid-zoh", "zoh"),
 }
+
+
+def grid_config(name, discretization) -> codegen.CodegenConfig:
+    cfg = base_config(name, horizon=5, steps=(0.002, 0.002, 0.01, 0.05, 0.05),
+                      discretization=discretization)  # fmt: skip
+    rows = (
+        {"state": "p_z", "lower": -0.3, "upper": 0.3},
+        {"state": "v_x", "upper": 1.0, "soft": False},
+    )
+    return dataclasses.replace(cfg, qp=codegen.QPSettings(state_bounds=rows))
 
 
 @pytest.fixture(scope="session")
@@ -413,7 +427,7 @@ def _variant_dirs(variants, *keys):
 def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
     path = need_compiler(cc)
     jobs = []
-    for d in _variant_dirs(variants, "zoh"):
+    for d in _variant_dirs(variants, "zoh", "grid", "grid-zoh"):
         work = _sources_in(tmp_path, d)
         flags = [*STRICT, f"-DSE23_REAL={real}"]
         static = ["-DSE23_STATIC_WORKSPACE", "-DSE23_NO_TIMER"]
@@ -431,7 +445,7 @@ def test_generated_qp_solver_compiles_warning_free(tmp_path, variants, cc, real)
     (The one compile-hygiene test of the QP solver: test_qp.py tests its numbers.)"""
     path = need_compiler(cc)
     jobs = []
-    for d in _variant_dirs(variants, "zoh", "paper-n1"):
+    for d in _variant_dirs(variants, "zoh", "paper-n1", "grid"):
         work = _sources_in(tmp_path, d)
         jobs += [(work, [*STRICT, opt, f"-DSE23_REAL={real}"]) for opt in ("-O0", "-O2")]
     by_source: dict = {}  # each folder's own solver: the condensed QP or the OCP's

@@ -228,3 +228,94 @@ def test_hard_state_bounds_that_cannot_be_met_are_infeasible_then_recover(libs):
     assert np.all(np.isfinite(u)) and np.all(u >= LO - 1e-12) and np.all(u <= HI + 1e-12)
     u2, i2 = c.step(1.004, x, W)
     assert i2.status == Status.OK
+
+
+# --------------------------------------------------------------------------------------
+# A non-uniform prediction grid (mpc.steps)
+# --------------------------------------------------------------------------------------
+
+GRID = tuple([0.002] * 10 + [0.05] * 20)  # 20 ms fine, then 1 s of preview in all
+
+
+def test_the_grid_is_validated_and_needs_the_riccati_solver(tmp_path):
+    base = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml").mpc
+    with pytest.raises(
+        ConfigError, match=r"MPCConfig.steps\[0\] = 0.05 is invalid: allowed = step"
+    ):
+        base.replace(horizon=2, steps=(0.05, 0.05))
+    with pytest.raises(ConfigError, match=r"MPCConfig.steps = .* allowed 3 steps"):
+        base.replace(horizon=3, steps=(0.002, 0.05))
+    with pytest.raises(ConfigError, match=r"MPCConfig.steps"):
+        base.replace(horizon=2, steps=(0.002, -0.05))
+    c = base.replace(horizon=3, steps=(0.002, 0.01, 0.05))
+    np.testing.assert_allclose(c.offsets, [0, 0.002, 0.012, 0.062])
+    np.testing.assert_allclose(c.cost_scale, [1, 5, 25])
+    assert "steps" in c.to_dict() and "steps" not in base.to_dict()  # old hashes stay
+    cfg = dataclasses.replace(_config("t-gridc", 3, "condensed"), mpc=c)
+    with pytest.raises(ConfigError, match=r"qp.solver = 'condensed' is invalid.*mpc.steps"):
+        codegen.generate(cfg, tmp_path / "x", compile=False)
+
+
+def test_a_uniform_grid_written_out_is_the_uniform_controller():
+    base = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml").mpc
+    a = SE23MPC(base, PARAMS, 0.002)
+    b = SE23MPC(base.replace(steps=(base.step,) * base.horizon), PARAMS, 0.002)
+    assert b.window_offsets is None
+    ref = reference.circle_fast(params=PARAMS)
+    W = ref.window(1.0, a.n_stages, a.window_step)
+    x = _perturbed(np.random.default_rng(1), W[0], 0.3)
+    np.testing.assert_array_equal(a.step(1.0, x, W)[0], b.step(1.0, x, W)[0])
+
+
+@pytest.fixture(scope="module")
+def grid_lib(tmp_path_factory):
+    base = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
+    cfg = dataclasses.replace(
+        base, name="t-grid", mpc=base.mpc.replace(horizon=len(GRID), steps=GRID),
+        qp=QPSettings(max_iter=500),
+    )  # fmt: skip
+    d = tmp_path_factory.mktemp("grid") / cfg.name
+    m = codegen.generate(cfg, d)
+    return runtime.CMPC(directory=d, params=PARAMS, dt=0.002), cfg, m
+
+
+def test_the_grid_c_step_equals_the_python_mpc_on_the_grid(grid_lib):
+    """The C step on the 1 s grid against the tight Python MPC sampling the same grid:
+    the same statuses, inputs to 1e-9 of the bound range, bounds active on circle-fast."""
+    from se23gen.sim.runner import WindowSampler
+
+    c, cfg, m = grid_lib
+    assert m["qp_solver"] == "riccati"
+    off = np.zeros(len(GRID) + 1)
+    c._lib.mpc_get_offsets(off.ctypes.data_as(runtime._REAL_P))
+    np.testing.assert_array_equal(off, c.window_offsets)
+    np.testing.assert_allclose(off[-1], sum(GRID), rtol=1e-15)
+    py = SE23MPC(cfg.mpc.replace(tight=True), PARAMS, 0.002)
+    np.testing.assert_array_equal(py.window_offsets, c.window_offsets)
+    ref = reference.circle_fast(params=PARAMS)
+    sc, sp = WindowSampler.of(ref, c), WindowSampler.of(ref, py)
+    rng = np.random.default_rng(5)
+    worst, saturated = 0.0, 0
+    for _ in range(16):
+        t = float(rng.uniform(0, 5))
+        x = _perturbed(rng, sc(t)[0], 0.3)
+        c.reset()
+        py.reset()
+        for k in range(3):
+            tk = t + 0.002 * k
+            W = sc(tk)
+            np.testing.assert_array_equal(W, sp(tk))
+            np.testing.assert_allclose(W[-1], ref.stages(np.array([tk + sum(GRID)]))[0], atol=1e-12)
+            uc, ic = c.step(tk, x, W)
+            up, ip = py.step(tk, x, W)
+            assert ic.status == ip.status == Status.OK
+            worst = max(worst, float(np.max(np.abs(uc - up) / SPAN)))
+            saturated += bool(py.saturated)
+    assert worst <= 1e-9, worst
+    assert saturated >= 10
+    # no condensing on a grid: get_qp refuses H and g, gives the rest
+    assert c.last_qp() is None
+    lb = np.zeros(4 * len(GRID))
+    P = runtime._REAL_P
+    assert c._lib.mpc_get_qp(c._open(), None, None, lb.ctypes.data_as(P), None, None) == 0
+    np.testing.assert_allclose(lb, py.last_qp["lb"], rtol=0, atol=1e-12)

@@ -52,6 +52,7 @@
 #undef se23_mpc_create
 #undef se23_mpc_free
 #undef se23_mpc_get_integral
+#undef se23_mpc_get_offsets
 #undef se23_mpc_get_qp
 #undef se23_mpc_info
 #undef se23_mpc_layout
@@ -112,6 +113,8 @@
 #undef SE23_LQR_SPEED_MAX
 #undef SE23_MAX_ITER
 #undef SE23_MPC_EULER
+#undef SE23_MPC_GRID
+#undef SE23_MPC_HORIZON_TIME
 #undef SE23_MPC_INTEGRAL
 #undef SE23_MPC_INT_MAX
 #undef SE23_MPC_MAX_ELAPSED

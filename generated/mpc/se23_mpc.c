@@ -93,6 +93,17 @@ static const char se23_mpc_config_hash[] =
 
 const char* se23_mpc_config_sha256(void) { return se23_mpc_config_hash; }
 
+void se23_mpc_get_offsets(se23_real* offsets)
+{
+    int k;
+    if (offsets == 0) {
+        return;
+    }
+    for (k = 0; k <= NN; ++k) {
+        offsets[k] = (se23_real)k * SE23_MPC_STEP;
+    }
+}
+
 /* se23_mpc_layout: sizeof, number of fields and offsetof of each field, in declaration order. */
 #define SE23_MPC_LAYOUT_MPC_INFO_FIELDS 5
 #define SE23_MPC_LAYOUT_LQR_INFO_FIELDS 4

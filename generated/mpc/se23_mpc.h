@@ -53,8 +53,11 @@ extern "C" {
 #define MPC_MPC_NMODEL 27
 #define MPC_MPC_INTEGRAL 1
 #define MPC_MPC_EULER 1
-/* The prediction step h = the stage spacing (s) and the QP iterations per step. */
+/* The prediction step h = the stage spacing (s), and
+ * the QP iterations per step. */
 #define MPC_MPC_STEP 0.002
+#define MPC_MPC_GRID 0
+#define MPC_MPC_HORIZON_TIME 0.02
 #define MPC_MPC_QP_MAX_ITER 200
 /* The QP solver ([qp] solver, "auto" resolved at generation): 1 the stage-wise
  * Riccati solver (se23_ocp.h), 0 the condensed box QP (se23_qp.h); the state
@@ -192,6 +195,11 @@ int se23_mpc_get_integral(const se23_mpc_workspace* ws, se23_real* xi_int);
  * workspace's scratch, not its QP.  SE23_INVALID_INPUT for NULL arguments. */
 int se23_mpc_condense(se23_mpc_workspace* ws, const se23_real* model, const se23_real* xi0,
                       se23_real* H, se23_real* g);
+
+/* The window's stage times relative to stage 0 (N + 1 values into offsets, s): k h, or
+ * the non-uniform grid's 0, h_0, h_0 + h_1, ..  The caller samples window stage k at
+ * t + offsets[k]. */
+void se23_mpc_get_offsets(se23_real* offsets);
 
 /* The config hash this library was generated from (manifest.json's config_sha256). */
 const char* se23_mpc_config_sha256(void);

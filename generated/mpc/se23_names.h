@@ -58,6 +58,7 @@
 #define se23_mpc_create mpc_mpc_create
 #define se23_mpc_free mpc_mpc_free
 #define se23_mpc_get_integral mpc_mpc_get_integral
+#define se23_mpc_get_offsets mpc_mpc_get_offsets
 #define se23_mpc_get_qp mpc_mpc_get_qp
 #define se23_mpc_info mpc_mpc_info
 #define se23_mpc_layout mpc_mpc_layout
@@ -119,6 +120,8 @@
 #define SE23_LQR_SPEED_MAX MPC_LQR_SPEED_MAX
 #define SE23_MAX_ITER MPC_MAX_ITER
 #define SE23_MPC_EULER MPC_MPC_EULER
+#define SE23_MPC_GRID MPC_MPC_GRID
+#define SE23_MPC_HORIZON_TIME MPC_MPC_HORIZON_TIME
 #define SE23_MPC_INTEGRAL MPC_MPC_INTEGRAL
 #define SE23_MPC_INT_MAX MPC_MPC_INT_MAX
 #define SE23_MPC_MAX_ELAPSED MPC_MPC_MAX_ELAPSED

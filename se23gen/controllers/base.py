@@ -8,7 +8,9 @@
 * ``window``: numpy (n_stages, 19) reference stages [p_r, v_r, R_r row-major, f_r,
   w_r] at ``t + k * window_step`` for k = 0 .. n_stages - 1, where ``n_stages`` and
   ``window_step`` are the controller's own attributes (the caller samples the
-  reference accordingly);
+  reference accordingly) -- or at ``t + window_offsets[k]`` when the controller has
+  a ``window_offsets`` attribute that is not None (a non-uniform prediction grid,
+  ``MPCConfig.steps``; :meth:`se23gen.sim.runner.WindowSampler.of` applies the rule);
 * returns ``u = (f, w)`` numpy (4,) (thrust N, body rates rad/s), always finite and
   within the vehicle's limits, and a :class:`StepInfo`.
 

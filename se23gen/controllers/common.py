@@ -48,6 +48,7 @@ __all__ = [
     "model_drag_matrix",
     "plausible",
     "saturate",
+    "stage_model_expr",
     "stage_model_function",
     "stage_models",
     "weight_matrix",
@@ -130,15 +131,22 @@ def plausible(x: np.ndarray, w: np.ndarray, params: QuadrotorParams, limits: Inp
 def window_mass_plausible(
     w: np.ndarray, h: float, params: QuadrotorParams, limits: InputLimits
 ) -> bool:
-    """A window of n + 1 >= 2 stages at spacing h is flyable by the params' mass
-    (:class:`~se23gen.controllers.base.InputLimits`, ``thrust_mass_tol``)."""
+    """A window of n + 1 >= 2 stages at spacing h (or n stage lengths h_k: a non-uniform
+    grid) is flyable by the params' mass (:class:`~se23gen.controllers.base.InputLimits`,
+    ``thrust_mass_tol``): m (v_n - v_0) / T + m g e3 against the time average over the
+    window of f_r R_r e3."""
     n = w.shape[0] - 1
     if n < 1:
         return True
     m, g = params.mass, params.g
-    a = (w[n, 3:6] - w[0, 3:6]) / (n * h)
-    # mean over stages 0..n-1 of f_r R_r e3 (the third column of row-major R_r)
-    fz = np.mean(w[:n, 15:16] * w[:n, [8, 11, 14]], axis=0)
+    f_dir = w[:n, 15:16] * w[:n, [8, 11, 14]]  # f_r R_r e3 (the third column of row-major R_r)
+    if np.ndim(h) == 0:
+        a = (w[n, 3:6] - w[0, 3:6]) / (n * h)
+        fz = np.mean(f_dir, axis=0)
+    else:
+        hs = np.asarray(h, dtype=float)[:n]
+        a = (w[n, 3:6] - w[0, 3:6]) / np.sum(hs)
+        fz = hs @ f_dir / np.sum(hs)
     r = m * (a + np.array([0.0, 0.0, g])) - fz
     return float(r @ r) <= (limits.thrust_mass_tol * m * g) ** 2
 
@@ -313,16 +321,24 @@ def stage_model_function(
     s = ca.SX.sym("stage", STAGE_SIZE)
     mass = ca.SX.sym("mass")
     D = ca.SX.sym("D", 3, 3)
+    Ad, Bd = stage_model_expr(s, mass, D, integral, c1, h, method, rate_lag_tau)
+    return ca.Function(
+        "se23_stage_model", [s, mass, D], [Ad, Bd], ["stage", "mass", "D"], ["A_d", "B_d"]
+    )
+
+
+def stage_model_expr(s, mass, D, integral: bool, c1: float, h, method: str,
+                     rate_lag_tau: float | None = None):  # fmt: skip
+    """(A_d, B_d) as CasADi expressions of the stage s (19), mass, D and the step h (a
+    number, or a symbol: a non-uniform grid's stage length): the one expression behind
+    :func:`stage_model_function` and the generated ``se23_stage_model``."""
     R_r = ca.reshape(s[6:15], 3, 3).T
     A, B = error.linearization_function()(R_r, s[3:6], s[15], s[16:19], mass, D)
     if integral:
         A, B = error.augment(A, B, c1)
     if rate_lag_tau is not None:
         A, B = error.with_rate_lag(A, B, s[16:19], rate_lag_tau)
-    Ad, Bd = error.discretize(A, B, h, method)
-    return ca.Function(
-        "se23_stage_model", [s, mass, D], [Ad, Bd], ["stage", "mass", "D"], ["A_d", "B_d"]
-    )
+    return error.discretize(A, B, h, method)
 
 
 _MAPS: dict = {}
@@ -355,21 +371,28 @@ def stage_models(
     nx = 12 with the integral state (eq:error-state-aug), else 9, plus 3 with
     ``rate_lag`` (the body-rate loop of time constant ``params.rate_time_constant``
     in the model, the rate errors last); discretised by ``method`` ("euler", the
-    paper's, or "zoh") with step h.
+    paper's, or "zoh") with step h (a number, or n steps: a non-uniform grid).
     """
     S = np.asarray(stages, dtype=float).reshape(-1, STAGE_SIZE)
     n = S.shape[0]
     nx = (error.NXI_AUG if integral else error.NXI) + (error.NXI_LAG if rate_lag else 0)
-    h = validate.positive("stage_models.h", h, unit="s")
+    if np.ndim(h) == 0:
+        hs = np.full(n, validate.positive("stage_models.h", h, unit="s"))
+    else:  # a non-uniform grid: stage k discretised with h[k]
+        hs = np.array(validate.vector("stage_models.h", h, n, 0.0, lo_open=True, unit="s"))
     if method not in ("euler", "zoh"):
         raise ConfigError("stage_models.method", "'euler' or 'zoh'", method)
     tau = float(params.rate_time_constant) if rate_lag else None
-    fn = stage_model_function(bool(integral), float(c1), float(h), method, tau)
     D = model_drag_matrix(params, model_drag)
-    A, B = _mapped(fn, n)(S.T, params.mass, D)
-    As = np.asarray(A).reshape(nx, n, nx).transpose(1, 0, 2)
-    Bs = np.asarray(B).reshape(nx, n, error.NU).transpose(1, 0, 2)
-    return np.ascontiguousarray(As), np.ascontiguousarray(Bs)
+    As = np.empty((n, nx, nx))
+    Bs = np.empty((n, nx, error.NU))
+    for hk in np.unique(hs):  # one mapped call per distinct step (one on a uniform grid)
+        idx = np.flatnonzero(hs == hk)
+        fn = stage_model_function(bool(integral), float(c1), float(hk), method, tau)
+        A, B = _mapped(fn, idx.size)(S[idx].T, params.mass, D)
+        As[idx] = np.asarray(A).reshape(nx, idx.size, nx).transpose(1, 0, 2)
+        Bs[idx] = np.asarray(B).reshape(nx, idx.size, error.NU).transpose(1, 0, 2)
+    return As, Bs
 
 
 def weight_matrix(name: str, w, n: int) -> np.ndarray:

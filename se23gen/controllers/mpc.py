@@ -101,7 +101,8 @@ __all__ = [
 def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarray:
     """P of the DARE of the hover-stage model (``terminal="dare-hover"``), (nx, nx).
 
-    The model is the controller's own (``config``'s integral state, c1, step,
+    The model is the controller's own (``config``'s integral state, c1, step --
+    the last stage's on a non-uniform grid, with its cost weight --,
     discretisation and ``model_drag``) at the stationary hover stage of
     ``params`` (R_r = I, v_r = 0, f_r = m g, w_r = 0; at hover A, B do not
     depend on position or yaw).  Solved by
@@ -114,14 +115,15 @@ def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarra
         raise ConfigError("hover_terminal_cost.config", "an MPCConfig", config)
     if not isinstance(params, QuadrotorParams):
         raise ConfigError("hover_terminal_cost.params", "a QuadrotorParams", params)
+    c = float(config.cost_scale[-1])  # a non-uniform grid: the last stage's step and weight
     key = (
         config.integral,
         config.c1,
-        config.step,
+        float(config.grid[-1]),
         config.discretization,
         config.model_drag,
-        config.Q,
-        config.R,
+        config.Q if c == 1.0 else tuple(c * q for q in config.Q),
+        config.R if c == 1.0 else tuple(c * r for r in config.R),
     )
     return _hover_terminal_cost(key, params).copy()
 
@@ -182,8 +184,9 @@ def condense(As, Bs, Q, R, P_terminal, xi0):
     return _condense(As, Bs, Qm, Rm, Pm, x0)
 
 
-def _condense(As, Bs, Qm, Rm, Pm, x0):
-    """:func:`condense` on validated arrays (the controller's per-step path)."""
+def _condense(As, Bs, Qm, Rm, Pm, x0, scale=None):
+    """:func:`condense` on validated arrays (the controller's per-step path); ``scale``
+    (N,): stage k's cost weight (a non-uniform grid's h_k / h_0; None: ones)."""
     N, n, _ = As.shape
     m = Bs.shape[2]
     Abar = np.empty((N * n, n))
@@ -203,10 +206,11 @@ def _condense(As, Bs, Qm, Rm, Pm, x0):
     QAbar = np.empty_like(Abar)
     for k in range(1, N + 1):
         row = slice((k - 1) * n, k * n)
-        W = Pm if k == N else Qm
+        W = Pm if k == N else (Qm if scale is None else scale[k] * Qm)
         QBbar[row] = W @ Bbar[row]
         QAbar[row] = W @ Abar[row]
-    H = 2.0 * (Bbar.T @ QBbar + np.kron(np.eye(N), Rm))
+    Rbar = np.kron(np.eye(N) if scale is None else np.diag(scale), Rm)
+    H = 2.0 * (Bbar.T @ QBbar + Rbar)
     H = 0.5 * (H + H.T)
     g = 2.0 * (Bbar.T @ (QAbar @ x0))
     return H, g, Abar, Bbar
@@ -376,6 +380,9 @@ class SE23MPC:
         self.N = c.horizon
         self.n_stages = c.horizon + 1
         self.window_step = c.step
+        #: the window's stage times relative to stage 0 (a non-uniform grid's; None: uniform)
+        self.window_offsets = None if c.uniform else c.offsets
+        self._cost_scale = None if c.uniform else c.cost_scale
         self.nx = c.nx
         self.Q = np.diag(c.Q)
         self.R = np.diag(c.R)
@@ -409,7 +416,7 @@ class SE23MPC:
             model_drag=c.model_drag,
             integral=c.integral,
             c1=c.c1,
-            h=c.step,
+            h=c.step if c.uniform else np.append(c.grid, c.grid[-1])[:n],
             method=c.discretization,
         )
 
@@ -422,7 +429,8 @@ class SE23MPC:
             return None
         key = (A_N.tobytes(), B_N.tobytes())
         if key != self._terminal_key:
-            P = sda(A_N, B_N, self.Q, self.R)
+            c = 1.0 if self._cost_scale is None else float(self._cost_scale[-1])
+            P = sda(A_N, B_N, c * self.Q, c * self.R)
             if P is None:
                 raise Se23genError("SE23MPC: no stabilising DARE solution for the stage-N model")
             self._terminal_P = P
@@ -449,8 +457,9 @@ class SE23MPC:
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
         checked = check_step(
-            t, state, window, self.n_stages, self.params, self.limits, self.window_step
-        )
+            t, state, window, self.n_stages, self.params, self.limits,
+            self.window_step if self._cost_scale is None else self.config.grid,
+        )  # fmt: skip
         if checked is None:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
@@ -465,8 +474,9 @@ class SE23MPC:
                 P = self._terminal_P  # None for "none"
             x0 = np.concatenate([xi, self.xi_int]) if self.config.integral else xi
             H, g, _, _ = _condense(
-                As[: self.N], Bs[: self.N], self.Q, self.R, self.Q if P is None else P, x0
-            )
+                As[: self.N], Bs[: self.N], self.Q, self.R, self.Q if P is None else P, x0,
+                self._cost_scale,
+            )  # fmt: skip
             lb, ub = qp_bounds(W, dR, self.params, horizon=self.N)
         except (Se23genError, np.linalg.LinAlgError, ValueError):
             u = self._fallback(t, stage, dR)
@@ -510,8 +520,11 @@ class SE23MPC:
 
         t0 = time.perf_counter()
         N = self.N
+        sc = np.ones(N) if self._cost_scale is None else self._cost_scale
         qp = ocp_qp.OCPQP(
-            A=As[:N], B=Bs[:N], x0=x0, Q=2.0 * self.Q, R=2.0 * self.R,
+            A=As[:N], B=Bs[:N], x0=x0,
+            Q=2.0 * self.Q if self._cost_scale is None else 2.0 * sc[:, None, None] * self.Q,
+            R=2.0 * self.R if self._cost_scale is None else 2.0 * sc[:, None, None] * self.R,
             P=2.0 * (self.Q if P is None else P),
             lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
             **_state_rows(self.state_bounds, N, self.nx),

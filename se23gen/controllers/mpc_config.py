@@ -17,8 +17,11 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from se23gen import error, validate
 from se23gen.controllers.lqr import PAPER_C1, PAPER_LQR_Q, PAPER_LQR_R
+from se23gen.exceptions import ConfigError
 
 __all__ = [
     "DEFAULT_MPC_C1",
@@ -64,6 +67,13 @@ class MPCConfig:
             conditions certify it.
         tol: Clarabel tolerances (gap, feasibility) when not ``tight``, in (0, 1e-3].
         max_iter: Clarabel iteration cap, integer in [1, 10000].
+        steps: a non-uniform prediction grid (h_0, .., h_{N-1}) in s, or None (the
+            default: every stage ``step``).  N values in (0, 1], h_0 = ``step`` (the
+            first stage is the control period: the warm start shifts by it).
+            Stage k's cost is weighted by h_k / h_0 (the integral of the running
+            cost, as acados scales a non-uniform grid's stages); the terminal cost
+            is the DARE of the hover model at h_{N-1} with those weights.  The
+            window's stages sit at the grid's times (:attr:`offsets`).
     """
 
     horizon: int = 10
@@ -81,6 +91,7 @@ class MPCConfig:
     polish: bool = True
     tol: float = 1e-8
     max_iter: int = 200
+    steps: tuple | None = None
 
     def __post_init__(self) -> None:
         cls = "MPCConfig"
@@ -113,17 +124,49 @@ class MPCConfig:
         )
         s(self, "tol", validate.positive(f"{cls}.tol", self.tol, 1e-3))
         s(self, "max_iter", validate.integer(f"{cls}.max_iter", self.max_iter, 1, 10000))
+        if self.steps is not None:
+            allowed = f"{self.horizon} steps (one per stage) in (0, 1] s"
+            steps = validate.vector(f"{cls}.steps", self.steps, self.horizon, 0.0, 1.0,
+                                    lo_open=True, allowed=allowed)  # fmt: skip
+            if steps[0] != self.step:
+                raise ConfigError(
+                    f"{cls}.steps[0]", f"= step = {self.step!r} s (the control period)", steps[0]
+                )
+            s(self, "steps", tuple(float(h) for h in steps))
 
     @property
     def nx(self) -> int:
         return error.NXI_AUG if self.integral else error.NXI
+
+    @property
+    def uniform(self) -> bool:
+        """Every stage of the grid is ``step`` long."""
+        return self.steps is None or all(h == self.step for h in self.steps)
+
+    @property
+    def grid(self) -> np.ndarray:
+        """(N,) the stage lengths h_0 .. h_{N-1} (s)."""
+        return np.full(self.horizon, self.step) if self.steps is None else np.array(self.steps)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """(N + 1,) the window's stage times relative to stage 0: 0, h_0, h_0 + h_1, .. (s)."""
+        return np.concatenate([[0.0], np.cumsum(self.grid)])
+
+    @property
+    def cost_scale(self) -> np.ndarray:
+        """(N,) the weight of stage k's cost, h_k / h_0 (ones on a uniform grid)."""
+        return self.grid / self.step
 
     def replace(self, **changes: Any) -> MPCConfig:
         """A validated copy with some fields changed."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if d["steps"] is None:  # absent when uniform: the hashes of the grid-less configs stay
+            del d["steps"]
+        return d
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces): the form hashed by codegen."""

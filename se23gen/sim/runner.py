@@ -98,10 +98,13 @@ class WindowSampler:
     """``ref.window(t, n_stages, h)`` through a pre-bound buffer of the same mapped Function.
 
     ``sampler(t)`` returns a new (n_stages, 19) array equal to
-    ``ref.window(t, n_stages, h)`` (same Function, same times t + h k).
+    ``ref.window(t, n_stages, h)`` (same Function, same times t + h k), or, with
+    ``offsets`` (n_stages increasing times from 0: a non-uniform prediction grid),
+    the stages at t + offsets.  :meth:`of` samples for a controller (its
+    ``window_offsets`` when it has them, else ``n_stages`` at ``window_step``).
     """
 
-    def __init__(self, ref: Reference, n_stages: int, h: float) -> None:
+    def __init__(self, ref: Reference, n_stages: int, h: float, offsets=None) -> None:
         if isinstance(n_stages, bool) or int(n_stages) != n_stages or n_stages < 1:
             raise ConfigError("controller.n_stages", "an integer >= 1", n_stages)
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
@@ -109,7 +112,15 @@ class WindowSampler:
         n = int(n_stages)
         self.n_stages = n
         self.h = float(h)
-        self._offsets = self.h * np.arange(n)
+        if offsets is None:
+            self._offsets = self.h * np.arange(n)
+        else:
+            o = np.asarray(offsets, dtype=float)
+            if o.shape != (n,) or o[0] != 0.0 or not np.all(np.diff(o) > 0):
+                raise ConfigError(
+                    "controller.window_offsets", f"{n} increasing times from 0 s", offsets
+                )
+            self._offsets = o.copy()
         self._ts = np.zeros(n)
         self._out = np.zeros((n, STAGE_SIZE))
         fn = ref.stage_function().map(n)
@@ -119,6 +130,13 @@ class WindowSampler:
         self._fn = fn
         self._buf = buf
         self._eval = ev
+
+    @classmethod
+    def of(cls, ref: Reference, controller) -> WindowSampler:
+        """The window of ``controller`` (the rule of controllers.base: ``window_offsets``
+        when the controller has them, else ``n_stages`` at ``window_step``)."""
+        offsets = getattr(controller, "window_offsets", None)
+        return cls(ref, controller.n_stages, controller.window_step, offsets)
 
     def __call__(self, t: float) -> np.ndarray:
         np.add(self._offsets, t, out=self._ts)
@@ -308,7 +326,7 @@ def _check_run(controller, ref, scenario, duration, seed, hover_controller) -> t
 
 
 def _sampler(ref: Reference, controller) -> WindowSampler:
-    return WindowSampler(ref, controller.n_stages, controller.window_step)
+    return WindowSampler.of(ref, controller)
 
 
 class _Phases:
