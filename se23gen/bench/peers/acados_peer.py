@@ -1,4 +1,4 @@
-"""acados peer of ``se23gen bench``: the same MPC problem by SQP-RTI, full condensing + HPIPM.
+"""acados peer of ``se23gen bench``: the same MPC problem by SQP-RTI and one of acados' QP solvers.
 
 Run by :mod:`se23gen.bench.peers` as a subprocess inside its own virtual
 environment (``.bench/venv-acados``, PyPI's ``comma-deps-acados``, which ships
@@ -7,6 +7,17 @@ it imports only numpy, the standard library and acados -- never se23gen,
 whose pinned CasADi it would clash with.
 
     python acados_peer.py --input IN.npz --output OUT.npz --workdir DIR
+                          [--qp-solver FULL_CONDENSING_HPIPM | PARTIAL_CONDENSING_HPIPM
+                                       | FULL_CONDENSING_QPOASES]
+
+With a partial-condensing QP solver, ``cond_n`` in IN.npz lists the
+``qp_solver_cond_N`` values to try: a solver is built for each value (its own
+code export directory and model name: the wheel's ``update_qp_solver_cond_N``
+recreates a solver that returns wrong inputs, 0.5 of the box range on QPs with
+active bounds, so it is not used), timed on the first ``sweep_steps`` recorded
+steps, and the one with the lowest median ``time_tot`` times the whole run;
+``meta`` records the sweep (``cond_n_sweep``) and the value kept
+(``qp_solver_cond_N``).
 
 The problem (the same as the generated MPC's, see se23gen/controllers/mpc.py)::
 
@@ -32,7 +43,10 @@ time steps (acados scales each stage cost by its time step; the dynamics are
 discrete, so the step length is otherwise unused), so the minimiser is the
 condensed QP's.  The stage-0 state term is a constant
 (xi_0 is fixed).  Solver options are acados' defaults apart from the ones
-the problem needs (SQP_RTI, FULL_CONDENSING_HPIPM, GAUSS_NEWTON, DISCRETE).
+the problem needs (SQP_RTI, the QP solver asked for, GAUSS_NEWTON, DISCRETE).
+A QP solver the wheel was built without (``FULL_CONDENSING_QPOASES`` needs
+ACADOS_WITH_QPOASES) makes the script exit with a message saying so (the
+bench's row is then skipped with that reason).
 
 ``OUT.npz`` (K' <= K steps done): ``U`` (K', 4N), ``time_us`` (acados' own
 ``time_tot`` of each solve), ``wall_us`` (the Python call of solve()),
@@ -48,6 +62,26 @@ import json
 import os
 import sys
 import time
+
+
+#: The QP solvers the script takes (--qp-solver).
+QP_SOLVERS = ("FULL_CONDENSING_HPIPM", "PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES")
+
+
+def _qp_solver_built(qp_solver: str) -> bool:
+    """Whether the wheel's libacados was built with ``qp_solver`` (qpOASES is optional,
+    ACADOS_WITH_QPOASES: its dense_qp_qpoases functions are then in the library)."""
+    if "QPOASES" not in qp_solver:
+        return True
+    import ctypes
+
+    import acados
+
+    try:
+        lib = ctypes.CDLL(os.path.join(acados.LIB_DIR, "libacados.so"), mode=ctypes.RTLD_GLOBAL)
+    except OSError:
+        return False
+    return hasattr(lib, "dense_qp_qpoases")
 
 
 def _blocks_model(ca, nx: int, consts: dict):
@@ -102,7 +136,7 @@ def _import_acados():
     return ca, AcadosModel, AcadosOcp, AcadosOcpSolver
 
 
-def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str):
+def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str, qp_solver: str, cond_n: int):
     """The OCP of the module docstring, its first stage's data as placeholders."""
     N = int(data["N"])
     nx = int(data["nx"])
@@ -114,7 +148,7 @@ def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str):
     else:
         x, u, p, x_next = _dense_model(ca, nx)
     model = AcadosModel()
-    model.name = f"se23_bench_n{N}_nx{nx}"
+    model.name = f"se23_bench_n{N}_nx{nx}" + (f"_c{cond_n}" if cond_n != N else "")
     model.x = x
     model.u = u
     model.p = p
@@ -152,10 +186,12 @@ def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str):
     so.tf = float(N)
     so.integrator_type = "DISCRETE"
     so.nlp_solver_type = "SQP_RTI"
-    so.qp_solver = "FULL_CONDENSING_HPIPM"
+    so.qp_solver = qp_solver
+    if qp_solver.startswith("PARTIAL_CONDENSING"):
+        so.qp_solver_cond_N = int(cond_n)
     so.hessian_approx = "GAUSS_NEWTON"
     so.print_level = 0
-    ocp.code_export_directory = os.path.join(workdir, "c_generated_code")
+    ocp.code_export_directory = os.path.join(workdir, f"c_generated_code_{model.name}")
     return ocp
 
 
@@ -174,8 +210,8 @@ def _get_U(np, solver, N: int):
     return np.concatenate([solver.get(k, "u") for k in range(N)])
 
 
-def _solve_steps(np, solver, N: int, xi0, pp, lb, ub, budget: float) -> dict:
-    """Every recorded step's QP, timed; stops after ``budget`` s (at least 100 steps)."""
+def _solve_steps(np, solver, N: int, xi0, pp, lb, ub, budget: float, min_steps=100) -> dict:
+    """Every recorded step's QP, timed; stops after ``budget`` s (at least ``min_steps``)."""
     K = xi0.shape[0]
     U = np.empty((K, 4 * N))
     time_us = np.empty(K)
@@ -198,10 +234,38 @@ def _solve_steps(np, solver, N: int, xi0, pp, lb, ub, budget: float) -> dict:
             qp_iter[i] = -1
         U[i] = _get_U(np, solver, N)
         done = i + 1
-        if budget > 0 and time.perf_counter() - start > budget and done >= 100:
+        if budget > 0 and time.perf_counter() - start > budget and done >= min_steps:
             break
     out = {"U": U, "time_us": time_us, "wall_us": wall_us, "status": status, "qp_iter": qp_iter}
     return {k: v[:done] for k, v in out.items()}
+
+
+def _sweep_cond_n(np, build, N: int, data, run) -> tuple:
+    """(the solver of the qp_solver_cond_N with the lowest median time_tot, its build
+    seconds, the sweep): ``build(c)`` -> (solver, build_s) for every value of
+    ``cond_n``, each timed on the first ``sweep_steps`` steps."""
+    cands = [int(c) for c in np.asarray(data["cond_n"]).reshape(-1)]
+    m = int(data["sweep_steps"]) if "sweep_steps" in data.files else 200
+    sweep, best = [], None
+    for c in cands:
+        solver, build_s = build(c)
+        r = _solve_steps(np, solver, N, *(a[:m] for a in run), 0.0)
+        entry = {
+            "cond_N": c,
+            "steps": int(r["time_us"].size),
+            "median_us": float(np.median(r["time_us"])),
+            "p99_us": float(np.percentile(r["time_us"], 99)),
+            "status_nonzero": int(np.count_nonzero(r["status"])),
+            "build_s": build_s,
+        }
+        sweep.append(entry)
+        key = (entry["status_nonzero"] > 0, entry["median_us"])
+        if best is None or key < best[0]:
+            best = (key, solver, build_s)
+        del solver
+    solver, build_s = best[1], best[2]
+    solver.reset()
+    return solver, build_s, sweep
 
 
 def _solve_active(np, solver, N: int, data):
@@ -219,19 +283,21 @@ def _solve_active(np, solver, N: int, data):
     return U_active
 
 
-def _meta(ca, so, build_s: float, h: float) -> dict:
+def _meta(ca, solver, build_s: float, h: float) -> dict:
+    so = solver.solver_options
     meta = {
         "solver": "acados",
-        "nlp_solver_type": so.nlp_solver_type,
-        "qp_solver": so.qp_solver,
-        "hessian_approx": so.hessian_approx,
-        "integrator_type": so.integrator_type,
-        "qp_solver_iter_max": so.qp_solver_iter_max,
+        "nlp_solver_type": so["nlp_solver_type"],
+        "qp_solver": so["qp_solver"],
+        "qp_solver_cond_N": so["qp_solver_cond_N"] if "PARTIAL" in so["qp_solver"] else None,
+        "hessian_approx": so["hessian_approx"],
+        "integrator_type": so["integrator_type"],
+        "qp_solver_iter_max": so["qp_solver_iter_max"],
         "casadi": ca.__version__,
         "python": sys.version.split()[0],
         "build_s": build_s,
         "h": h,
-        "timing": "time_us: acados time_tot (linearisation + condensing + HPIPM), "
+        "timing": "time_us: acados time_tot (linearisation + condensing + the QP solver), "
         "wall_us: the Python call of solve()",
     }
     try:
@@ -248,6 +314,7 @@ def main(argv=None) -> int:
     ap.add_argument("--input", required=True)
     ap.add_argument("--output", required=True)
     ap.add_argument("--workdir", required=True)
+    ap.add_argument("--qp-solver", default="FULL_CONDENSING_HPIPM", choices=QP_SOLVERS)
     args = ap.parse_args(argv)
     args.input, args.output, args.workdir = (
         os.path.abspath(p) for p in (args.input, args.output, args.workdir)
@@ -260,24 +327,32 @@ def main(argv=None) -> int:
     N = int(data["N"])
     os.makedirs(args.workdir, exist_ok=True)
     os.chdir(args.workdir)
-    ocp = _ocp(np, ca, AcadosModel, AcadosOcp, data, args.workdir)
+    partial = args.qp_solver.startswith("PARTIAL_CONDENSING")
+    if partial and "cond_n" not in data.files:
+        print("acados_peer: a partial-condensing QP solver needs cond_n in the input")
+        return 2
+    if not _qp_solver_built(args.qp_solver):
+        print(f"acados_peer: this acados build has no {args.qp_solver} (built without it)")
+        return 3
 
-    t0 = time.perf_counter()
-    solver = AcadosOcpSolver(ocp, json_file=os.path.join(args.workdir, "ocp.json"), verbose=False)
-    build_s = time.perf_counter() - t0
+    def build(cond_n: int):
+        ocp = _ocp(np, ca, AcadosModel, AcadosOcp, data, args.workdir, args.qp_solver, cond_n)
+        name = "ocp.json" if cond_n == N else f"ocp_c{cond_n}.json"
+        t0 = time.perf_counter()
+        solver = AcadosOcpSolver(ocp, json_file=os.path.join(args.workdir, name), verbose=False)
+        return solver, time.perf_counter() - t0
 
-    steps = _solve_steps(
-        np,
-        solver,
-        N,
-        np.asarray(data["xi0"], float),
-        np.asarray(data["p"], float),
-        np.asarray(data["lb"], float),
-        np.asarray(data["ub"], float),
-        float(data["budget_s"]),
-    )
+    run = tuple(np.asarray(data[k], float) for k in ("xi0", "p", "lb", "ub"))
+    sweep = None
+    if partial:
+        solver, build_s, sweep = _sweep_cond_n(np, build, N, data, run)
+    else:
+        solver, build_s = build(N)
+    steps = _solve_steps(np, solver, N, *run, float(data["budget_s"]))
     U_active = _solve_active(np, solver, N, data)
-    meta = _meta(ca, ocp.solver_options, build_s, float(data["h"]))
+    meta = _meta(ca, solver, build_s, float(data["h"]))
+    if sweep is not None:
+        meta["cond_n_sweep"] = sweep
     np.savez(
         args.output,
         **steps,

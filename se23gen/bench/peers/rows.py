@@ -47,6 +47,18 @@ class PeerProblem:
     qps: QPSet
     active_qps: QPSet | None = None
     active_idx: np.ndarray | None = None
+    _stage: tuple | None = None
+
+    def stage_params(self) -> tuple:
+        """(p, mode, consts) of :func:`stage_params`, checked against the Python model
+        (PeerSkip when the layout differs); computed once for every acados row."""
+        if self._stage is None:
+            p, mode, consts = stage_params(self.cfg, self.rec)
+            worst = check_model_layout(self.cfg, self.rec, p, mode, consts)
+            if worst > 1e-12:
+                raise PeerSkip(f"model layout check failed ({worst:.2e})")
+            self._stage = (p, mode, consts)
+        return self._stage
 
     @property
     def has_active(self) -> bool:
@@ -114,24 +126,41 @@ class Peer:
         )
 
 
-class AcadosPeer(Peer):
-    """acados: SQP-RTI, full condensing + HPIPM, on the LTV error model with the stage
-    blocks as parameters; timed by acados' own ``time_tot``."""
+def cond_n_candidates(N: int) -> list[int]:
+    """The qp_solver_cond_N values the partial-condensing row tries at horizon N:
+    {1, 2, 5, 10, N/4, N/2, N} clipped to [1, N], deduplicated, ascending."""
+    return sorted({min(max(int(c), 1), N) for c in (1, 2, 5, 10, N // 4, N // 2, N)})
 
-    name = "acados"
+
+class AcadosPeer(Peer):
+    """acados: SQP-RTI with one of its QP solvers (``qp_solver``), on the LTV error model
+    with the stage blocks as parameters; timed by acados' own ``time_tot``.  With a
+    partial-condensing solver the script sweeps ``qp_solver_cond_N`` over
+    :func:`cond_n_candidates` (``sweep_steps`` steps each) and times the best."""
+
     env = "acados"
     script = "acados_peer.py"
-    label = "acados (SQP-RTI, FULL_CONDENSING_HPIPM)"
     timing = "acados get_stats('time_tot') of each SQP-RTI solve"
     note = "LTV error model as DISCRETE dynamics, stage blocks as parameters"
     iterations_key = "qp_iter"
 
+    def __init__(
+        self,
+        name: str = "acados",
+        qp_solver: str = "FULL_CONDENSING_HPIPM",
+        sweep_steps: int = 200,
+    ) -> None:
+        self.name = name
+        self.qp_solver = qp_solver
+        self.label = f"{name} (SQP-RTI, {qp_solver})"
+        self.partial = qp_solver.startswith("PARTIAL_CONDENSING")
+        self.sweep_steps = int(sweep_steps)
+        if self.partial:
+            self.note += "; qp_solver_cond_N: the best of a sweep (peer.cond_n_sweep)"
+
     def inputs(self, problem: PeerProblem) -> dict:
-        cfg, rec = problem.cfg, problem.rec
-        p, mode, consts = stage_params(cfg, rec)
-        worst = check_model_layout(cfg, rec, p, mode, consts)
-        if worst > 1e-12:
-            raise PeerSkip(f"model layout check failed ({worst:.2e})")
+        cfg = problem.cfg
+        p, mode, consts = problem.stage_params()
         inputs = {
             "nx": cfg.nx,
             "h": cfg.mpc.step,
@@ -140,18 +169,25 @@ class AcadosPeer(Peer):
             "p": p,
             "consts": json.dumps(consts),
         }
+        if self.partial:
+            inputs["cond_n"] = np.asarray(cond_n_candidates(cfg.mpc.horizon), np.int64)
+            inputs["sweep_steps"] = self.sweep_steps
         if problem.has_active:
             inputs["active_p"] = p[problem.active_idx]
         return inputs
 
     def args(self, run_dir: Path) -> list:
-        return ["--workdir", run_dir / "acados"]
+        return ["--workdir", run_dir / "acados", "--qp-solver", self.qp_solver]
 
     def solver_ok(self, res: dict) -> np.ndarray:
         return res["status"] == 0
 
     def extra(self, res: dict) -> dict:
-        return {"wall_us_median": float(np.median(res["wall_us"]))}
+        meta = json.loads(str(res["meta"]))
+        out = {"wall_us_median": float(np.median(res["wall_us"]))}
+        if self.partial:
+            out["qp_solver_cond_N"] = meta.get("qp_solver_cond_N")
+        return out
 
 
 class TinympcPeer(Peer):
@@ -184,8 +220,16 @@ class TinympcPeer(Peer):
         return res["solved"] == 1
 
 
-#: The peer rows, in table order.
-PEER_ROWS: tuple[Peer, ...] = (AcadosPeer(), TinympcPeer())
+#: The peer rows, in table order: acados with full condensing + HPIPM, partial
+#: condensing + HPIPM (cond_N swept), full condensing + qpOASES; TinyMPC.
+PEER_ROWS: tuple[Peer, ...] = (
+    AcadosPeer(),
+    AcadosPeer("acados_pcond", "PARTIAL_CONDENSING_HPIPM"),
+    AcadosPeer("acados_qpoases", "FULL_CONDENSING_QPOASES"),
+    TinympcPeer(),
+)
+#: The rows ``acados_best`` is the fastest of (the acados configurations).
+ACADOS_ROWS = tuple(p.name for p in PEER_ROWS if p.env == "acados")
 
 
 def run_peer(

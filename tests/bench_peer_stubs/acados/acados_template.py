@@ -38,9 +38,19 @@ class AcadosOcpSolver:
             [ca.jacobian(m.disc_dyn_expr, m.x), ca.jacobian(m.disc_dyn_expr, m.u)],
         )
         A0, B0 = jac(np.zeros(self.nx), np.zeros(4), ocp.parameter_values)
+        self.solver_options = {
+            "nlp_solver_type": so.nlp_solver_type,
+            "qp_solver": so.qp_solver,
+            "qp_solver_cond_N": getattr(so, "qp_solver_cond_N", self.N),
+            "hessian_approx": so.hessian_approx,
+            "integrator_type": so.integrator_type,
+            "qp_solver_iter_max": so.qp_solver_iter_max,
+        }
         doc = {
             "tf": so.tf,
             "qp_solver": so.qp_solver,
+            "qp_solver_cond_N": self.solver_options["qp_solver_cond_N"],
+            "model": m.name,
             "nlp_solver_type": so.nlp_solver_type,
             "integrator_type": so.integrator_type,
             "W": np.asarray(ocp.cost.W).tolist(),
@@ -58,6 +68,9 @@ class AcadosOcpSolver:
             self.x0 = value
         elif field in ("p", "lbu", "ubu"):
             getattr(self, field)[k] = value
+
+    def reset(self):
+        pass
 
     def solve(self):
         x, self.u = self.x0, []
