@@ -21,6 +21,16 @@ ERR_TOL = 1e-6
 BOUND_TOL = 1e-9
 #: rows that stop at the budget still do at least this many steps.
 MIN_STEPS = 100
+#: the condensed QPs of one (config, N) are kept in memory (K (4N)^2 doubles of H):
+#: a horizon records at most this many bytes' worth of steps (N = 50: 5033 steps,
+#: N = 100: 1258), and at least MIN_STEPS.
+QP_MEMORY_BYTES = int(1.5 * 2**30)
+
+
+def steps_at(steps: int, N: int) -> int:
+    """The closed-loop steps recorded at horizon N: ``steps``, capped by QP_MEMORY_BYTES."""
+    n = 4 * N
+    return max(min(int(steps), QP_MEMORY_BYTES // (8 * n * n)), MIN_STEPS)
 
 #: the repository checkout (``.bench/`` lives there; ``se23gen sim`` runs there).
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,7 +50,7 @@ class BenchOptions:
     """What ``se23gen bench`` runs (the CLI's flags; see :mod:`se23gen.bench`)."""
 
     steps: int = 10000
-    horizons: tuple = (10, 20, 40)
+    horizons: tuple = (10, 20, 50, 100)
     configs: tuple = ("mpc",)
     skip_peers: bool = False
     row_budget_s: float = 20.0

@@ -21,8 +21,8 @@ import numpy as np
 
 from se23gen import __version__
 from se23gen.bench.library import library_dir
-from se23gen.bench.options import BenchOptions, log
-from se23gen.bench.peers import PEER_ROWS, PEERS, ensure_peer_env, peer_rows
+from se23gen.bench.options import BenchOptions, log, steps_at
+from se23gen.bench.peers import ACADOS_ROWS, PEER_ROWS, PEERS, ensure_peer_env, peer_rows
 from se23gen.bench.realtime import realtime_factor, sim_subprocess
 from se23gen.bench.recording import (
     QPSet,
@@ -34,22 +34,27 @@ from se23gen.bench.recording import (
 )
 from se23gen.bench.scoring import (
     active_bounds_entry,
+    best_of_row,
     reference_solutions,
     scored_row,
     skipped_row,
 )
 from se23gen.bench.solvers import QP_ROWS, SolverContext
 from se23gen.bench.steps import checked_harness, harness_row, run_harness, time_ctypes
-from se23gen.bench.table import machine, print_table, settings, targets, write_json
+from se23gen.bench.table import growth, machine, print_table, settings, targets, write_json
 from se23gen.bench.timing import RowData, quiet_stdout, run_qp_solver, spread_order
 
+#: The computed row: the fastest right acados configuration at each (config, N).
+ACADOS_BEST = "acados_best"
 #: Row names of the JSON, in table order: the whole step from C and through ctypes,
-#: the QP-level rows, the peers.
+#: the QP-level rows, the peers (``acados_best`` after the acados configurations).
 ROW_NAMES = (
     "generated_c",
     "generated_ctypes",
     *(row.name for row in QP_ROWS),
-    *(peer.name for peer in PEER_ROWS),
+    *ACADOS_ROWS,
+    ACADOS_BEST,
+    *(peer.name for peer in PEER_ROWS if peer.name not in ACADOS_ROWS),
 )
 #: The rows whose answers seed the certified polish of the reference (the last one
 #: present wins: DAQP's answer where both exist).
@@ -138,6 +143,8 @@ def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, Ua, aq: QPSet, a_
         if r.U_active is not None and a_ref is not None:
             row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq)
         out.append(row)
+    if any(r["name"] in ACADOS_ROWS for r in out):
+        out.append(best_of_row(out, ACADOS_ROWS, ACADOS_BEST, N, config))
     by = {r["name"]: r for r in out}
     py_med = (by.get("python_reference") or {}).get("median_us")
     for r in out:
@@ -156,8 +163,9 @@ def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list
     t_start = time.perf_counter()
     lib_dir, cfg, origin = library_dir(config, N, opts.work)
     build.ensure_built(lib_dir)
-    log(f"{tag}: {origin}; recording {opts.steps} closed-loop steps")
-    rec = record_closed_loop(lib_dir, opts.steps, opts.seed)
+    steps = steps_at(opts.steps, N)
+    log(f"{tag}: {origin}; recording {steps} closed-loop steps")
+    rec = record_closed_loop(lib_dir, steps, opts.seed)
     rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
@@ -224,7 +232,7 @@ def run(opts: BenchOptions) -> dict:
             rows, info = bench_one(config, N, opts, envs)
             results.extend(rows)
             runs.append(info)
-    doc: dict = {"results": results}
+    doc: dict = {"results": results, "growth": growth(results)}
     _add_realtime(doc, opts)
     doc["targets"] = targets(results, doc)
     doc["peers"] = peers_info

@@ -31,7 +31,9 @@ QPs, and the table's verdict names both.
 
 :func:`scored_row` is a row's JSON entry,
 :func:`active_bounds_entry` its ``active_bounds`` part, :func:`skipped_row`
-the entry of a row that could not run.
+the entry of a row that could not run, :func:`best_of_row` a computed row: the
+fastest right row of a group (``acados_best``: the fastest acados
+configuration at that N, which the targets compare with).
 """
 
 from __future__ import annotations
@@ -308,3 +310,27 @@ def skipped_row(name: str, N: int, config: str, reason: str) -> dict:
         "wrong": None,
         "skipped": reason,
     }
+
+
+def best_of_row(rows: list[dict], names, name: str, N: int, config: str) -> dict:
+    """The computed row ``name``: a copy of the row of ``names`` with the lowest median
+    among those that ran and are right (on the run and with active bounds), with
+    ``best_of`` naming it and ``candidates`` every one's median (None: skipped or
+    wrong); a skipped row when none qualifies."""
+    cands = {}
+    for r in rows:
+        if r["name"] not in names:
+            continue
+        a = r.get("active_bounds") or {}
+        right = r.get("median_us") is not None and r.get("wrong") is False and not a.get("wrong")
+        cands[r["name"]] = r["median_us"] if right else None
+    ok = {k: v for k, v in cands.items() if v is not None}
+    if not ok:
+        out = skipped_row(name, N, config, f"no right row among {', '.join(names)}")
+        out["candidates"] = cands
+        return out
+    best = min(ok, key=ok.get)
+    src = next(r for r in rows if r["name"] == best)
+    out = {k: v for k, v in src.items() if k not in ("peer",)}
+    out.update(name=name, best_of=best, candidates=cands)
+    return out

@@ -2,8 +2,13 @@
 
 * :func:`targets` -- the project's targets (``generated_c`` N = 10 median <=
   10 us, the generated QP no slower than DAQP's, >= 4x faster than acados at
-  N = 10, >= 20x real time, ``se23gen sim`` under 3.5 s, the generated rows
-  right), each ``{target, value, limit, met}``;
+  N = 10, >= 3x faster than ``acados_best`` -- the fastest right acados
+  configuration -- at every N, with and without active bounds, >= 20x real
+  time, ``se23gen sim`` under 3.5 s, the generated rows right), each
+  ``{target, value, limit, met}``;
+* :func:`growth` -- each row's growth ratio t(N_max) / t(N_prev) of the two
+  largest horizons of the run (t(100) / t(50) by default), median and p99,
+  also with active bounds;
 * :func:`machine` and :func:`settings` -- what ran, where;
 * :func:`verdict` -- a row's last column: ``ok``, ``WRONG on the run`` and / or
   ``WRONG with active bounds`` (with the counts), or ``skipped: why``;
@@ -61,6 +66,21 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
             cm, am = c["median_us"], a["median_us"]
             what = f"generated_c N={N} >= 4x faster than acados (median)"
             add(what, am / cm, 4.0, am >= 4.0 * cm)
+        b = get("acados_best", N)
+        for name in ("generated_c", "ocp_riccati"):
+            c = get(name, N)
+            if c and b:
+                cm, bm = c["median_us"], b["median_us"]
+                what = f"{name} N={N} >= 3x faster than acados_best ({b['best_of']}, median)"
+                add(what, bm / cm, 3.0, bm >= 3.0 * cm)
+        qa = ((get("ocp_riccati", N) or {}).get("active_bounds") or {}).get("median_us")
+        ba = ((b or {}).get("active_bounds") or {}).get("median_us")
+        if qa and ba:
+            what = (
+                f"ocp_riccati N={N} with active bounds >= 3x faster than acados_best "
+                f"({b['best_of']}, median)"
+            )
+            add(what, ba / qa, 3.0, ba >= 3.0 * qa)
     rt = doc.get("realtime") or {}
     if "realtime_factor" in rt:
         f = rt["realtime_factor"]
@@ -73,6 +93,34 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
         if r["name"].startswith("generated") and r.get("max_err") is not None:
             what = f"{r['name']} {r['config']} N={r['N']} max_err <= 1e-6"
             add(what, r["max_err"], ERR_TOL, not r["wrong"])
+    return out
+
+
+def growth(results: list[dict]) -> dict:
+    """{config: {row: {from_N, to_N, median, p99, active_median}}}: t(to_N) / t(from_N)
+    of the two largest horizons where the row ran at both; also set as the ``growth``
+    of the row at to_N."""
+    by: dict = {}
+    for r in results:
+        if r.get("median_us") is not None:
+            by.setdefault((r.get("config"), r["name"]), {})[r["N"]] = r
+    out: dict = {}
+    for (config, name), rows in by.items():
+        if len(rows) < 2:
+            continue
+        a, b = sorted(rows)[-2:]
+        ra, rb = rows[a], rows[b]
+        aa, ab = ra.get("active_bounds") or {}, rb.get("active_bounds") or {}
+        am, bm = aa.get("median_us"), ab.get("median_us")
+        g = {
+            "from_N": a,
+            "to_N": b,
+            "median": rb["median_us"] / ra["median_us"],
+            "p99": rb["p99_us"] / ra["p99_us"],
+            "active_median": bm / am if am and bm else None,
+        }
+        rb["growth"] = g
+        out.setdefault(config, {})[name] = g
     return out
 
 
@@ -158,29 +206,42 @@ def verdict(r: dict) -> str:
 
 def _print_results(results: list[dict], f) -> None:
     head = (
-        f"{'config':<9} {'N':>3} {'row':<18} {'median us':>10} {'p99 us':>10} {'max_err':>9} "
-        f"{'bound viol':>10} {'steps':>6} {'err@active':>10} {'xPython':>8}  verdict"
+        f"{'config':<9} {'N':>3} {'row':<26} {'median us':>10} {'p99 us':>10} {'max_err':>9} "
+        f"{'bound viol':>10} {'steps':>6} {'med@active':>10} {'p99@active':>10} "
+        f"{'err@active':>10} {'xPython':>8} {'xAcBest':>7} {'growth':>6}  verdict"
     )
     print(head, file=f)
     print("-" * len(head), file=f)
     last = None
+    best = {
+        (r.get("config"), r["N"]): r.get("median_us")
+        for r in results
+        if r["name"] == "acados_best"
+    }
     for r in results:
         key = (r.get("config"), r["N"])
         if last is not None and key != last:
             print("", file=f)
         last = key
         a = r.get("active_bounds") or {}
+        bm, m = best.get(key), r.get("median_us")
+        name = r["name"] + (f" <{r['best_of']}>" if r.get("best_of") else "")
         print(
-            f"{r.get('config', ''):<9} {r['N']:>3} {r['name']:<18} "
-            f"{_fmt(r.get('median_us'), '10.2f')} {_fmt(r.get('p99_us'), '10.2f')} "
+            f"{r.get('config', ''):<9} {r['N']:>3} {name:<26} "
+            f"{_fmt(m, '10.2f')} {_fmt(r.get('p99_us'), '10.2f')} "
             f"{_fmt(r.get('max_err'), '9.1e')} {_fmt(r.get('bound_violation'), '10.1e')} "
-            f"{r.get('steps', 0):>6} {_fmt(a.get('max_err'), '10.1e')} "
-            f"{_fmt(r.get('speedup_vs_python'), '8.1f')}  {verdict(r)}",
+            f"{r.get('steps', 0):>6} {_fmt(a.get('median_us'), '10.2f')} "
+            f"{_fmt(a.get('p99_us'), '10.2f')} {_fmt(a.get('max_err'), '10.1e')} "
+            f"{_fmt(r.get('speedup_vs_python'), '8.1f')} "
+            f"{_fmt(bm / m if bm and m else None, '7.2f')} "
+            f"{_fmt((r.get('growth') or {}).get('median'), '6.2f')}  {verdict(r)}",
             file=f,
         )
     print(
         "max_err: max |U - U*| / (ub - lb) on the run's QPs (du_0 for generated_c/_ctypes); "
-        "err@active: the same on QPs with active bounds",
+        "med/p99/err@active: the same rows timed and scored on the active-bound sequence; "
+        "xAcBest: acados_best's median / the row's; growth: t(N) / t(previous N) of the "
+        "medians (at the largest N)",
         file=f,
     )
 
@@ -237,10 +298,23 @@ def _print_targets(targets_: list[dict], f) -> None:
             print(f"  [{'met' if t['met'] else 'MISSED'}] {t['target']}: {vs}", file=f)
 
 
+def _print_growth(growth_: dict, f) -> None:
+    for config, rows in (growth_ or {}).items():
+        for name, g in rows.items():
+            act = g.get("active_median")
+            act_s = f", with active bounds {act:.2f}" if act else ""
+            print(
+                f"growth {config} {name}: t({g['to_N']}) / t({g['from_N']}) = "
+                f"{g['median']:.2f} (median), {g['p99']:.2f} (p99){act_s}",
+                file=f,
+            )
+
+
 def print_table(doc: dict, file=None) -> None:
     """The readable table of a bench document."""
     f = file or sys.stdout
     _print_results(doc["results"], f)
+    _print_growth(doc.get("growth"), f)
     _print_realtime_and_peers(doc, f)
     _print_references(doc.get("runs", []), f)
     _print_targets(doc.get("targets") or [], f)

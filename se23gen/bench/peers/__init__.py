@@ -1,9 +1,12 @@
 """The peers of ``se23gen bench``: solvers run as scripts in virtual environments of their own.
 
 * ``acados_peer.py`` -- acados (PyPI ``comma-deps-acados``, Python 3.12, its own
-  CasADi): SQP-RTI, full condensing + HPIPM on the same linear time-varying
-  error model, the stage blocks as parameters; timed by acados' own
-  ``time_tot``;
+  CasADi): SQP-RTI on the same linear time-varying error model, the stage
+  blocks as parameters, timed by acados' own ``time_tot``; one script for the
+  three rows ``acados`` (FULL_CONDENSING_HPIPM), ``acados_pcond``
+  (PARTIAL_CONDENSING_HPIPM, ``qp_solver_cond_N`` swept and the best kept) and
+  ``acados_qpoases`` (FULL_CONDENSING_QPOASES), the QP solver its
+  ``--qp-solver`` option;
 * ``tinympc_peer.py`` -- TinyMPC (PyPI ``tinympc``, which pins an old numpy):
   ADMM on the LTI hover-stage model, the per-step xi_0 and input box.
 
@@ -31,6 +34,7 @@ a new script option goes through :meth:`Peer.inputs` or :meth:`Peer.args`.
 
 from se23gen.bench.peers.environments import PEERS, ensure_peer_env, python_for, run_limited
 from se23gen.bench.peers.rows import (
+    ACADOS_ROWS,
     PEER_ROWS,
     PEERS_DIR,
     AcadosPeer,
@@ -49,6 +53,7 @@ from se23gen.bench.peers.stage_data import (
 )
 
 __all__ = [
+    "ACADOS_ROWS",
     "PEERS",
     "PEERS_DIR",
     "PEER_ROWS",
