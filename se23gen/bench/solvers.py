@@ -14,7 +14,14 @@ interface):
 * ``qpoases`` and ``qrqp`` through CasADi's ``conic`` interface (arguments
   converted to DM outside the timed call);
 * ``qrqp_codegen`` -- the same qrqp conic generated to C by CasADi, compiled
-  ``-O2`` and called through ctypes.
+  ``-O2`` and called through ctypes;
+* ``ocp_riccati`` -- the generated stage-wise OCP QP solver
+  (:mod:`se23gen.ocp_codegen`, Riccati based, rendered for the configuration's
+  proved Euler structure into ``.bench/gen/ocp-NAME/``, loaded by
+  :class:`se23gen.ocp_runtime.COCP`) on the same QPs in the stage-wise form:
+  A_k from the step's model blocks, Q = 2 diag(Q), R = 2 diag(R), P = 2 P_N,
+  the same box; warm-started through ``*_ocp_shift`` as the condensed solver
+  is through ``se23_qp_shift``.
 
 :data:`QP_ROWS` lists them in table order, with ``python_reference``
 (:class:`se23gen.bench.steps.PythonReference`, the same interface on the
@@ -30,7 +37,7 @@ import json
 import os
 import subprocess
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -339,6 +346,101 @@ class QrqpCodegenQP:
         return self.x, self.flag == 0, 0
 
 
+def _ocp_library(cfg, st, work: Path) -> Path:
+    """The compiled OCP solver of ``cfg``'s horizon and Euler structure ``st`` in
+    ``work/gen/ocp-NAME/`` (rendered and compiled again only when its sources change)."""
+    from se23gen import build, ocp_runtime
+
+    N = cfg.mpc.horizon
+    d = Path(work) / "gen" / f"ocp-{cfg.name}"
+    probe = d / "render"
+    ocp_runtime.render(probe, st, N, 0, 0, tv_cost=False, method="eliminate")
+    key = {n: build.sha256_file(probe / n) for n in sorted(os.listdir(probe))}
+    key["cc"] = build.compiler()
+    stamp = d / "build.json"
+    so = probe / f"libse23ocp_{build.compiler()}_double.so"
+    if not (so.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):
+        ocp_runtime.compile_so(probe, cc=build.compiler())
+        stamp.write_text(json.dumps(key))
+    return so
+
+
+class OcpRiccatiQP:
+    """The generated stage-wise OCP QP solver (Riccati recursion, dual active set),
+    warm through ``se23_ocp_shift``, on the recorded QPs in the stage-wise form."""
+
+    name = "ocp_riccati"
+    warm = True
+    note = "stage-wise form of the same QP; warm: se23_ocp_shift by one stage, then solve"
+    timing = "ctypes se23_ocp_shift + se23_ocp_solve (problem struct written outside the call)"
+
+    def __init__(self, ctx: SolverContext, qps: QPSet) -> None:
+        from se23gen import ocp_codegen, ocp_qp, ocp_runtime
+        from se23gen.bench.peers.stage_data import terminal_cost
+
+        cfg = ctx.cfg
+        mc = cfg.mpc
+        if mc.discretization != "euler":
+            raise Se23genError("ocp_riccati: only the Euler structure is rendered here")
+        p, consts = ctx.stage_blocks()
+        st = ocp_codegen.euler_structure(cfg.nx, consts)
+        self.flops = ocp_codegen.flops_per_stage(st)
+        self.N = N = mc.horizon
+        self.c = ocp_runtime.COCP(
+            _ocp_library(cfg, st, ctx.work), st, N, 0, 0, tv_cost=False, method="eliminate"
+        )
+        self.p = p
+        A = np.array([st.matrices(p[0, k], np.zeros(0))[0] for k in range(N)])
+        B = np.array([st.matrices(p[0, k], np.zeros(0))[1] for k in range(N)])
+        first = ocp_qp.OCPQP(
+            A=A,
+            B=B,
+            x0=qps.xi0[0],
+            Q=2.0 * np.diag(np.asarray(mc.Q, float)),
+            R=2.0 * np.diag(np.asarray(mc.R, float)),
+            P=2.0 * terminal_cost(cfg),
+            lbu=qps.lb[0].reshape(N, 4),
+            ubu=qps.ub[0].reshape(N, 4),
+        )
+        self.c.load(first)  # Q, R, P and the zero terms once; per step: Av, x0, box
+        self.Av = self.c.qp_field("Av", N * st.nav)
+        self.x0 = self.c.qp_field("x0", cfg.nx)
+        self.lbu = self.c.qp_field("lbu", N * 4)
+        self.ubu = self.c.qp_field("ubu", N * 4)
+        self.u = np.zeros(N * 4)
+        self.it = ctypes.c_int(0)
+        self.p_it = ctypes.pointer(self.it)
+        self.max_iter = ocp_qp.default_max_iter(N, 4, 0, 0)
+        vp = ctypes.c_void_p
+        self.args = (
+            vp(ctypes.addressof(self.c.ws_buf)),
+            vp(ctypes.addressof(self.c.qp_buf)),
+            vp(self.u.ctypes.data),
+        )
+        self.first = True
+        self.status = -1
+        self.extra = {"flops_per_stage": {k: self.flops[k] for k in ("factor", "pass")}}
+
+    def prepare(self, qps: QPSet, i: int):
+        step = int(qps.step[i]) if qps.step is not None else i
+        self.Av[:] = self.p[step].reshape(-1)
+        self.x0[:] = qps.xi0[i]
+        self.lbu[:] = qps.lb[i]
+        self.ubu[:] = qps.ub[i]
+        return None
+
+    def solve(self, _a) -> None:
+        c = self.c
+        if not self.first:
+            c._shift(self.args[0])
+        self.first = False
+        ws, qp, u = self.args
+        self.status = c._solve(ws, qp, u, None, self.max_iter, self.p_it)
+
+    def result(self):
+        return self.u, self.status == 0, self.it.value
+
+
 # --------------------------------------------------------------------------------------
 # The registry
 # --------------------------------------------------------------------------------------
@@ -353,6 +455,21 @@ class SolverContext:
     sizes: dict  # the library's compile-time sizes (se23gen.bench.steps.harness_sizes)
     rec: Recording  # the recorded inputs the QPs were built from
     work: Path  # the bench's cache and scratch directory
+    cache: dict = field(default_factory=dict, compare=False)
+
+    def stage_blocks(self) -> tuple[np.ndarray, dict]:
+        """(p (K, N, 27), constants) of the Euler structure of every recorded step
+        (se23gen.bench.peers.stage_data.stage_params, checked against the Python model
+        and computed once per context)."""
+        if "stage" not in self.cache:
+            from se23gen.bench.peers.stage_data import check_model_layout, stage_params
+
+            p, mode, consts = stage_params(self.cfg, self.rec)
+            worst = check_model_layout(self.cfg, self.rec, p, mode, consts)
+            if mode != "euler" or worst > 1e-12:
+                raise Se23genError(f"stage blocks: mode {mode}, layout check {worst:.2e}")
+            self.cache["stage"] = (p, consts)
+        return self.cache["stage"]
 
 
 @dataclass(frozen=True)
@@ -386,4 +503,5 @@ QP_ROWS: tuple[QPRow, ...] = (
     QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n)),
     QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n)),
     QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work)),
+    QPRow("ocp_riccati", OcpRiccatiQP),
 )

@@ -32,6 +32,9 @@ import numpy as np
 
 from se23gen.bench.options import BOUND_TOL, ERR_TOL
 
+#: The rows of the project's generated code, which must be right.
+GENERATED_ROWS = ("generated_c", "generated_ctypes", "generated_qp_only", "ocp_riccati")
+
 # --------------------------------------------------------------------------------------
 # The document
 # --------------------------------------------------------------------------------------
@@ -90,7 +93,7 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
         what = f"se23gen sim --backend c --duration {sp_['duration_s']:g}: wall < 3.5 s"
         add(what, sp_["wall_s"], 3.5, sp_["wall_s"] < 3.5)
     for r in results:
-        if r["name"].startswith("generated") and r.get("max_err") is not None:
+        if r["name"] in GENERATED_ROWS and r.get("max_err") is not None:
             what = f"{r['name']} {r['config']} N={r['N']} max_err <= 1e-6"
             add(what, r["max_err"], ERR_TOL, not r["wrong"])
     return out
@@ -315,6 +318,13 @@ def print_table(doc: dict, file=None) -> None:
     f = file or sys.stdout
     _print_results(doc["results"], f)
     _print_growth(doc.get("growth"), f)
+    flops = next((r["flops_per_stage"] for r in doc["results"] if r.get("flops_per_stage")), None)
+    if flops:
+        print(
+            f"ocp_riccati flops per stage (ocp_codegen.flops_per_stage, Euler structure): "
+            f"factorisation {flops['factor']}, pass {flops['pass']}",
+            file=f,
+        )
     _print_realtime_and_peers(doc, f)
     _print_references(doc.get("runs", []), f)
     _print_targets(doc.get("targets") or [], f)

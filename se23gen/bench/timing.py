@@ -11,7 +11,7 @@ collector is off inside the timed loops (:func:`no_gc`).
 An adapter timed by :func:`run_qp_solver` has ``name``, ``warm`` and
 ``prepare(qps, i) -> args`` (untimed), ``solve(args)`` (timed) and
 ``result() -> (U, ok, iterations)`` (untimed); optional ``timing`` and ``note``
-strings go into its JSON row.
+strings and an ``extra`` dict go into its JSON row.
 """
 
 from __future__ import annotations
@@ -125,4 +125,5 @@ def run_qp_solver(solver, qps: QPSet, order: np.ndarray, budget_s: float) -> Row
         solver_ok=ok[:done],
         timing=getattr(solver, "timing", ""),
         note=getattr(solver, "note", ""),
+        extra=dict(getattr(solver, "extra", {})),
     )
