@@ -62,6 +62,10 @@ STOPPED = frozenset({"MaxIterations", "MaxTime"})
 def _clarabel_settings(tight: bool, tol: float, max_iter: int):
     st = clarabel.DefaultSettings()
     st.verbose = False
+    # one thread: a multi-threaded factorisation starts a rayon pool, which a forked
+    # process (the bench's reference workers) inherits without its threads and waits
+    # on forever
+    st.max_threads = 1
     st.max_iter = int(max_iter)
     t = 1e-12 if tight else float(tol)
     st.tol_gap_abs = t

@@ -71,9 +71,12 @@ def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
         assert a["qps"] > 0 and isinstance(a["wrong"], bool) and _finite(a["max_err"]), r
     ref = doc["runs"][0]["active_bound_qps"]
     assert ref["active_bound_steps"] == a["qps"]  # they do have active bounds
-    # the peers were asked to stay out: their rows say so
-    for name in ("acados", "tinympc"):
+    # the peers were asked to stay out: their rows say so, and acados_best has none
+    for name in ("acados", "acados_pcond", "acados_qpoases", "tinympc"):
         assert rows[names.index(name)]["skipped"] == "--skip-peers"
+    best = rows[names.index("acados_best")]
+    assert best["skipped"].startswith("no right row among acados")
+    assert best["candidates"] == dict.fromkeys(("acados", "acados_pcond", "acados_qpoases"))
     if doc["runs"][0]["library"] == "generated/mpc":  # the packaged library is current
         assert doc["sim_subprocess"]["returncode"] == 0, doc["sim_subprocess"]
     assert all(isinstance(t["met"], bool) for t in doc["targets"])
@@ -206,6 +209,67 @@ def test_a_peer_that_cannot_install_is_a_skipped_row(qps, tmp_path, monkeypatch)
     assert rows == [bench.skipped_row("acados", 10, "mpc", info["reason"])]
 
 
+def test_the_active_bound_sequence_is_consecutive_and_binds_on_every_qp(qps):
+    from se23gen.bench.recording import active_bound_set
+
+    _, _, q, _, _ = qps
+    aq, idx, scale = active_bound_set(q, 40)
+    a = idx[0]
+    assert idx.tolist() == list(range(a, a + 40)) and aq.step.tolist() == idx.tolist()
+    assert a <= 1 and np.all(np.abs(q.g[:a]) == 0)  # from the first QP that can scale
+    assert np.all(scale > 1.0)
+    Ua, info = bench.reference_solutions(aq, None, 0.0, workers=1)
+    assert info["active_bound_steps"] == len(aq) == 40  # bounds bind on every one
+    assert np.array_equal(aq.g, q.g[a : a + 40] * scale[:, None])
+
+
+def _row(name, N, med, wrong=False, active=None, config="mpc"):
+    r = {"name": name, "N": N, "config": config, "median_us": med, "p99_us": 2.0 * med}
+    r.update(wrong=wrong, max_err=0.0, active_bounds=active)
+    return r
+
+
+def test_acados_best_is_the_fastest_right_configuration():
+    from se23gen.bench.scoring import best_of_row
+
+    names = ("acados", "acados_pcond", "acados_qpoases")
+    rows = [
+        _row("acados", 50, 300.0, active={"median_us": 900.0, "wrong": False}),
+        _row("acados_pcond", 50, 200.0, active={"median_us": 950.0, "wrong": False}),
+        _row("acados_qpoases", 50, 100.0, wrong=True),  # fastest, but wrong: not counted
+        _row("daqp", 50, 10.0),
+    ]
+    b = best_of_row(rows, names, "acados_best", 50, "mpc")
+    assert (b["name"], b["best_of"], b["median_us"]) == ("acados_best", "acados_pcond", 200.0)
+    assert b["candidates"] == {"acados": 300.0, "acados_pcond": 200.0, "acados_qpoases": None}
+    assert b["active_bounds"]["best_of"] == "acados" and b["active_bounds"]["median_us"] == 900.0
+    rows[1]["active_bounds"]["wrong"] = True  # wrong with active bounds: out too
+    assert best_of_row(rows, names, "acados_best", 50, "mpc")["best_of"] == "acados"
+
+
+def test_growth_is_the_ratio_of_the_two_largest_horizons_and_targets_use_acados_best():
+    from se23gen.bench.table import growth, targets
+
+    res = [
+        _row("generated_c", 10, 5.0),
+        _row("generated_c", 50, 40.0),
+        _row("generated_c", 100, 100.0),
+        _row("acados", 50, 100.0),
+        _row("acados", 100, 250.0),
+        {**_row("acados_best", 100, 250.0), "best_of": "acados"},
+        {"name": "osqp", "N": 100, "config": "mpc", "median_us": None, "skipped": "x"},
+    ]
+    g = growth(res)
+    assert g["mpc"]["generated_c"] == {
+        "from_N": 50, "to_N": 100, "median": 2.5, "p99": 2.5, "active_median": None,
+    }  # fmt: skip
+    assert g["mpc"]["acados"]["median"] == 2.5 and "osqp" not in g["mpc"]
+    assert res[2]["growth"] is g["mpc"]["generated_c"] and "growth" not in res[1]
+    t = {x["target"]: x for x in targets(res, {})}
+    hit = t["generated_c N=100 >= 3x faster than acados_best (acados, median)"]
+    assert hit["value"] == 2.5 and hit["met"] is False
+
+
 def test_spread_order_is_a_permutation_whose_prefixes_spread():
     for K in (1, 2, 7, 200, 1000):
         o = bench.spread_order(K)
@@ -234,7 +298,8 @@ def test_options_are_validated():
 def test_the_registries_give_the_table_order_and_find_their_files():
     assert bench.ROW_NAMES == (
         "generated_c", "generated_ctypes", "generated_qp_only", "python_reference",
-        "clarabel", "osqp", "daqp", "qpoases", "qrqp", "qrqp_codegen", "acados", "tinympc",
+        "clarabel", "osqp", "daqp", "qpoases", "qrqp", "qrqp_codegen", "ocp_riccati",
+        "acados", "acados_pcond", "acados_qpoases", "acados_best", "tinympc",
     )  # fmt: skip
     from se23gen.bench import peers, steps
 
@@ -293,12 +358,16 @@ def test_each_peer_gets_the_common_inputs_and_its_own(qps, tmp_path, monkeypatch
     envs = {"acados": ("py-a", {"package": "a"}), "tinympc": ("py-t", {"package": "t"})}
     rows = bench.peer_rows(cfg, "mpc", rec, q, opts, envs, "t", (aq, a_idx))
     common = {"N", "Q", "R", "xi0", "lb", "ub", "budget_s", "active_xi0", "active_lb", "active_ub"}
-    assert set(given["acados"]) == common | {"nx", "h", "mode", "P", "p", "consts", "active_p"}
+    acados_in = common | {"nx", "h", "mode", "P", "p", "consts", "active_p"}
+    assert set(given["acados"]) == set(given["acados_qpoases"]) == acados_in
+    assert set(given["acados_pcond"]) == acados_in | {"cond_n", "sweep_steps"}
+    assert given["acados_pcond"]["cond_n"].tolist() == [1, 2, 5, 10]  # N = 10
     assert set(given["tinympc"]) == common | {"A", "B"}
     assert given["acados"]["active_p"].shape[0] == len(aq)
-    acados, tiny = rows
-    assert (acados.name, tiny.name) == ("acados", "tinympc")
+    acados, pcond, qpoases, tiny = rows
+    assert [r.name for r in rows] == ["acados", "acados_pcond", "acados_qpoases", "tinympc"]
     assert list(acados.extra) == ["wall_us_median", "peer"] and list(tiny.extra) == ["peer"]
+    assert list(pcond.extra) == ["wall_us_median", "qp_solver_cond_N", "peer"]
     assert acados.extra["peer"] == {"v": 1, "env": {"package": "a"}}
     assert acados.solver_ok.all() and tiny.solver_ok.all() and tiny.U_active.shape[0] == len(aq)
 
@@ -310,6 +379,7 @@ def test_the_peer_scripts_keep_their_contract_with_the_bench(qps, tmp_path):
     """Both peer scripts, run by run_peer as the bench runs them, on stand-in solvers
     (tests/bench_peer_stubs: the real ones install from PyPI into .bench/ venvs): their
     inputs, options, model and outputs are what the bench's side reads."""
+    from se23gen.bench import peers
     from se23gen.bench.peers import stage_data
     from se23gen.bench.recording import active_bound_set
     from se23gen.controllers.mpc import SE23MPC
@@ -322,9 +392,21 @@ def test_the_peer_scripts_keep_their_contract_with_the_bench(qps, tmp_path):
     opts = bench.BenchOptions(steps=10, horizons=(10,), skip_peers=True, work=tmp_path)
     envs = {"acados": (str(python), {}), "tinympc": (str(python), {})}
     rows = bench.peer_rows(cfg, "mpc", rec, q, opts, envs, "t", (aq, a_idx))
-    assert [getattr(r, "name", r) for r in rows] == ["acados", "tinympc"]
+    # the stand-in wheel has no libacados: the qpOASES row says the build lacks it
+    qpoases = rows.pop(2)
+    assert qpoases["name"] == "acados_qpoases" and qpoases["steps"] == 0
+    assert "this acados build has no FULL_CONDENSING_QPOASES" in qpoases["skipped"]
+    assert [r.name for r in rows] == ["acados", "acados_pcond", "tinympc"]
     N = cfg.mpc.horizon
+    sweep = rows[1].extra["peer"]["cond_n_sweep"]  # one build per cond_N, the best kept
+    assert [e["cond_N"] for e in sweep] == peers.cond_n_candidates(N) == [1, 2, 5, 10]
+    assert rows[1].extra["qp_solver_cond_N"] in [e["cond_N"] for e in sweep]
+    for c in (1, 2, 5):
+        ocp_c = json.loads((tmp_path / "peers" / "acados_pcond-t" / "acados" / f"ocp_c{c}.json")
+                           .read_text())  # fmt: skip
+        assert ocp_c["qp_solver"] == "PARTIAL_CONDENSING_HPIPM" and ocp_c["qp_solver_cond_N"] == c
     for r in rows:
+        assert r.active_times_us.shape == (len(aq),), r.name  # timed on the active sequence
         assert r.U.shape == (len(q), 4 * N) and r.times_us.shape == (len(q),), r.name
         assert r.U_active.shape == (len(aq), 4 * N) and r.solver_ok.all(), r.name
         assert bench.score(r.U, r.U, q.lb, q.ub)["bound_violation"] == 0.0, r.name

@@ -32,6 +32,7 @@ def steps_at(steps: int, N: int) -> int:
     n = 4 * N
     return max(min(int(steps), QP_MEMORY_BYTES // (8 * n * n)), MIN_STEPS)
 
+
 #: the repository checkout (``.bench/`` lives there; ``se23gen sim`` runs there).
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_WORK = ROOT / ".bench"
@@ -55,7 +56,7 @@ class BenchOptions:
     skip_peers: bool = False
     row_budget_s: float = 20.0
     reference_budget_s: float = 30.0
-    active_qps: int = 200
+    active_qps: int = 2000
     peer_install_timeout_s: float = 600.0
     peer_run_timeout_s: float = 900.0
     realtime_duration_s: float = 30.0

@@ -7,8 +7,10 @@
   the runtime passes to the step (its control period).
 * :func:`extract_qps` -- the condensed box QP of every recorded step
   (``se23_mpc_get_qp`` after a ctypes replay): H, g, lb, ub and xi_0.
-* :func:`active_bound_set` -- recorded QPs with the initial error scaled until
-  input bounds are active at the optimum (the circle's own QPs may have none).
+* :func:`active_bound_set` -- a run of consecutive recorded QPs with the
+  initial error scaled until input bounds bind on every one
+  (the circle's own QPs may have none): every QP-level row and peer is timed
+  on it too.
 * :func:`du0_of_u` -- the applied input u back to du_0 = (f_r - f, dR w_r - w)
   (docs/CONVENTIONS.md, "Tracking error and inputs"), which is what the rows
   of the whole step are compared by.
@@ -149,6 +151,11 @@ def du0_of_u(u: np.ndarray, rec: Recording, qps: QPSet) -> np.ndarray:
     return du
 
 
+#: The active-bound sequence's initial error: this many times the scale at which a
+#: QP's unconstrained minimiser touches its box.
+ACTIVE_FACTOR = 3.0
+
+
 def _scale_to_active(H, g, lb, ub, f: float) -> float:
     """f s*, where s* is the scale of g at which the unconstrained minimiser -H^-1 g
     first touches the box [lb, ub] (1 when it never does)."""
@@ -161,38 +168,30 @@ def _scale_to_active(H, g, lb, ub, f: float) -> float:
 
 
 def active_bound_set(qps: QPSet, m: int) -> tuple[QPSet, np.ndarray, np.ndarray]:
-    """(QPs, idx, scale): m recorded QPs, evenly spread, with the initial error scaled
-    so that input bounds are active at the optimum.
+    """(QPs, idx, scale): m consecutive recorded QPs (from the first with g != 0) with the
+    initial error scaled until input bounds are active at the optimum of every one: the
+    sequence the rows are timed on "with active bounds" (warm starts see a run).
 
     g and xi_0 are linear in each other (g = 2 Bbar' Qbar Abar xi_0), so scaling
     g by s is the same QP at the initial error s xi_0 (a larger disturbance).
-    s = f s*, where s* is the scale at which the unconstrained minimiser
-    -H^-1 g first touches the box and f runs evenly from 1.5 to 5 over the set.
+    s_i = ACTIVE_FACTOR s*_i, where s*_i is the scale at which the unconstrained
+    minimiser -H^-1 g of QP i first touches its box: every QP is the same factor
+    past that point, so consecutive QPs keep similar active sets.
     """
-    K = len(qps)
-    m = min(int(m), K)
-    if m > 0 and not np.any(np.max(np.abs(qps.g), axis=1) > 0):
-        m = 0
-    if m <= 0:
-        return (
-            QPSet(qps.H[:0], qps.g[:0], qps.lb[:0], qps.ub[:0], qps.xi0[:0], np.zeros(0, int)),
-            np.zeros(0, int),
-            np.zeros(0),
-        )
-    cand = np.flatnonzero(np.max(np.abs(qps.g), axis=1) > 0)  # g = 0 (xi_0 = 0) cannot scale
-    m = min(m, cand.size)
-    idx = cand[np.unique(np.round(np.linspace(0, cand.size - 1, m)).astype(np.int64))]
-    m = idx.size
-    scale = np.ones(m)
-    for j, i in enumerate(idx):
-        f = 1.5 + 3.5 * (j / (m - 1) if m > 1 else 0.0)
-        scale[j] = _scale_to_active(qps.H[i], qps.g[i], qps.lb[i], qps.ub[i], f)
-    out = QPSet(
-        H=qps.H[idx].copy(),
-        g=qps.g[idx] * scale[:, None],
-        lb=qps.lb[idx].copy(),
-        ub=qps.ub[idx].copy(),
-        xi0=qps.xi0[idx] * scale[:, None],
-        step=idx if qps.step is None else qps.step[idx],
+    nz = np.flatnonzero(np.max(np.abs(qps.g), axis=1) > 0)  # g = 0 (xi_0 = 0) cannot scale
+    a = int(nz[0]) if nz.size else len(qps)
+    m = min(max(int(m), 0), len(qps) - a)
+    idx = np.arange(a, a + m)
+    scale = np.array(
+        [_scale_to_active(qps.H[i], qps.g[i], qps.lb[i], qps.ub[i], ACTIVE_FACTOR) for i in idx]
+    )
+    sl = slice(a, a + m)
+    out = QPSet(  # H, lb, ub: views of the run's (the sequence is m consecutive steps)
+        H=qps.H[sl],
+        g=qps.g[sl] * scale[:, None],
+        lb=qps.lb[sl],
+        ub=qps.ub[sl],
+        xi0=qps.xi0[sl] * scale[:, None],
+        step=idx if qps.step is None else qps.step[sl],
     )
     return out, idx, scale

@@ -83,9 +83,12 @@ def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
 def _qp_rows(
     ctx: SolverContext, qps: QPSet, aq: QPSet, budget_s: float, N: int, config: str, tag: str
 ) -> list[RowData | dict]:
-    """Every row of QP_ROWS on the run's QPs (timed) and the active-bound QPs (untimed)."""
-    warm_order = np.arange(len(qps))
-    cold_order = spread_order(len(qps))
+    """Every row of QP_ROWS on the run's QPs and on the active-bound sequence, each
+    timed with the same budget (warm rows in order, cold ones in spread order)."""
+
+    def order(solver, K):
+        return np.arange(K) if solver.warm else spread_order(K)
+
     out: list[RowData | dict] = []
     for row in QP_ROWS:
         try:
@@ -97,14 +100,22 @@ def _qp_rows(
             out.append(skipped_row(row.name, N, config, f"set-up failed: {exc}"))
             continue
         log(f"{tag}: {row.name}")
-        order = warm_order if solver.warm else cold_order
         with quiet_stdout():
-            rd = run_qp_solver(solver, qps, order, budget_s)
+            rd = run_qp_solver(solver, qps, order(solver, len(qps)), budget_s)
             if row.active_bounds and len(aq):
-                # a fresh instance on the active-bound QPs (in order, no budget)
-                rd.U_active = run_qp_solver(row.make(ctx, aq), aq, np.arange(len(aq)), 0.0).U
+                # a fresh instance on the active-bound sequence, timed the same way
+                a = row.make(ctx, aq)
+                ra = run_qp_solver(a, aq, order(a, len(aq)), budget_s)
+                rd.U_active, rd.active_idx, rd.active_times_us = ra.U, ra.idx, ra.times_us
         out.append(rd)
     return out
+
+
+def _active_idx(rd: RowData, m: int) -> np.ndarray:
+    """The active-bound QPs ``rd.U_active`` answers (all of them, in order, by default)."""
+    if rd.active_idx is not None:
+        return rd.active_idx
+    return np.arange(min(m, rd.U_active.shape[0]))
 
 
 def _references(qps: QPSet, aq: QPSet, a_scale, by_name: dict, opts: BenchOptions, tag: str):
@@ -121,11 +132,11 @@ def _references(qps: QPSet, aq: QPSet, a_scale, by_name: dict, opts: BenchOption
     if not len(aq):
         return Ustar, ref_info, None, None
     log(f"{tag}: tight reference of {len(aq)} active-bound QPs")
-    a_seeds = None
+    a_seeds = np.full((len(aq), qps.n), np.nan)
     for src in SEED_ROWS:
         rd = by_name.get(src)
         if rd is not None and rd.U_active is not None:
-            a_seeds = rd.U_active
+            a_seeds[_active_idx(rd, len(aq))] = rd.U_active
     Ua, a_ref = reference_solutions(aq, a_seeds, opts.reference_budget_s, opts.workers)
     a_ref["scale_min"] = float(np.min(a_scale))
     a_ref["scale_max"] = float(np.max(a_scale))
@@ -141,7 +152,8 @@ def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, Ua, aq: QPSet, a_
             continue
         row = scored_row(r, N, config, Ustar, qps)
         if r.U_active is not None and a_ref is not None:
-            row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq)
+            idx = _active_idx(r, len(aq))
+            row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq, idx, r.active_times_us)
         out.append(row)
     if any(r["name"] in ACADOS_ROWS for r in out):
         out.append(best_of_row(out, ACADOS_ROWS, ACADOS_BEST, N, config))

@@ -22,12 +22,13 @@ counts the steps (:func:`score`).
 
 **Active bounds.**  The circle's QPs may have no active bound at all (then
 every exact solver agrees and the accuracy column says little about
-constraint handling).  So ``active_qps`` recorded QPs are also solved,
-untimed, with the initial error scaled until the input bounds are active at
-the optimum (:func:`se23gen.bench.recording.active_bound_set`); every
-QP-level row reports ``active_bounds`` = {qps, max_err, bound_violation,
-wrong, wrong_steps, nonfinite_steps} against the tight reference of those
-QPs, and the table's verdict names both.
+constraint handling).  So the first ``active_qps`` recorded QPs are also
+solved as a sequence with the initial error scaled until input bounds bind
+on every one
+(:func:`se23gen.bench.recording.active_bound_set`), timed as the run is;
+every QP-level row and peer reports ``active_bounds`` = {median_us, p99_us,
+steps, qps, max_err, bound_violation, wrong, wrong_steps, nonfinite_steps}
+against the tight reference of those QPs, and the table's verdict names both.
 
 :func:`scored_row` is a row's JSON entry,
 :func:`active_bounds_entry` its ``active_bounds`` part, :func:`skipped_row`
@@ -284,11 +285,22 @@ def scored_row(rd: RowData, N: int, config: str, Ustar, qps: QPSet) -> dict:
     return row
 
 
-def active_bounds_entry(U, Ustar, aq: QPSet) -> dict:
-    """A row's ``active_bounds``: its score on the active-bound QPs."""
-    sc = score(U, Ustar, aq.lb, aq.ub)
+def active_bounds_entry(U, Ustar, aq: QPSet, idx=None, times_us=None) -> dict:
+    """A row's ``active_bounds``: its score on the active-bound QPs ``idx`` it answered
+    (default all), and its median / p99 / steps there when it was timed."""
+    idx = np.arange(len(aq)) if idx is None else np.asarray(idx)
+    sc = score(U, Ustar[idx], aq.lb[idx], aq.ub[idx])
+    timed = {}
+    if times_us is not None and len(times_us):
+        t = np.asarray(times_us, float)
+        timed = {
+            "median_us": float(np.median(t)),
+            "p99_us": float(np.percentile(t, 99)),
+            "steps": int(t.size),
+        }
     return {
-        "qps": int(len(aq)),
+        **timed,
+        "qps": int(idx.size),
         "max_err": sc["max_err"],
         "bound_violation": sc["bound_violation"],
         "wrong": sc["wrong"],
@@ -316,7 +328,8 @@ def best_of_row(rows: list[dict], names, name: str, N: int, config: str) -> dict
     """The computed row ``name``: a copy of the row of ``names`` with the lowest median
     among those that ran and are right (on the run and with active bounds), with
     ``best_of`` naming it and ``candidates`` every one's median (None: skipped or
-    wrong); a skipped row when none qualifies."""
+    wrong), and as ``active_bounds`` that of the right row fastest on the
+    active-bound sequence (its own ``best_of``); a skipped row when none qualifies."""
     cands = {}
     for r in rows:
         if r["name"] not in names:
@@ -333,4 +346,13 @@ def best_of_row(rows: list[dict], names, name: str, N: int, config: str) -> dict
     src = next(r for r in rows if r["name"] == best)
     out = {k: v for k, v in src.items() if k not in ("peer",)}
     out.update(name=name, best_of=best, candidates=cands)
+    # with active bounds, the fastest there (it may be another configuration)
+    act = {
+        r["name"]: r["active_bounds"]
+        for r in rows
+        if r["name"] in ok and (r.get("active_bounds") or {}).get("median_us") is not None
+    }
+    if act:
+        a = min(act, key=lambda k: act[k]["median_us"])
+        out["active_bounds"] = {**act[a], "best_of": a}
     return out

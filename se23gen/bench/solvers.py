@@ -7,7 +7,8 @@ interface):
 
 * ``generated_qp_only`` -- ``se23_qp_shift`` + ``se23_qp_solve`` of the same
   library, called through ctypes, warm-started as in the step;
-* ``clarabel`` (default settings, cold: it has no warm start);
+* ``clarabel`` (default settings but ``max_threads = 1``, cold: it has no warm
+  start);
 * ``osqp`` (default settings, warm: ``update(Px, q, l, u)``);
 * ``daqp`` (``daqp.Model``: ``update(H, f, bounds)`` + ``solve``, warm from its
   last working set);
@@ -175,11 +176,11 @@ class OsqpQP:
 
 
 class ClarabelQP:
-    """Clarabel at its default settings, cold (new solver each step)."""
+    """Clarabel at its default settings but one thread, cold (new solver each step)."""
 
     name = "clarabel"
     warm = False
-    note = "cold (Clarabel has no warm start), default tolerances"
+    note = "cold (Clarabel has no warm start), default tolerances, max_threads = 1"
     timing = "clarabel.DefaultSolver(P, q, [I; -I], [ub; -lb]) + solve() (CSC outside)"
 
     def __init__(self, qps: QPSet) -> None:
@@ -195,6 +196,9 @@ class ClarabelQP:
         self.cones = [clarabel.NonnegativeConeT(2 * n)]
         self.settings = clarabel.DefaultSettings()
         self.settings.verbose = False
+        # one thread, as the reference's: a rayon pool started here would hang the
+        # reference's forked workers (se23gen.qp_reference._clarabel_settings)
+        self.settings.max_threads = 1
         self.sol = None
 
     def prepare(self, qps: QPSet, i: int):

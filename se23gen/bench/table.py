@@ -81,7 +81,7 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
         if qa and ba:
             what = (
                 f"ocp_riccati N={N} with active bounds >= 3x faster than acados_best "
-                f"({b['best_of']}, median)"
+                f"({b['active_bounds']['best_of']}, median)"
             )
             add(what, ba / qa, 3.0, ba >= 3.0 * qa)
     rt = doc.get("realtime") or {}
@@ -217,9 +217,7 @@ def _print_results(results: list[dict], f) -> None:
     print("-" * len(head), file=f)
     last = None
     best = {
-        (r.get("config"), r["N"]): r.get("median_us")
-        for r in results
-        if r["name"] == "acados_best"
+        (r.get("config"), r["N"]): r.get("median_us") for r in results if r["name"] == "acados_best"
     }
     for r in results:
         key = (r.get("config"), r["N"])

@@ -88,7 +88,9 @@ class RowData:
     timing: str = ""
     note: str = ""
     extra: dict = field(default_factory=dict)
-    U_active: np.ndarray | None = None  # answers on the active-bound QPs
+    U_active: np.ndarray | None = None  # answers on the active-bound QPs (those done)
+    active_idx: np.ndarray | None = None  # which active-bound QPs (None: all, in order)
+    active_times_us: np.ndarray | None = None  # their solve times (None: untimed)
 
 
 def run_qp_solver(solver, qps: QPSet, order: np.ndarray, budget_s: float) -> RowData:

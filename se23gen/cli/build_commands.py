@@ -90,7 +90,7 @@ def _add_bench(sub) -> None:
         sp,
         "--active-qps",
         type=int,
-        help="recorded QPs re-solved with active bounds, for accuracy (default %(default)s)",
+        help="recorded QPs re-solved and timed with active bounds (default %(default)s)",
     )
     BENCH.add(
         sp,

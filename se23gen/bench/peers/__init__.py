@@ -42,6 +42,7 @@ from se23gen.bench.peers.rows import (
     PeerProblem,
     PeerSkip,
     TinympcPeer,
+    cond_n_candidates,
     peer_rows,
     run_peer,
 )
@@ -64,6 +65,7 @@ __all__ = [
     "TinympcPeer",
     "assemble_model",
     "check_model_layout",
+    "cond_n_candidates",
     "ensure_peer_env",
     "peer_rows",
     "python_for",

@@ -51,8 +51,9 @@ bench's row is then skipped with that reason).
 ``OUT.npz`` (K' <= K steps done): ``U`` (K', 4N), ``time_us`` (acados' own
 ``time_tot`` of each solve), ``wall_us`` (the Python call of solve()),
 ``status``, ``qp_iter``, and ``meta`` (JSON text).  With ``active_xi0``,
-``active_lb``, ``active_ub``, ``active_p`` in the input (QPs whose optimum has
-active input bounds), their answers follow, untimed, as ``U_active``.
+``active_lb``, ``active_ub``, ``active_p`` in the input (a sequence of QPs with
+active input bounds), their answers and times follow as ``U_active`` and
+``time_us_active`` (the same budget, from a reset iterate).
 """
 
 from __future__ import annotations
@@ -62,7 +63,6 @@ import json
 import os
 import sys
 import time
-
 
 #: The QP solvers the script takes (--qp-solver).
 QP_SOLVERS = ("FULL_CONDENSING_HPIPM", "PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES")
@@ -268,19 +268,17 @@ def _sweep_cond_n(np, build, N: int, data, run) -> tuple:
     return solver, build_s, sweep
 
 
-def _solve_active(np, solver, N: int, data):
-    """The active-bound QPs (same stage data, a scaled initial error): accuracy only."""
+def _solve_active(np, solver, N: int, data) -> dict:
+    """The active-bound sequence (the first steps' stage data, a scaled initial error),
+    timed as the run: {U_active, time_us_active} ({} without one)."""
     if "active_xi0" not in data.files:
-        return None
+        return {}
     axi0, alb, aub, ap = (
         np.asarray(data[k], float) for k in ("active_xi0", "active_lb", "active_ub", "active_p")
     )
-    U_active = np.empty((axi0.shape[0], 4 * N))
-    for i in range(axi0.shape[0]):
-        _set_problem(solver, N, axi0[i], ap[i], alb[i], aub[i])
-        solver.solve()
-        U_active[i] = _get_U(np, solver, N)
-    return U_active
+    solver.reset()
+    r = _solve_steps(np, solver, N, axi0, ap, alb, aub, float(data["budget_s"]))
+    return {"U_active": r["U"], "time_us_active": r["time_us"]}
 
 
 def _meta(ca, solver, build_s: float, h: float) -> dict:
@@ -349,7 +347,7 @@ def main(argv=None) -> int:
     else:
         solver, build_s = build(N)
     steps = _solve_steps(np, solver, N, *run, float(data["budget_s"]))
-    U_active = _solve_active(np, solver, N, data)
+    active = _solve_active(np, solver, N, data)
     meta = _meta(ca, solver, build_s, float(data["h"]))
     if sweep is not None:
         meta["cond_n_sweep"] = sweep
@@ -357,7 +355,7 @@ def main(argv=None) -> int:
         args.output,
         **steps,
         meta=json.dumps(meta),
-        **({"U_active": U_active} if U_active is not None else {}),
+        **active,
     )
     return 0
 

@@ -10,8 +10,8 @@ table order; :func:`peer_rows` runs those whose environment was asked for.
 Every peer is given, per recorded step, ``N``, the weights ``Q`` and ``R``
 (diagonals), ``xi0``, ``lb`` / ``ub`` (K, 4N), ``budget_s`` (the row budget),
 and with active-bound QPs ``active_xi0``, ``active_lb``, ``active_ub``; it
-writes ``U``, ``time_us``, ``meta`` (JSON text) and ``U_active`` back
-(:func:`run_peer`).
+writes ``U``, ``time_us``, ``meta`` (JSON text), ``U_active`` and
+``time_us_active`` back (:func:`run_peer`).
 """
 
 from __future__ import annotations
@@ -123,6 +123,7 @@ class Peer:
             note=self.note,
             extra={**self.extra(res), "peer": {**meta, "env": env_info}},
             U_active=res.get("U_active"),
+            active_times_us=res.get("time_us_active"),
         )
 
 

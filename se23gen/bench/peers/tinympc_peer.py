@@ -22,8 +22,9 @@ its previous iterates.
 ``xi0`` (K, nx), ``lb`` / ``ub`` (K, 4N), ``budget_s`` (stop timing after that
 many seconds, 0 = never).  ``OUT.npz``: ``U`` (K', 4N), ``time_us`` (K', the
 solve call), ``iterations``, ``solved`` (K'), ``meta`` (JSON text).  With
-``active_xi0``, ``active_lb``, ``active_ub`` in the input (QPs whose optimum
-has active input bounds), their answers follow, untimed, as ``U_active``.
+``active_xi0``, ``active_lb``, ``active_ub`` in the input (a sequence of QPs
+with active input bounds), their answers and times follow as ``U_active`` and
+``time_us_active`` (the same budget).
 """
 
 from __future__ import annotations
@@ -96,17 +97,14 @@ def _solve_steps(np, tp: _Problem, xi0, lb, ub, budget: float) -> dict:
     return {k: v[:done] for k, v in out.items()}
 
 
-def _solve_active(np, tp: _Problem, data):
-    """The active-bound QPs (a scaled initial error): accuracy only, untimed."""
+def _solve_active(np, tp: _Problem, data) -> dict:
+    """The active-bound sequence (a scaled initial error), timed as the run:
+    {U_active, time_us_active} ({} without one)."""
     if "active_xi0" not in data.files:
-        return None
+        return {}
     axi0, alb, aub = (np.asarray(data[k], float) for k in ("active_xi0", "active_lb", "active_ub"))
-    U_active = np.empty((axi0.shape[0], 4 * tp.N))
-    for i in range(axi0.shape[0]):
-        tp.set_qp(axi0[i], alb[i], aub[i])
-        tp.solver.solve()
-        U_active[i] = tp.U()
-    return U_active
+    r = _solve_steps(np, tp, axi0, alb, aub, float(data["budget_s"]))
+    return {"U_active": r["U"], "time_us_active": r["time_us"]}
 
 
 def _meta(np, tp: _Problem) -> dict:
@@ -151,12 +149,12 @@ def main(argv=None) -> int:
         np.asarray(data["ub"], float),
         float(data["budget_s"]),
     )
-    U_active = _solve_active(np, tp, data)
+    active = _solve_active(np, tp, data)
     np.savez(
         args.output,
         **steps,
         meta=json.dumps(_meta(np, tp)),
-        **({"U_active": U_active} if U_active is not None else {}),
+        **active,
     )
     return 0
 
