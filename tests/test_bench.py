@@ -206,7 +206,8 @@ def test_a_peer_that_cannot_install_is_a_skipped_row(qps, tmp_path, monkeypatch)
     assert py is None and "Python 2.1" in info["reason"]
     opts = bench.BenchOptions(steps=10, horizons=(10,), skip_peers=True, work=tmp_path)
     rows = bench.peer_rows(cfg, "mpc", rec, q, opts, {"acados": (py, info)}, "t")
-    assert rows == [bench.skipped_row("acados", 10, "mpc", info["reason"])]
+    names = ("acados", "acados_pcond", "acados_qpoases")  # every row of that environment
+    assert rows == [bench.skipped_row(n, 10, "mpc", info["reason"]) for n in names]
 
 
 def test_the_active_bound_sequence_is_consecutive_and_binds_on_every_qp(qps):
@@ -410,7 +411,9 @@ def test_the_peer_scripts_keep_their_contract_with_the_bench(qps, tmp_path):
         assert r.U.shape == (len(q), 4 * N) and r.times_us.shape == (len(q),), r.name
         assert r.U_active.shape == (len(aq), 4 * N) and r.solver_ok.all(), r.name
         assert bench.score(r.U, r.U, q.lb, q.ub)["bound_violation"] == 0.0, r.name
-        assert r.extra["peer"]["solver"] == r.name
+        assert r.extra["peer"]["solver"] == r.name.split("_")[0]  # acados / tinympc
+    assert rows[0].extra["peer"]["qp_solver"] == "FULL_CONDENSING_HPIPM"
+    assert rows[1].extra["peer"]["qp_solver"] == "PARTIAL_CONDENSING_HPIPM"
     ocp = json.loads((tmp_path / "peers" / "acados-t" / "acados" / "ocp.json").read_text())
     assert ocp["qp_solver"] == "FULL_CONDENSING_HPIPM" and ocp["nlp_solver_type"] == "SQP_RTI"
     assert ocp["integrator_type"] == "DISCRETE" and ocp["tf"] == float(N)  # unit time steps
