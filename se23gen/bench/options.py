@@ -54,7 +54,7 @@ class BenchOptions:
     horizons: tuple = (10, 20, 50, 100)
     configs: tuple = ("mpc",)
     skip_peers: bool = False
-    row_budget_s: float = 20.0
+    row_budget_s: float = 10.0
     reference_budget_s: float = 30.0
     active_qps: int = 2000
     peer_install_timeout_s: float = 600.0

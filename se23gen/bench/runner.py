@@ -57,8 +57,9 @@ ROW_NAMES = (
     *(peer.name for peer in PEER_ROWS if peer.name not in ACADOS_ROWS),
 )
 #: The rows whose answers seed the certified polish of the reference (the last one
-#: present wins: DAQP's answer where both exist).
-SEED_ROWS = ("generated_qp_only", "daqp")
+#: present wins: DAQP's answer where it ran, else the generated QP's, else the OCP
+#: solver's, which covers every step at every N).
+SEED_ROWS = ("ocp_riccati", "generated_qp_only", "daqp")
 
 
 def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
@@ -91,6 +92,10 @@ def _qp_rows(
 
     out: list[RowData | dict] = []
     for row in QP_ROWS:
+        if row.max_N is not None and N > row.max_N:
+            why = f"N = {N} > {row.max_N}: too slow for the bench's time budget (QPRow.max_N)"
+            out.append(skipped_row(row.name, N, config, why))
+            continue
         try:
             with quiet_stdout():
                 solver = row.make(ctx, qps)

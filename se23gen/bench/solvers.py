@@ -484,13 +484,19 @@ class QPRow:
     make: Callable[[SolverContext, QPSet], object]
     #: a set-up failure is an error of the bench (else the row is skipped, saying why)
     required: bool = False
-    #: also solve the active-bound QPs (untimed, a fresh instance) for accuracy
+    #: also solve and time the active-bound sequence (a fresh instance)
     active_bounds: bool = True
+    #: the largest horizon the row runs at (a skipped row beyond: the cold dense solvers
+    #: take 0.1-2 s a QP at N = 100, which the bench's time budget has no room for)
+    max_N: int | None = None
 
 
 def _generated(ctx: SolverContext, q: QPSet) -> GeneratedQP:
     return GeneratedQP(ctx.lib_dir, ctx.sizes["qp_workspace_bytes"], q.n, ctx.sizes["qp_max_iter"])
 
+
+#: The largest horizon of the slow rows (Python reference, Clarabel, the CasADi conics).
+SLOW_MAX_N = 50
 
 #: The QP-level rows, in table order (they run in this order too).
 QP_ROWS: tuple[QPRow, ...] = (
@@ -500,12 +506,13 @@ QP_ROWS: tuple[QPRow, ...] = (
         lambda ctx, q: PythonReference(ctx.cfg, ctx.rec, q.n),
         required=True,
         active_bounds=False,
+        max_N=SLOW_MAX_N,
     ),
-    QPRow("clarabel", lambda ctx, q: ClarabelQP(q)),
+    QPRow("clarabel", lambda ctx, q: ClarabelQP(q), max_N=SLOW_MAX_N),
     QPRow("osqp", lambda ctx, q: OsqpQP(q), required=True),
     QPRow("daqp", lambda ctx, q: DaqpQP(q), required=True),
-    QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n)),
-    QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n)),
-    QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work)),
+    QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n), max_N=SLOW_MAX_N),
+    QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n), max_N=SLOW_MAX_N),
+    QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work), max_N=SLOW_MAX_N),
     QPRow("ocp_riccati", OcpRiccatiQP),
 )
