@@ -1,19 +1,33 @@
 """``se23gen bench``: the generated MPC step against the Python reference, QP solvers and peers.
 
 For each configuration (``mpc``, and ``mpc-paper`` on request) and horizon N
-(10, 20, 40 by default) the bench records a closed-loop run flown by the
-generated C controller, replays its inputs through every row, times each row
-per control step, and scores every answer against a tight reference of the
-same QP.  Rows, in table order (:data:`ROW_NAMES`):
+(10, 20, 50, 100 by default) the bench records a closed-loop run flown by the
+generated C controller (``--steps``, capped per N by the memory of its QPs:
+:func:`~.options.steps_at`), replays its inputs through every row, times each
+row per control step, and scores every answer against a tight reference of
+the same QP.  Every QP-level row and peer is also timed and scored on the
+*active-bound sequence*: ``--active-qps`` consecutive recorded QPs with the
+initial error scaled until input bounds bind on each
+(:func:`~.recording.active_bound_set`).  Rows, in table order
+(:data:`ROW_NAMES`):
 
 * the whole step -- ``generated_c`` (a C harness, ``harness.c``),
   ``generated_ctypes`` (:class:`se23gen.runtime.CMPC`);
 * the QP-level rows -- ``generated_qp_only`` (``se23_qp_solve`` alone),
   ``python_reference`` (:class:`se23gen.controllers.mpc.SE23MPC`),
-  ``clarabel``, ``osqp``, ``daqp``, ``qpoases``, ``qrqp``, ``qrqp_codegen``,
-  each also solving, untimed, QPs scaled until input bounds are active;
-* the peers -- ``acados`` and ``tinympc``, in virtual environments of their
-  own (a ``skipped`` row, with the reason, when they cannot be had).
+  ``clarabel``, ``osqp``, ``daqp``, ``qpoases``, ``qrqp``, ``qrqp_codegen``
+  (the cold dense ones up to N = 50 only: ``QPRow.max_N``), ``ocp_riccati``
+  (the generated stage-wise OCP solver, :mod:`se23gen.ocp_codegen`, on the
+  same QPs in stage-wise form, loaded by :mod:`se23gen.ocp_runtime`);
+* the peers -- ``acados`` (FULL_CONDENSING_HPIPM), ``acados_pcond``
+  (PARTIAL_CONDENSING_HPIPM, ``qp_solver_cond_N`` swept, the best kept),
+  ``acados_qpoases`` (FULL_CONDENSING_QPOASES), the computed row
+  ``acados_best`` (the fastest right one of the three at that N, which the
+  ``>= 3x`` targets use) and ``tinympc``, in virtual environments of their own
+  (a ``skipped`` row, with the reason, when they cannot be had).
+
+Each row at the largest horizon carries its growth ratio t(N) / t(previous N)
+(t(100) / t(50) by default: :func:`~.table.growth`).
 
 Where things live (one job a module):
 
@@ -46,21 +60,22 @@ Each module's docstring says what it measures and how (budgets and orders in
 :mod:`~.timing`, the reference and the scores in :mod:`~.scoring`).
 
 **Adding a QP-level row** (a solver of the condensed QP, or of the stage-wise
-OCP QP, e.g. the Riccati solver of :mod:`se23gen.ocp_qp`): write an adapter
+OCP QP, as ``ocp_riccati`` is): write an adapter
 with ``name``, ``warm``, ``prepare(qps, i)``, ``solve(args)``, ``result() ->
 (U, ok, iterations)`` (optional ``timing`` and ``note``) in
 :mod:`~.solvers`, and add one :class:`~.solvers.QPRow` to ``QP_ROWS`` at its
 place in the table.  Its factory gets a :class:`~.solvers.SolverContext`
 (config, library, sizes, the recording) and the :class:`QPSet` to solve;
 ``qps.step[i]`` is the recorded step of QP i, for the stage data (window,
-A_k, B_k) of an OCP solver.  The row is timed, scored, checked on the
-active-bound QPs and printed with no other change.
+A_k, B_k: ``ctx.stage_blocks()``) of an OCP solver.  The row is timed, scored,
+timed and checked on the active-bound sequence and printed with no other
+change.
 
-**Adding a peer configuration** (e.g. acados with partial condensing): add a
-:class:`~.peers.Peer` (subclass, or an instance with other settings) to
-``PEER_ROWS`` in :mod:`~.peers.rows`; its ``env`` names an environment of
-``PEERS`` (a new one is an entry there), ``inputs()`` and ``args()`` say what
-its script gets.
+**Adding a peer configuration** (as ``acados_pcond`` and ``acados_qpoases``
+are): add a :class:`~.peers.Peer` (subclass, or an instance with other
+settings, e.g. ``AcadosPeer(name, qp_solver)``) to ``PEER_ROWS`` in
+:mod:`~.peers.rows`; its ``env`` names an environment of ``PEERS`` (a new one
+is an entry there), ``inputs()`` and ``args()`` say what its script gets.
 """
 
 from se23gen.bench.library import library_dir

@@ -4,7 +4,7 @@
 of the same QP: :func:`se23gen.controllers.mpc.solve_box_qp` with
 ``tight=True, polish=True`` (Clarabel at 1e-12, polished on its active set and
 certified by the KKT conditions).  Where that takes more than
-``reference_budget_s`` of wall time (N = 40: about 65 ms a QP), it runs on as
+``reference_budget_s`` of wall time (N = 100: 0.3-0.5 s a QP), it runs on as
 many steps as fit, spread evenly over the run, and the other steps take the
 same KKT-certified active-set polish
 (:func:`se23gen.qp_reference.active_set_polish`) seeded from DAQP's
