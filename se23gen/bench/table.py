@@ -209,7 +209,7 @@ def verdict(r: dict) -> str:
 
 def _print_results(results: list[dict], f) -> None:
     head = (
-        f"{'config':<9} {'N':>3} {'row':<26} {'median us':>10} {'p99 us':>10} {'max_err':>9} "
+        f"{'config':<9} {'N':>3} {'row':<34} {'median us':>10} {'p99 us':>10} {'max_err':>9} "
         f"{'bound viol':>10} {'steps':>6} {'med@active':>10} {'p99@active':>10} "
         f"{'err@active':>10} {'xPython':>8} {'xAcBest':>7} {'growth':>6}  verdict"
     )
@@ -227,8 +227,10 @@ def _print_results(results: list[dict], f) -> None:
         a = r.get("active_bounds") or {}
         bm, m = best.get(key), r.get("median_us")
         name = r["name"] + (f" <{r['best_of']}>" if r.get("best_of") else "")
+        if r.get("qp_solver_cond_N") is not None:  # the partial-condensing row's best cond_N
+            name += f" cN={r['qp_solver_cond_N']}"
         print(
-            f"{r.get('config', ''):<9} {r['N']:>3} {name:<26} "
+            f"{r.get('config', ''):<9} {r['N']:>3} {name:<34} "
             f"{_fmt(m, '10.2f')} {_fmt(r.get('p99_us'), '10.2f')} "
             f"{_fmt(r.get('max_err'), '9.1e')} {_fmt(r.get('bound_violation'), '10.1e')} "
             f"{r.get('steps', 0):>6} {_fmt(a.get('median_us'), '10.2f')} "
@@ -242,7 +244,7 @@ def _print_results(results: list[dict], f) -> None:
         "max_err: max |U - U*| / (ub - lb) on the run's QPs (du_0 for generated_c/_ctypes); "
         "med/p99/err@active: the same rows timed and scored on the active-bound sequence; "
         "xAcBest: acados_best's median / the row's; growth: t(N) / t(previous N) of the "
-        "medians (at the largest N)",
+        "medians (at the largest N); cN: the qp_solver_cond_N the sweep kept",
         file=f,
     )
 
