@@ -93,6 +93,12 @@ def test_generated_rows_agree_with_the_tight_reference(tiny):
             assert r["wrong"] is False and r["wrong_steps"] == 0, r
     c = next(r for r in doc["results"] if r["name"] == "generated_c")
     assert c["max_abs_u_vs_ctypes"] == 0.0  # the harness replays the very same calls
+    # the generated stage-wise OCP solver: the same QPs, right on the run and with bounds
+    o = next(r for r in doc["results"] if r["name"] == "ocp_riccati")
+    assert o["steps"] == 200 and not o["wrong"] and o["max_err"] <= bench.ERR_TOL, o
+    a = o["active_bounds"]
+    assert not a["wrong"] and a["max_err"] <= bench.ERR_TOL and a["steps"] == a["qps"] > 0, a
+    assert o["solver_reported_ok_steps"] == 200 and o["flops_per_stage"]["factor"] > 0
     q = next(r for r in doc["results"] if r["name"] == "generated_qp_only")
     assert q["active_bounds"]["max_err"] <= bench.ERR_TOL and not q["active_bounds"]["wrong"]
     assert doc["runs"][0]["reference"]["unresolved_steps"] == 0
@@ -269,6 +275,13 @@ def test_growth_is_the_ratio_of_the_two_largest_horizons_and_targets_use_acados_
     t = {x["target"]: x for x in targets(res, {})}
     hit = t["generated_c N=100 >= 3x faster than acados_best (acados, median)"]
     assert hit["value"] == 2.5 and hit["met"] is False
+
+
+def test_the_cond_n_sweep_is_clipped_and_deduplicated():
+    assert bench.peers.cond_n_candidates(1) == [1]
+    assert bench.peers.cond_n_candidates(20) == [1, 2, 5, 10, 20]
+    assert bench.peers.cond_n_candidates(50) == [1, 2, 5, 10, 12, 25, 50]
+    assert bench.peers.cond_n_candidates(100) == [1, 2, 5, 10, 25, 50, 100]
 
 
 def test_spread_order_is_a_permutation_whose_prefixes_spread():
