@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from se23gen.bench.options import BOUND_TOL, ERR_TOL
+from se23gen.bench.options import BOUND_TOL, ERR_TOL, steps_at
 
 #: The rows of the project's generated code, which must be right.
 GENERATED_ROWS = ("generated_c", "generated_ctypes", "generated_qp_only", "ocp_riccati")
@@ -159,6 +159,8 @@ def settings(opts) -> dict:
     """The document's ``settings``: what the run was asked for."""
     return {
         "steps": opts.steps,
+        "steps_per_horizon": {str(N): steps_at(opts.steps, N) for N in opts.horizons},
+        "active_qps": opts.active_qps,
         "horizons": list(opts.horizons),
         "configs": list(opts.configs),
         "row_budget_s": opts.row_budget_s,
