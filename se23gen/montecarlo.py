@@ -7,6 +7,13 @@ controller under test on the circle for 15 s by default.  A run *converged*
 when it did not diverge and its steady-state (last third) position error is
 below 5 cm and attitude error below 2 degrees.
 
+``scenario`` names another base.  One with constraints (``aggressive``, flown on
+``circle-fast`` by the CLI's default) draws only starts inside its geofence (the
+run's, derived from the reference: ``montecarlo_sample(fence=, start=)``), and the
+summary adds the runs that left the geofence (at all, and by more than
+``FENCE_EXIT_M`` = 5 cm), the worst geofence excess and the worst tilt excess over
+the campaign (:data:`CONSTRAINT_SUMMARY`).
+
 Runs are independent tasks: by default they go to a process pool using every
 core, with a progress bar on stderr; ``scheduler=ADDRESS`` sends the same
 tasks to a Dask distributed cluster (``"local"`` starts a local one).  Results
@@ -27,6 +34,16 @@ from se23gen.exceptions import ConfigError
 
 CONVERGED_POS_M = 0.05
 CONVERGED_ATT_DEG = 2.0
+#: A geofence exit past this (m) is counted apart (the issue's target: none past 5 cm).
+FENCE_EXIT_M = 0.05
+#: Summary keys of a campaign whose scenario has constraints.
+CONSTRAINT_SUMMARY = (
+    "fence_exit_runs",
+    "fence_exit_past_5cm_runs",
+    "fence_violation_worst_m_max",
+    "tilt_exit_runs",
+    "tilt_violation_worst_deg_max",
+)
 
 
 @dataclass(frozen=True)
@@ -36,15 +53,29 @@ class RunSpec:
     duration: float = 15.0
     trajectory: str = "circle"
     backend: str = "python"
+    scenario: str = "paper"
+
+
+def _draw(spec: RunSpec, rng: np.random.Generator):
+    """The run's scenario: a draw around the named base (starts inside its geofence)."""
+    from se23gen import reference
+    from se23gen.sim import scenarios
+
+    base = scenarios.make(spec.scenario)
+    if base.constraints is None:
+        return scenarios.montecarlo_sample(rng, base=base)
+    ref = reference.named(spec.trajectory, base.controller_params, spec.duration)
+    n = max(1, int(round(spec.duration / base.dt)))
+    fence = base.constraints.derive(ref, n * base.dt, base.dt)
+    return scenarios.montecarlo_sample(rng, base=base, fence=fence, start=ref.sample(0.0).p)
 
 
 def run_one(spec: RunSpec) -> dict:
     """One seeded Monte-Carlo run; a top-level function so that it pickles."""
     from se23gen.runs import run_named
-    from se23gen.sim import scenarios
 
     rng = np.random.default_rng(spec.seed)
-    scenario = scenarios.montecarlo_sample(rng, base=scenarios.paper())
+    scenario = _draw(spec, rng)
     metrics = run_named(
         controller=spec.controller,
         trajectory=spec.trajectory,
@@ -98,6 +129,21 @@ def summarise(records: list[dict]) -> dict:
         "success_rate": conv / len(records) if records else float("nan"),
         "pos_err_ss_m_p50": float(np.percentile(finite, 50)) if finite.size else float("nan"),
         "pos_err_ss_m_p95": float(np.percentile(finite, 95)) if finite.size else float("nan"),
+    } | _constraint_summary(records)
+
+
+def _constraint_summary(records: list[dict]) -> dict:
+    """CONSTRAINT_SUMMARY of records with violation metrics ({} without)."""
+    if not records or "fence_violation_worst_m" not in records[0]:
+        return {}
+    fence = np.array([r["fence_violation_worst_m"] for r in records], dtype=float)
+    tilt = np.array([r["tilt_violation_worst_deg"] for r in records], dtype=float)
+    return {
+        "fence_exit_runs": int(np.count_nonzero(fence > 0.0)),
+        "fence_exit_past_5cm_runs": int(np.count_nonzero(fence > FENCE_EXIT_M)),
+        "fence_violation_worst_m_max": float(np.max(fence)),
+        "tilt_exit_runs": int(np.count_nonzero(tilt > 0.0)),
+        "tilt_violation_worst_deg_max": float(np.max(tilt)),
     }
 
 
@@ -116,13 +162,18 @@ def campaign(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: bool | None = None,
+    scenario: str = "paper",
 ) -> dict:
     """Run ``runs`` seeded runs (seeds seed .. seed + runs - 1) and summarise them."""
     from se23gen import validate
+    from se23gen.sim import scenarios
 
     validate.integer("montecarlo.runs", runs, 1)
     validate.positive("montecarlo.duration", duration, unit="s")
-    specs = [RunSpec(controller, seed + i, duration, trajectory, backend) for i in range(runs)]
+    validate.one_of("montecarlo.scenario", scenario, scenarios.SCENARIOS)
+    specs = [
+        RunSpec(controller, seed + i, duration, trajectory, backend, scenario) for i in range(runs)
+    ]
     bar = _Progress(runs, f"montecarlo {controller}", enabled=progress)
     records: list[dict] = []
     if scheduler is not None:

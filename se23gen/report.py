@@ -8,7 +8,10 @@ Figures (PNG, matplotlib's non-interactive Agg backend):
 * ``errors_all.png``: every controller's error norms on one figure.
 
 The report is a markdown table of the per-run metrics with the figures linked.
-Every number in it comes from the JSON the same command writes.
+Every number in it comes from the JSON the same command writes.  Runs with
+constraints (a scenario's geofence and tilt limit) add the trajectory and the
+violation columns (:data:`CONSTRAINT_TABLE_FIELDS`); the table of runs without is
+:data:`TABLE_FIELDS` exactly.
 """
 
 from __future__ import annotations
@@ -30,6 +33,27 @@ TABLE_FIELDS = [
     ("solve_time_us_p99", "solve p99 [us]", "{:.1f}"),
     ("bound_violations", "bound viol.", "{}"),
 ]
+#: The violation columns of runs with constraints (se23gen.sim.constraints.VIOLATION_FIELDS).
+CONSTRAINT_TABLE_FIELDS = [
+    ("fence_violation_samples", "fence n", "{}"),
+    ("fence_violation_worst_m", "fence worst [m]", "{:.4f}"),
+    ("fence_violation_time_s", "fence out [s]", "{:.3f}"),
+    ("fence_violation_time_pct", "fence out [%]", "{:.2f}"),
+    ("tilt_violation_samples", "tilt n", "{}"),
+    ("tilt_violation_worst_deg", "tilt worst [deg]", "{:.2f}"),
+    ("tilt_violation_time_s", "tilt out [s]", "{:.3f}"),
+    ("tilt_violation_time_pct", "tilt out [%]", "{:.2f}"),
+]
+
+
+def table_fields(runs: list[dict]) -> list:
+    """The columns of a table of ``runs``: TABLE_FIELDS, and with constraints the
+    trajectory (after the controller) and CONSTRAINT_TABLE_FIELDS."""
+    if not any("fence_violation_samples" in r for r in runs):
+        return TABLE_FIELDS
+    return [TABLE_FIELDS[0], ("trajectory", "trajectory", "{}"), *TABLE_FIELDS[1:]] + list(
+        CONSTRAINT_TABLE_FIELDS
+    )
 
 
 @dataclass(frozen=True)
@@ -63,12 +87,11 @@ def format_cell(value, spec: str) -> str:
 
 
 def markdown_table(runs: list[dict]) -> str:
-    head = "| " + " | ".join(label for _, label, _ in TABLE_FIELDS) + " |"
-    sep = "|" + "|".join("---" for _ in TABLE_FIELDS) + "|"
+    fields = table_fields(runs)
+    head = "| " + " | ".join(label for _, label, _ in fields) + " |"
+    sep = "|" + "|".join("---" for _ in fields) + "|"
     rows = [
-        "| "
-        + " | ".join(format_cell(r.get(k, float("nan")), spec) for k, _, spec in TABLE_FIELDS)
-        + " |"
+        "| " + " | ".join(format_cell(r.get(k, float("nan")), spec) for k, _, spec in fields) + " |"
         for r in runs
     ]
     return "\n".join([head, sep, *rows])

@@ -6,12 +6,21 @@ mismatch), a controller from :func:`se23gen.controllers.make_controller`, a
 scenario from :mod:`se23gen.sim.scenarios`, and the simulator.  The hover
 phase of the ``realistic`` scenario is flown by the PIV controller, as the
 paper's flights took off under the vehicle's default controller.
+
+A scenario may name what ``compare`` flies on it by default (``COMPARE_DEFAULTS``:
+``aggressive`` compares ``mpc``, ``lqr`` and ``pid`` on both fast trajectories);
+the others fly :data:`COMPARED` on :data:`DEFAULT_TRAJECTORY`.  A scenario with
+constraints (``Scenario.constraints``) is described per trajectory by
+:func:`constraint_summary`: what the reference demands (peak thrust and tilt) and
+the geofence and tilt limit derived from it, the numbers every run's metrics
+measure violations against.
 """
 
 from __future__ import annotations
 
 from se23gen import reference, validate
 from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
+from se23gen.exceptions import ConfigError
 from se23gen.sim import scenarios
 
 # The names are the registries' (one home each): controllers and their C
@@ -29,6 +38,42 @@ DEFAULT_TRAJECTORY = "circle"
 DEFAULT_DURATION = 30.0
 DEFAULT_SEED = 0
 DEFAULT_BACKEND = "python"
+#: Per scenario, what ``compare`` flies by default: (controllers, trajectories).
+COMPARE_DEFAULTS = {"aggressive": (("mpc", "lqr", "pid"), scenarios.AGGRESSIVE_TRAJECTORIES)}
+
+
+def default_controllers(scenario: str) -> tuple:
+    """The controllers ``compare`` flies on ``scenario`` unless told otherwise."""
+    return COMPARE_DEFAULTS.get(scenario, (COMPARED, None))[0]
+
+
+def default_trajectories(scenario: str) -> tuple:
+    """The trajectories ``compare`` flies on ``scenario`` (``sim`` and ``montecarlo``: the
+    first) unless told otherwise."""
+    return COMPARE_DEFAULTS.get(scenario, (None, (DEFAULT_TRAJECTORY,)))[1]
+
+
+def constraint_summary(scenario, trajectory: str, duration: float = DEFAULT_DURATION):
+    """For a scenario with constraints: the reference's demand and the run's constraints.
+
+    Returns None when the scenario has no constraints, else a dict ``{"demand":
+    ReferenceDemand.to_dict(), "constraints": Constraints.to_dict()}`` for the
+    trajectory flown by the controller's vehicle for ``duration`` s, the same numbers
+    :func:`se23gen.sim.simulate` derives for the run.
+    """
+    from se23gen.sim.constraints import reference_demand
+
+    sc = scenarios.make(scenario) if isinstance(scenario, str) else scenario
+    if sc.constraints is None:
+        return None
+    validate.positive("duration", duration, 1e5, hi_open=True, unit="s")
+    ref = reference.named(trajectory, sc.controller_params, duration)
+    n = max(1, int(round(duration / sc.dt)))
+    demand = reference_demand(ref, n * sc.dt, sc.dt)
+    return {
+        "demand": demand.to_dict(),
+        "constraints": sc.constraints.from_demand(demand).to_dict(),
+    }
 
 
 def run_named(
@@ -95,19 +140,30 @@ def _compare_one(job: tuple) -> tuple[dict, object]:
 
 def compare(
     scenario: str = DEFAULT_SCENARIO,
-    trajectory: str = DEFAULT_TRAJECTORY,
+    trajectory=DEFAULT_TRAJECTORY,
     duration: float = DEFAULT_DURATION,
     seed: int = DEFAULT_SEED,
     backend: str = DEFAULT_BACKEND,
     controllers=COMPARED,
     workers: int | None = None,
 ):
-    """Every controller on one scenario (same seed); returns (metrics list, traces)."""
+    """Every controller on one scenario (same seed); returns (metrics list, traces).
+
+    ``trajectory`` is a name or a sequence of names; the runs are in trajectory-major
+    order (every controller on the first trajectory, then on the next).
+    """
     import concurrent.futures as cf
     import os
 
     scenarios.make(scenario)  # validate before forking
-    jobs = [(c, scenario, trajectory, duration, seed, backend) for c in controllers]
+    names = (trajectory,) if isinstance(trajectory, str) else tuple(trajectory)
+    if not names:
+        raise ConfigError("trajectory", "one or more trajectory names", trajectory)
+    for t in names:
+        validate.one_of("trajectory", t, TRAJECTORY_NAMES)
+    for c in controllers:
+        validate.one_of("controller", c, CONTROLLERS)
+    jobs = [(c, scenario, t, duration, seed, backend) for t in names for c in controllers]
     n = min(len(jobs), workers or os.cpu_count() or 1)
     if n <= 1:
         out = [_compare_one(j) for j in jobs]

@@ -28,14 +28,15 @@ def write_json(path: str | None, data, flag: str = "--json") -> None:
         validate.write_text(flag, path, json.dumps(data, indent=2, allow_nan=True) + "\n")
 
 
-def write_plots(args, runs, traces, title: str, command: str, results) -> None:
-    """Figures + report.md into ``--plots DIR``; the results are rescued if the writing fails."""
+def write_plots(args, runs, traces, title: str, command: str, results, sub: str = "") -> None:
+    """Figures + report.md into ``--plots DIR`` (or its subdirectory ``sub``); the results
+    are rescued if the writing fails."""
     if not args.plots:
         return
     from se23gen.report import write_report
 
     try:
-        path = write_report(runs, traces, Path(args.plots), title, command)
+        path = write_report(runs, traces, Path(args.plots) / sub, title, command)
     except OSError as exc:
         text = json.dumps(results, indent=2, allow_nan=True) + "\n"
         validate.rescue(f"--plots {args.plots}", exc.strerror or str(exc), text, "results.json")
@@ -44,14 +45,20 @@ def write_plots(args, runs, traces, title: str, command: str, results) -> None:
 
 def print_table(runs: list[dict]) -> None:
     """The metrics of each run, one row per run, in the report's columns."""
-    from se23gen.report import TABLE_FIELDS, format_cell
+    from se23gen.report import TABLE_FIELDS, format_cell, table_fields
 
-    widths = [max(len(label), 9) for _, label, _ in TABLE_FIELDS]
-    print("  ".join(label.rjust(w) for (_, label, _), w in zip(TABLE_FIELDS, widths)))
+    fields = table_fields(runs)
+    widths = [max(len(label), 9) for _, label, _ in fields]
+    if fields is not TABLE_FIELDS:  # with constraints: each column as wide as its longest cell
+        widths = [
+            max(w, *(len(format_cell(r.get(k, float("nan")), spec)) for r in runs))
+            for w, (k, _, spec) in zip(widths, fields)
+        ]
+    print("  ".join(label.rjust(w) for (_, label, _), w in zip(fields, widths)))
     for r in runs:
         print(
             "  ".join(
                 format_cell(r.get(k, float("nan")), spec).rjust(w)
-                for (k, _, spec), w in zip(TABLE_FIELDS, widths)
+                for (k, _, spec), w in zip(fields, widths)
             )
         )

@@ -3,7 +3,9 @@
 * :mod:`~se23gen.sim.plant`: the full plant (rotor drag, rotational dynamics,
   body-rate loop) as one fused RK4 CasADi Function per control period;
 * :mod:`~se23gen.sim.scenarios`: validated, JSON-serialisable scenarios
-  (:func:`paper`, :func:`realistic`, :func:`montecarlo_sample`);
+  (:func:`paper`, :func:`realistic`, :func:`aggressive`, :func:`montecarlo_sample`);
+* :mod:`~se23gen.sim.constraints`: a run's geofence and tilt limit (derived from
+  the reference by the scenario's :class:`ConstraintSpec`) and their violations;
 * :mod:`~se23gen.sim.sensors`: the measurement model (motion capture, velocity
   estimator, gyro, accelerometer) and its two noise sources (drawn up front /
   on demand);
@@ -17,6 +19,7 @@ Controllers are used only through the interface of
 :mod:`se23gen.controllers.base`.
 """
 
+from se23gen.sim.constraints import VIOLATION_FIELDS, Constraints, ConstraintSpec
 from se23gen.sim.plant import (
     PlantStepper,
     default_substeps,
@@ -34,6 +37,7 @@ from se23gen.sim.runner import (
 )
 from se23gen.sim.scenarios import (
     Scenario,
+    aggressive,
     fd_lowpass_alpha,
     fd_lowpass_noise,
     montecarlo_sample,
@@ -45,6 +49,9 @@ from se23gen.sim.vehicle import DelayLine, Gust, Touch, Vehicle
 
 __all__ = [
     "DIVERGENCE_POS_ERR_M",
+    "VIOLATION_FIELDS",
+    "ConstraintSpec",
+    "Constraints",
     "DelayLine",
     "Gust",
     "METRIC_FIELDS",
@@ -55,6 +62,7 @@ __all__ = [
     "Touch",
     "Vehicle",
     "WindowSampler",
+    "aggressive",
     "attitude_error_deg",
     "default_substeps",
     "fd_lowpass_alpha",

@@ -40,6 +40,15 @@ command: u = NaN, status -1) and stops the run with ``diverged = True``.
 
 Errors in :meth:`SimResult.metrics` are ground truth (the true plant state
 against the reference), over the tracking phase only.
+
+Constraints: when the scenario has ``constraints`` (a
+:class:`~se23gen.sim.constraints.ConstraintSpec`), the run's geofence and tilt
+limit are derived from the reference flown and the tracked duration
+(:meth:`ConstraintSpec.derive`) and kept in :attr:`SimResult.constraints`; the
+metrics then add the violations of the tracking rows
+(:func:`se23gen.sim.constraints.violations`, keys ``VIOLATION_FIELDS``) and the
+constraints themselves.  Without constraints the metrics are exactly
+``METRIC_FIELDS``.
 """
 
 from __future__ import annotations
@@ -55,6 +64,7 @@ from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import NX_PLANT
 from se23gen.reference import STAGE_SIZE, Reference
+from se23gen.sim.constraints import Constraints, violations
 from se23gen.sim.scenarios import Scenario
 from se23gen.sim.vehicle import Gust, Vehicle
 
@@ -152,7 +162,8 @@ class SimResult:
     controller call; ``tracking`` (n,) bool, False in the hover phase.
     ``final_state`` (18,) is the state after the last recorded step (NaN if the
     run stopped on divergence).  ``limits`` = (thrust_min, thrust_max, rate_max)
-    of the plant, for bound violations.
+    of the plant, for bound violations.  ``constraints``: the run's geofence and
+    tilt limit (module docstring), or None.
     """
 
     t: np.ndarray
@@ -177,6 +188,7 @@ class SimResult:
     step_time_s: np.ndarray | None = None
     final_state: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    constraints: Constraints | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -215,7 +227,10 @@ class SimResult:
         tracking rows); rms and max over all tracking rows; rows with a
         non-finite state are left out of the error statistics (and make the
         run diverged).  Solve times (us) and bound violations count the
-        controller-under-test's steps.
+        controller-under-test's steps.  With :attr:`constraints`, the keys of
+        ``VIOLATION_FIELDS`` follow (ground truth over the tracking rows with a
+        finite state; percentages of all tracking rows), then ``constraints``
+        (their dict).
         """
         tr = np.asarray(self.tracking, dtype=bool)
         st = self.state[tr]
@@ -255,6 +270,9 @@ class SimResult:
             "bound_violations": int(np.count_nonzero(self.bound_violation_mask() & tr)),
             "diverged": bool(self.diverged or blown),
         }
+        if self.constraints is not None:
+            out |= violations(self.constraints, st[:, 0:3], st[:, 6:15], self.dt, n_samples=n)
+            out["constraints"] = self.constraints.to_dict()
         return out
 
 
@@ -443,6 +461,7 @@ def simulate(
     backend: str = "python",
     trajectory: str | None = None,
     substeps: int | None = None,
+    constraints: Constraints | None = None,
 ) -> SimResult:
     """Fly ``controller`` on ``ref`` for ``duration`` s (tracking) under ``scenario``.
 
@@ -450,9 +469,16 @@ def simulate(
     ``hover_controller`` flies the hover phase (required when
     ``scenario.hover_start_s > 0``).  ``backend`` and ``trajectory`` (default
     ``ref.name``) label the metrics; ``substeps`` is passed to the plant stepper
-    (default: :func:`se23gen.sim.plant.default_substeps`).
+    (default: :func:`se23gen.sim.plant.default_substeps`).  ``constraints``
+    replaces those the scenario's spec derives (module docstring).
     """
     dur, n_track, n_hover = _check_run(controller, ref, scenario, duration, seed, hover_controller)
+    if constraints is None and scenario.constraints is not None:
+        constraints = scenario.constraints.derive(ref, n_track * scenario.dt, scenario.dt)
+    elif constraints is not None and not isinstance(constraints, Constraints):
+        raise ConfigError(
+            "simulate.constraints", "None or a se23gen.sim.Constraints", type(constraints).__name__
+        )
     n_total = n_hover + n_track
     phases = _Phases(controller, ref, scenario, hover_controller, n_hover)
     vehicle = Vehicle(
@@ -480,6 +506,7 @@ def simulate(
         diverged=diverged,
         backend=str(backend),
         final_state=final,
+        constraints=constraints,
         extra={
             "hover_steps": n_hover,
             "delay_steps": scenario.delay_steps,

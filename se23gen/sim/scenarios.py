@@ -8,7 +8,7 @@ gyro), the actuation delay, a wind gust, an initial hover phase under a
 take-off controller and the initial tracking error.  It serialises to
 canonical JSON (sorted keys, no spaces) and back.
 
-Three constructors:
+Four constructors:
 
 * :func:`paper`: the paper's Sim-I / Sim-II: dt = 2 ms, plant mass 1 kg and
   rotor drag D = diag(0.26, 0.28, 0.42) N s/m, the other parameters the
@@ -18,8 +18,11 @@ Three constructors:
   is the controllers' own ``model_drag=False`` default.
 * :func:`realistic`: sim-to-real defaults (listed in its docstring), each
   overridable by keyword.
+* :func:`aggressive`: :func:`realistic`'s vehicle, sensing, delay and gust
+  flown on the fast trajectories from the start of the trajectory, with state
+  constraints (a geofence and a tilt limit, :mod:`se23gen.sim.constraints`);
 * :func:`montecarlo_sample`: Cohen-style robustness draws around a base
-  scenario.
+  scenario (optionally with the start inside the base's geofence).
 
 Measurement model (implemented in :mod:`se23gen.sim.sensors`).  A pose
 (position and attitude) is sampled every ``pose_period_steps`` control steps
@@ -56,11 +59,14 @@ import numpy as np
 from se23gen import validate
 from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams
+from se23gen.sim.constraints import ConstraintSpec
 
 __all__ = [
+    "AGGRESSIVE_TRAJECTORIES",
     "PAPER_DRAG",
     "VEL_ESTIMATORS",
     "Scenario",
+    "aggressive",
     "fd_lowpass_alpha",
     "fd_lowpass_noise",
     "montecarlo_sample",
@@ -155,6 +161,11 @@ class Scenario:
             errors added to the reference (world frame).
         init_att_offset_rad: initial attitude error as a body-frame rotation
             vector d, R0 = R_r exp(skew(d)); |d| <= pi.
+        constraints: None (no state constraints), or a
+            :class:`~se23gen.sim.constraints.ConstraintSpec` (or its dict): the
+            geofence and tilt limit derived from the reference flown, whose
+            violations the run's metrics report.  Left out of ``to_dict`` when
+            None, so the JSON of a scenario without constraints is unchanged.
     """
 
     name: str = "custom"
@@ -175,6 +186,7 @@ class Scenario:
     init_pos_offset_m: tuple = (0.0, 0.0, 0.0)
     init_att_offset_rad: tuple = (0.0, 0.0, 0.0)
     init_vel_offset_mps: tuple = (0.0, 0.0, 0.0)
+    constraints: ConstraintSpec | None = None
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -222,6 +234,7 @@ class Scenario:
                 f"{_CLS}.init_att_offset_rad", "a rotation vector of norm <= pi rad", att
             )
         s(self, "init_att_offset_rad", att)
+        s(self, "constraints", ConstraintSpec.of(f"{_CLS}.constraints", self.constraints))
 
     def _validate_sensing(self, dt: float) -> None:
         """The measurement model's fields (pose rate, noises, velocity estimator)."""
@@ -327,7 +340,9 @@ class Scenario:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            out[f.name] = v.to_dict() if isinstance(v, QuadrotorParams) else v
+            if f.name == "constraints" and v is None:
+                continue
+            out[f.name] = v.to_dict() if isinstance(v, (QuadrotorParams, ConstraintSpec)) else v
         return out
 
     def to_json(self) -> str:
@@ -403,8 +418,37 @@ def realistic(**overrides: Any) -> Scenario:
     return base.replace(**overrides) if overrides else base
 
 
+#: The trajectories the ``aggressive`` scenario is flown on (``se23gen compare``'s default).
+AGGRESSIVE_TRAJECTORIES = ("circle-fast", "lemniscate-fast")
+
+
+def aggressive(**overrides: Any) -> Scenario:
+    """:func:`realistic` near the vehicle's limits, with a geofence and a tilt limit.
+
+    * vehicle, sensing, delay and gust: :func:`realistic`'s (mass +5 % unknown to
+      the controller, 30 ms rate loop, 100 Hz motion capture with the fd_lowpass
+      velocity, 10 ms actuation delay, a 1 N gust along x for 1 s at half the run);
+    * no hover phase: the run starts on the trajectory (position, velocity,
+      attitude and rates of p_r(0)), since the fast references start at speed
+      (4.7 m/s on ``circle-fast``, 8.1 m/s on ``lemniscate-fast``) and a switch from
+      hover would be a step of that size;
+    * ``constraints``: a geofence 0.3 m outside the reference's bounding box (its
+      bottom face the altitude floor) and a tilt limit 5 deg above the reference's
+      peak tilt (definitions in :mod:`se23gen.sim.constraints`).
+
+    Meant for :data:`AGGRESSIVE_TRAJECTORIES` (the reference needs >= 70 % of
+    thrust_max and >= 35 deg of tilt); any trajectory can be flown on it.
+    """
+    base = realistic(
+        name="aggressive",
+        hover_start_s=0.0,
+        constraints=ConstraintSpec(fence_margin_m=0.3, tilt_margin_deg=5.0),
+    )
+    return base.replace(**overrides) if overrides else base
+
+
 #: Named scenarios (the CLI's ``--scenario`` spelling); the one registry.
-SCENARIOS = {"paper": paper, "realistic": realistic}
+SCENARIOS = {"paper": paper, "realistic": realistic, "aggressive": aggressive}
 
 
 def make(name: str) -> Scenario:
@@ -426,10 +470,39 @@ def _uniform_ball(rng: np.random.Generator, radius: float) -> np.ndarray:
     return d * radius * rng.random() ** (1.0 / 3.0)
 
 
-def montecarlo_sample(rng: np.random.Generator, base: Scenario | None = None) -> Scenario:
+#: Draws of the initial position before :func:`montecarlo_sample` gives up on a fence.
+MC_FENCE_TRIES = 10_000
+
+
+def _offset_inside(rng: np.random.Generator, fence, start) -> np.ndarray:
+    """A position offset uniform in the 1 m ball with start + offset inside ``fence``."""
+    from se23gen.sim.constraints import Constraints
+
+    if not isinstance(fence, Constraints):
+        raise ConfigError("montecarlo_sample.fence", "a se23gen.sim.constraints.Constraints", fence)
+    p0 = np.array(validate.vector("montecarlo_sample.start", start, 3, unit="m"))
+    for _ in range(MC_FENCE_TRIES):
+        dp = _uniform_ball(rng, MC_POS_RADIUS_M)
+        if fence.contains(p0 + dp)[0]:
+            return dp
+    raise ConfigError(
+        "montecarlo_sample.fence",
+        f"a box that holds a start within {MC_POS_RADIUS_M:g} m of start = {tuple(p0)}",
+        fence.fence_tuple(),
+        f"none in {MC_FENCE_TRIES} draws",
+    )
+
+
+def montecarlo_sample(
+    rng: np.random.Generator, base: Scenario | None = None, *, fence=None, start=None
+) -> Scenario:
     """One robustness draw around ``base`` (default :func:`paper`), after Cohen et al.
 
-    * initial position offset uniform in the ball of radius 1 m;
+    * initial position offset uniform in the ball of radius 1 m; with ``fence`` (a
+      :class:`~se23gen.sim.constraints.Constraints`) and ``start`` (the reference's
+      p_r(0)), uniform in the part of that ball whose start ``start + offset`` lies
+      inside the fence (drawn again until it does; without ``fence`` the draws are
+      exactly those of before);
     * initial attitude offset: an angle uniform in [0, 90 deg] about a uniformly
       random axis (so yaw errors included);
     * initial velocity offset uniform in the ball of radius 0.2 m/s (chosen here);
@@ -443,7 +516,7 @@ def montecarlo_sample(rng: np.random.Generator, base: Scenario | None = None) ->
     base = paper() if base is None else base
     if not isinstance(base, Scenario):
         raise ConfigError("montecarlo_sample.base", "a Scenario", base)
-    dp = _uniform_ball(rng, MC_POS_RADIUS_M)
+    dp = _uniform_ball(rng, MC_POS_RADIUS_M) if fence is None else _offset_inside(rng, fence, start)
     axis = rng.standard_normal(3)
     axis /= np.linalg.norm(axis)
     dth = axis * rng.uniform(0.0, MC_ATT_MAX_RAD)
