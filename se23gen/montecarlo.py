@@ -10,9 +10,9 @@ below 5 cm and attitude error below 2 degrees.
 ``scenario`` names another base.  One with constraints (``aggressive``, flown on
 ``circle-fast`` by the CLI's default) draws only starts inside its geofence (the
 run's, derived from the reference: ``montecarlo_sample(fence=, start=)``), and the
-summary adds the runs that left the geofence (at all, and by more than
-``FENCE_EXIT_M`` = 5 cm), the worst geofence excess and the worst tilt excess over
-the campaign (:data:`CONSTRAINT_SUMMARY`).
+summary adds the diverged runs, the runs that left the geofence (at all, and by
+more than ``FENCE_EXIT_M`` = 5 cm), the worst geofence excess and the runs past the
+tilt limit and their worst excess over the campaign (:data:`CONSTRAINT_SUMMARY`).
 
 Runs are independent tasks: by default they go to a process pool using every
 core, with a progress bar on stderr; ``scheduler=ADDRESS`` sends the same
@@ -38,6 +38,7 @@ CONVERGED_ATT_DEG = 2.0
 FENCE_EXIT_M = 0.05
 #: Summary keys of a campaign whose scenario has constraints.
 CONSTRAINT_SUMMARY = (
+    "diverged_runs",
     "fence_exit_runs",
     "fence_exit_past_5cm_runs",
     "fence_violation_worst_m_max",
@@ -139,6 +140,7 @@ def _constraint_summary(records: list[dict]) -> dict:
     fence = np.array([r["fence_violation_worst_m"] for r in records], dtype=float)
     tilt = np.array([r["tilt_violation_worst_deg"] for r in records], dtype=float)
     return {
+        "diverged_runs": sum(1 for r in records if r["diverged"]),
         "fence_exit_runs": int(np.count_nonzero(fence > 0.0)),
         "fence_exit_past_5cm_runs": int(np.count_nonzero(fence > FENCE_EXIT_M)),
         "fence_violation_worst_m_max": float(np.max(fence)),
