@@ -73,14 +73,17 @@ def _add_run_options(sp, controller: bool = True, repeat_trajectory: bool = Fals
 
     if controller:
         sp.add_argument("--controller", choices=runs.CONTROLLERS, default=runs.DEFAULT_CONTROLLER)
+    others = "; ".join(
+        f"{name}: {', '.join(ts if repeat_trajectory else ts[:1])}"
+        for name, (_, ts) in runs.COMPARE_DEFAULTS.items()
+    )
     sp.add_argument(
         "--trajectory",
         choices=runs.TRAJECTORY_NAMES,
         default=None,
         action="append" if repeat_trajectory else "store",
         help=("repeatable; " if repeat_trajectory else "")
-        + f"default: the scenario's ({runs.DEFAULT_TRAJECTORY}; aggressive: "
-        + ("both fast ones)" if repeat_trajectory else "circle-fast)"),
+        + f"default: the scenario's ({runs.DEFAULT_TRAJECTORY}; {others})",
     )
     sp.add_argument(
         "--duration",
