@@ -5,7 +5,10 @@ Figures (PNG, matplotlib's non-interactive Agg backend):
 * ``traj3d_<controller>.png``: 3-D trajectory against the reference (Figs. 3, 4);
 * ``xyz_<controller>.png``: x, y, z against time with the reference (Figs. 5-7);
 * ``errors_<controller>.png``: |dp|, |dv|, |dtheta| against time;
-* ``errors_all.png``: every controller's error norms on one figure.
+* ``errors_all.png``: every controller's error norms on one figure;
+* with constraints: the geofence drawn into the 3-D figure, and
+  ``constraints_<controller>.png``: the distance outside the geofence and the
+  tilt against the tilt limit over time.
 
 The report is a markdown table of the per-run metrics with the figures linked.
 Every number in it comes from the JSON the same command writes.  Runs with
@@ -67,6 +70,8 @@ class Trace:
     pos_err: np.ndarray  # (n,) |p - p_r|
     vel_err: np.ndarray  # (n,) |v - v_r|
     att_err_deg: np.ndarray  # (n,) angle of R^T R_r
+    tilt_deg: np.ndarray | None = None  # (n,) tilt of the vehicle, with constraints
+    constraints: object = None  # the run's se23gen.sim.constraints.Constraints, or None
 
 
 def pyplot():
@@ -107,9 +112,12 @@ def plot_run(trace: Trace, out_dir: Path) -> list[Path]:
     ax = fig.add_subplot(projection="3d")
     ax.plot(*trace.p_ref.T, "k--", lw=1, label="reference")
     ax.plot(*trace.p.T, lw=1.2, label=name)
+    fence_z = []
+    if trace.constraints is not None:
+        fence_z = _draw_box(ax, trace.constraints)
     # At least 0.5 m of height on the axis: a planar circle otherwise autoscales to
     # micrometres and draws the reference far below the flown path.
-    z = np.concatenate([trace.p[:, 2], trace.p_ref[:, 2]])
+    z = np.concatenate([trace.p[:, 2], trace.p_ref[:, 2], fence_z])
     z = z[np.isfinite(z)]
     if z.size:
         mid, half = 0.5 * (z.min() + z.max()), max(0.25, 0.5 * (z.max() - z.min()))
@@ -151,7 +159,44 @@ def plot_run(trace: Trace, out_dir: Path) -> list[Path]:
     paths.append(out_dir / f"errors_{name}.png")
     fig.savefig(paths[-1], dpi=110, bbox_inches="tight")
     plt.close(fig)
+    if trace.constraints is not None and trace.tilt_deg is not None:
+        paths.append(plot_constraints(trace, out_dir))
     return paths
+
+
+def _draw_box(ax, c) -> list:
+    """The geofence's twelve edges on a 3-D axis; returns its two z levels."""
+    lo, hi = np.asarray(c.fence_min), np.asarray(c.fence_max)
+    corners = [np.where([i & 1, i & 2, i & 4], hi, lo) for i in range(8)]
+    label = "geofence"
+    for i in range(8):
+        for bit in (1, 2, 4):
+            if not i & bit:
+                a, b = corners[i], corners[i | bit]
+                ax.plot(*np.stack([a, b]).T, color="tab:red", lw=0.6, alpha=0.6, label=label)
+                label = None
+    return [lo[2], hi[2]]
+
+
+def plot_constraints(trace: Trace, out_dir: Path) -> Path:
+    """``constraints_<controller>.png``: distance outside the geofence and tilt vs its limit."""
+    plt = pyplot()
+    c = trace.constraints
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    axes[0].plot(trace.t, c.fence_excess(trace.p), lw=1)
+    axes[0].set_ylabel("outside fence [m]")
+    axes[1].plot(trace.t, trace.tilt_deg, lw=1, label="tilt")
+    axes[1].axhline(c.tilt_max_deg, color="tab:red", lw=1, ls="--", label="tilt limit")
+    axes[1].set_ylabel("tilt [deg]")
+    axes[1].legend(loc="lower right")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{trace.controller}: constraints (ground truth)")
+    path = out_dir / f"constraints_{trace.controller}.png"
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
 
 
 def plot_all_errors(traces: list[Trace], out_dir: Path) -> Path:

@@ -112,13 +112,16 @@ def run_named(
 
 
 def trace_of(result):
-    """The figures' view of a SimResult: tracking rows only, ground truth."""
+    """The figures' view of a SimResult: tracking rows only, ground truth (with the
+    run's constraints and the vehicle's tilt when it has constraints)."""
     import numpy as np
 
     from se23gen.report import Trace
+    from se23gen.sim.constraints import tilt_deg
 
     tr = np.asarray(result.tracking, dtype=bool)
     ok = tr & np.all(np.isfinite(result.state), axis=1)
+    with_c = result.constraints is not None
     return Trace(
         controller=result.controller,
         t=result.t[ok],
@@ -127,6 +130,8 @@ def trace_of(result):
         pos_err=result.pos_err[ok],
         vel_err=result.vel_err[ok],
         att_err_deg=result.att_err_deg[ok],
+        tilt_deg=tilt_deg(result.state[ok, 6:15]) if with_c else None,
+        constraints=result.constraints,
     )
 
 

@@ -389,6 +389,19 @@ def test_compare_on_aggressive_flies_both_fast_trajectories(tmp_path, capsys):
     assert "--controllers" in capsys.readouterr().err
 
 
+@pytest.mark.slow
+def test_compare_on_aggressive_writes_a_report_per_trajectory(tmp_path):
+    plots = tmp_path / "plots"
+    argv = ["compare", "--scenario", "aggressive", "--duration", "0.2", "--workers", "1"]
+    assert main([*argv, "--controllers", "lqr", "--plots", str(plots)]) == 0
+    for t in FAST:  # one report per trajectory, with the constraint figures
+        report = (plots / t / "report.md").read_text()
+        assert "| lqr | " + t + " |" in report and "fence worst [m]" in report
+        assert (plots / t / "constraints_lqr.png").stat().st_size > 1000
+        assert "--trajectory " + t + " " in report and "--controllers lqr" in report
+    assert not (plots / "report.md").exists()
+
+
 def test_montecarlo_on_aggressive_reports_the_constraint_summary(tmp_path, capsys):
     path = tmp_path / "mc.json"
     argv = ["montecarlo", "--scenario", "aggressive", "--controller", "pid", "--runs", "2"]
