@@ -459,6 +459,45 @@ def test_default_mpc_reproduces_the_infinite_horizon_lqr_unconstrained(hover_ref
     assert np.any(m.xi_int != 0) and np.allclose(m.xi_int, d.xi_int, rtol=1e-12, atol=0)
 
 
+def test_the_rate_lag_mpc_is_the_rate_lag_lqr_unconstrained_and_needs_the_rates(hover_ref):
+    """rate_lag=True (the body-rate loop in the model, 15 states): on a stationary hover
+    reference with no bound active the MPC (hover-DARE terminal) is the infinite-horizon
+    LQR of the same lagged model and weights; both solvers agree; the measured rates
+    are required (a 15-value state is refused)."""
+    from se23gen.controllers.lqr import RATE_LAG_Q
+
+    Q = mpc_config_mod.DEFAULT_MPC_Q + RATE_LAG_Q
+    with pytest.raises(ConfigError, match=r"MPCConfig.Q = .* allowed 15 finite .*rate_lag=True"):
+        make_controller("mpc", hover_ref, PARAMS, rate_lag=True)
+    m = make_controller("mpc", hover_ref, PARAMS, rate_lag=True, Q=Q)
+    r = make_controller("mpc", hover_ref, PARAMS, rate_lag=True, Q=Q, solver="riccati")
+    d = make_controller("lqr-dare", hover_ref, PARAMS, Q=Q, c1=mpc_config_mod.DEFAULT_MPC_C1,
+                        rate_lag=True)  # fmt: skip
+    assert m.config.nx == 15
+    x = np.concatenate([_hover_state((0.03, -0.02, 0.01), (0.05, 0.0, -0.02), (0.01, -0.02, 0.03)),
+                        [0.05, -0.1, 0.02]])  # fmt: skip
+    moved = 0.0
+    for k in range(3):
+        tk = 0.002 * k
+        um, im = m.step(tk, x, _window(hover_ref, m, tk))
+        ur, ir = r.step(tk, x, _window(hover_ref, r, tk))
+        ud, _ = d.step(tk, x, _window(hover_ref, d, tk))
+        assert im.status == ir.status == Status.OK
+        np.testing.assert_allclose(um, ud, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ur, um, rtol=1e-9, atol=1e-9)
+    # the measured rates matter: other rates, another input
+    x2 = x.copy()
+    x2[15:18] = 0.0
+    m.reset()
+    u2, _ = m.step(0.0, x2, _window(hover_ref, m))
+    m.reset()
+    u1, _ = m.step(0.0, x, _window(hover_ref, m))
+    moved = float(np.max(np.abs(u2 - u1)))
+    assert moved > 1e-3
+    u, info = m.step(0.002, x[:15], _window(hover_ref, m, 0.002))
+    assert info.status == Status.INVALID_INPUT and np.all(np.isfinite(u))
+
+
 def test_freeze_integral_holds_the_integral_state(hover_ref):
     for name in ("lqr", "mpc", "pid"):
         c = make_controller(name, hover_ref, PARAMS)

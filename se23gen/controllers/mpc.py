@@ -117,7 +117,7 @@ def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarra
         raise ConfigError("hover_terminal_cost.params", "a QuadrotorParams", params)
     c = float(config.cost_scale[-1])  # a non-uniform grid: the last stage's step and weight
     key = (
-        config.integral,
+        (config.integral, config.rate_lag),
         config.c1,
         float(config.grid[-1]),
         config.discretization,
@@ -130,7 +130,7 @@ def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarra
 
 @lru_cache(maxsize=16)
 def _hover_terminal_cost(key, params: QuadrotorParams) -> np.ndarray:
-    integral, c1, h, method, model_drag, Q, R = key
+    (integral, rate_lag), c1, h, method, model_drag, Q, R = key
     As, Bs = stage_models(
         hover_stage(params),
         params,
@@ -139,6 +139,7 @@ def _hover_terminal_cost(key, params: QuadrotorParams) -> np.ndarray:
         c1=c1,
         h=h,
         method=method,
+        rate_lag=rate_lag,
     )
     P = sda_exact(As[0], Bs[0], Q, R)
     if P is None:
@@ -216,7 +217,7 @@ def _condense(As, Bs, Qm, Rm, Pm, x0, scale=None):
     return H, g, Abar, Bbar
 
 
-def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
+def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None, w_ref=None):
     """(lb, ub) (4 N,) on U = (du_0, ..., du_{N-1}) from the vehicle limits.
 
     ``window`` holds the stages k = 0..N (the controller's N + 1; ``horizon``
@@ -227,7 +228,8 @@ def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
         du_w,k in [c_k - rate_max, c_k + rate_max],  c_0 = dR w_r,0, c_k = w_r,k (k >= 1)
 
     Stage 0 is exact (the applied u then respects the limits); later stages take
-    dR ~ I, as on the nominal trajectory.
+    dR ~ I, as on the nominal trajectory.  ``w_ref`` (N, 3) replaces the stages' w_r
+    (the rate commands w_cmd_r of a model with the rate lag).
     """
     W = np.asarray(window, dtype=float).reshape(-1, STAGE_SIZE)
     N = max(1, W.shape[0] - 1) if horizon is None else int(horizon)
@@ -236,8 +238,9 @@ def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
     dR = np.asarray(dR, dtype=float).reshape(3, 3)
     rm = np.asarray(params.rate_max, dtype=float)
     f_r = W[:N, 15]
-    c = W[:N, 16:19].copy()
-    c[0] = dR @ W[0, 16:19]
+    w = W[:N, 16:19] if w_ref is None else np.asarray(w_ref, dtype=float).reshape(N, 3)
+    c = w.copy()
+    c[0] = dR @ w[0]
     lb = np.empty((N, 4))
     ub = np.empty((N, 4))
     lb[:, 0] = f_r - params.thrust_max
@@ -418,6 +421,7 @@ class SE23MPC:
             c1=c.c1,
             h=c.step if c.uniform else np.append(c.grid, c.grid[-1])[:n],
             method=c.discretization,
+            rate_lag=c.rate_lag,
         )
 
     def terminal_cost(self, A_N=None, B_N=None) -> np.ndarray | None:
@@ -454,6 +458,16 @@ class SE23MPC:
         xp = xi[6:9]
         return band == 0.0 or float(xp[0] * xp[0] + xp[1] * xp[1] + xp[2] * xp[2]) <= band * band
 
+    def _rate_references(self, W: np.ndarray) -> np.ndarray:
+        """(N, 3) the rates the input errors are taken about: the reference rates w_r,k,
+        or with ``rate_lag`` the commands w_cmd_r,k = w_r,k + tau (w_r,k+1 - w_r,k) / h_k
+        under which the lagged rate follows w_r (:func:`se23gen.error.reference_rate_command`)."""
+        w = W[: self.N, 16:19]
+        if not self.config.rate_lag:
+            return w
+        w_dot = (W[1 : self.N + 1, 16:19] - w) / self.config.grid[:, None]
+        return error.reference_rate_command(w, w_dot, self.params.rate_time_constant)
+
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
         checked = check_step(
@@ -464,8 +478,12 @@ class SE23MPC:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
         t, x, W = checked
+        if self.config.rate_lag and x.size < 18:  # the rate errors need the measured rates
+            u = fallback_input(window, self.params)
+            return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
         stage = W[0]
         xi, dR = error_and_rotation(x, stage)
+        w_ref = self._rate_references(W)  # w_r, or the rate commands w_cmd_r with the lag
         try:
             As, Bs = self.models(W)
             if self.config.terminal == "dare":
@@ -473,11 +491,13 @@ class SE23MPC:
             else:
                 P = self._terminal_P  # None for "none"
             x0 = np.concatenate([xi, self.xi_int]) if self.config.integral else xi
+            if self.config.rate_lag:
+                x0 = np.concatenate([x0, dR @ stage[16:19] - x[15:18]])
             H, g, _, _ = _condense(
                 As[: self.N], Bs[: self.N], self.Q, self.R, self.Q if P is None else P, x0,
                 self._cost_scale,
             )  # fmt: skip
-            lb, ub = qp_bounds(W, dR, self.params, horizon=self.N)
+            lb, ub = qp_bounds(W, dR, self.params, horizon=self.N, w_ref=w_ref)
         except (Se23genError, np.linalg.LinAlgError, ValueError):
             u = self._fallback(t, stage, dR)
             self._failed()
@@ -493,7 +513,7 @@ class SE23MPC:
             status = _status_of(res)
         self.last_result = res
         if res.usable:
-            u_raw = error.input_from_error(res.U[:4], stage[15], stage[16:19], dR)
+            u_raw = error.input_from_error(res.U[:4], stage[15], w_ref[0], dR)
             u = saturate(u_raw, self.params)
             self.saturated = bool(
                 np.any(res.U[:4] <= lb[:4] + 1e-9 * (ub[:4] - lb[:4]))

@@ -74,6 +74,11 @@ class MPCConfig:
             cost, as acados scales a non-uniform grid's stages); the terminal cost
             is the DARE of the hover model at h_{N-1} with those weights.  The
             window's stages sit at the grid's times (:attr:`offsets`).
+        rate_lag: the vehicle's body-rate loop in the model (first order, time
+            constant ``params.rate_time_constant``; :func:`se23gen.error.with_rate_lag`):
+            three more states, the rate errors xi_w = dR w_r - w of the measured
+            rates (last, so Q has 15 values with ``integral``, 12 without), and the
+            inputs become rate commands about w_cmd_r = w_r + tau w_r'.
     """
 
     horizon: int = 10
@@ -92,20 +97,24 @@ class MPCConfig:
     tol: float = 1e-8
     max_iter: int = 200
     steps: tuple | None = None
+    rate_lag: bool = False
 
     def __post_init__(self) -> None:
         cls = "MPCConfig"
         s = object.__setattr__
-        for name in ("integral", "model_drag", "tight", "polish"):
+        for name in ("integral", "model_drag", "tight", "polish", "rate_lag"):
             s(self, name, validate.boolean(f"{cls}.{name}", getattr(self, name)))
         s(self, "horizon", validate.integer(f"{cls}.horizon", self.horizon, 1, 200))
         s(self, "step", validate.positive(f"{cls}.step", self.step, 1.0, unit="s"))
         validate.choice(f"{cls}.terminal", self.terminal, TERMINALS)
         validate.choice(f"{cls}.discretization", self.discretization, ("euler", "zoh"))
         nq = self.nx
-        what = "(theta, v, p, int)" if self.integral else "(theta, v, p)"
+        what = ("(theta, v, p, int" if self.integral else "(theta, v, p") + (
+            ", w)" if self.rate_lag else ")"
+        )
         strict = self.terminal != "none"
-        allowed = f"{nq} finite diagonal weights {what} for integral={self.integral}, " + (
+        lag = ", rate_lag=True" if self.rate_lag else ""
+        allowed = f"{nq} finite diagonal weights {what} for integral={self.integral}{lag}, " + (
             f"> 0 (terminal={self.terminal!r})" if strict else ">= 0"
         )
         s(self, "Q", validate.vector(f"{cls}.Q", self.Q, nq, 0.0, lo_open=strict, allowed=allowed))
@@ -136,7 +145,8 @@ class MPCConfig:
 
     @property
     def nx(self) -> int:
-        return error.NXI_AUG if self.integral else error.NXI
+        base = error.NXI_AUG if self.integral else error.NXI
+        return base + (error.NXI_LAG if self.rate_lag else 0)
 
     @property
     def uniform(self) -> bool:
@@ -166,6 +176,8 @@ class MPCConfig:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         if d["steps"] is None:  # absent when uniform: the hashes of the grid-less configs stay
             del d["steps"]
+        if not d["rate_lag"]:  # likewise
+            del d["rate_lag"]
         return d
 
     def to_json(self) -> str:
