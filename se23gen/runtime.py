@@ -715,9 +715,9 @@ def make_c_controller(
     *,
     directory=None,
 ):
-    """The C backend of a named controller ("mpc", "mpc-paper", "lqr").
+    """The C backend of a named controller ("mpc", "mpc-paper", "mpc-preview", "lqr").
 
-    "mpc" / "mpc-paper" load ``generated/NAME/`` (or ``directory``: any
+    "mpc" / "mpc-paper" / "mpc-preview" load ``generated/NAME/`` (or ``directory``: any
     generated folder, e.g. another vehicle's); their baked params and step
     must equal ``params`` and ``dt``.  "lqr" computes the gain table with the
     Python :class:`~se23gen.controllers.lqr.TVLQR` (same arguments as
@@ -728,7 +728,7 @@ def make_c_controller(
     """
     if params is not None:
         check_reference_mass(f"make_c_controller({name!r}).ref", ref, params)
-    if name in ("mpc", "mpc-paper"):
+    if name in ("mpc", "mpc-paper", "mpc-preview"):
         return CMPC(name, params=params, dt=dt, directory=directory)
     if name == "lqr":
         from se23gen.controllers.lqr import TVLQR

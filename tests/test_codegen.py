@@ -28,7 +28,7 @@ from se23gen.sim import scenarios
 
 REPO = Path(__file__).resolve().parent.parent
 GENERATED = REPO / "generated"
-PACKAGED = ("mpc", "mpc-paper")
+PACKAGED = ("mpc", "mpc-paper", "mpc-preview")
 STRICT = STRICT_FLAGS
 ARM = ARM_FLAGS
 
@@ -95,9 +95,12 @@ def test_packaged_configs_are_the_python_presets_and_the_scenarios_params():
     assert [p.stem for p in codegen.packaged_configs()] == sorted(PACKAGED)
     mpc = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
     paper = codegen.load_config(codegen.CONFIG_DIR / "mpc-paper.toml")
-    assert mpc.name == "mpc" and paper.name == "mpc-paper"
+    preview = codegen.load_config(codegen.CONFIG_DIR / "mpc-preview.toml")
+    assert mpc.name == "mpc" and paper.name == "mpc-paper" and preview.name == "mpc-preview"
     assert mpc.mpc == mpc_mod.default_config()
     assert paper.mpc == mpc_mod.paper_config()
+    assert preview.mpc == mpc_mod.preview_config()
+    assert preview.params == mpc.params and preview.limits == mpc.limits
     assert mpc.mpc.terminal == "dare-hover"
     for cfg in (mpc, paper):
         assert cfg.params == QuadrotorParams()

@@ -18,7 +18,7 @@ from se23gen import build, runtime
 from se23gen.build import GeneratedCodeError
 
 GENERATED = Path(__file__).resolve().parent.parent / "generated"
-PACKAGED = ("mpc", "mpc-paper")
+PACKAGED = ("mpc", "mpc-paper", "mpc-preview")
 
 
 def _copy(name: str, root: Path) -> Path:
@@ -191,7 +191,7 @@ def test_the_two_packaged_configs_link_into_one_executable(tmp_path):
     _run([cmake, "-S", app, "-B", bld])
     _run([cmake, "--build", bld])
     lines = _run([bld / "two"]).stdout.split("\n")
-    for line, name in zip(lines, PACKAGED):
+    for line, name in zip(lines, ("mpc", "mpc-paper")):  # the two of TWO_MAIN
         sha, status, f0 = line.split()
         assert sha == _manifest(name)["config_sha256"]
         assert int(status) == 0

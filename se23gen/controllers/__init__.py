@@ -9,6 +9,8 @@
   state and the hover-stage DARE terminal cost; eq:mpc-cost, eq:mpc-matrix-rep);
 * ``mpc-paper`` -- the same MPC with the paper's weights
   (:func:`~se23gen.controllers.mpc.paper_config`);
+* ``mpc-preview`` -- ``mpc`` on a 1.08 s non-uniform prediction grid
+  (:func:`~se23gen.controllers.mpc_config.preview_config`);
 * ``pid`` -- :class:`~se23gen.controllers.piv.PIVController`, the cascaded PIV
   modelled on the QDrone default.
 
@@ -37,7 +39,12 @@ from se23gen.controllers.base import RESET_AFTER_FAILS, Controller, InputLimits,
 from se23gen.controllers.common import check_reference_mass
 from se23gen.controllers.lqr import DARELQR, TVLQR, dare
 from se23gen.controllers.mpc import SE23MPC
-from se23gen.controllers.mpc_config import MPCConfig, default_config, paper_config
+from se23gen.controllers.mpc_config import (
+    MPCConfig,
+    default_config,
+    paper_config,
+    preview_config,
+)
 from se23gen.controllers.piv import PIVController, PIVGains
 from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
 from se23gen.exceptions import ConfigError
@@ -60,6 +67,7 @@ __all__ = [
     "default_config",
     "make_controller",
     "paper_config",
+    "preview_config",
 ]
 
 
@@ -86,7 +94,7 @@ def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MP
 def make_controller(
     name: str, ref, params, dt: float = 0.002, duration: float | None = None, **options
 ) -> Controller:
-    """A controller by name ("lqr", "lqr-dare", "mpc", "mpc-paper", "pid").
+    """A controller by name ("lqr", "lqr-dare", "mpc", "mpc-paper", "mpc-preview", "pid").
 
     ``ref`` is the reference trajectory (used by "lqr" for its gain table; the
     others read the reference only through the window passed to ``step``);
@@ -120,4 +128,6 @@ def make_controller(
         return _mpc(default_config(), name, params, dt, options)
     if name == "mpc-paper":
         return _mpc(paper_config(), name, params, dt, options)
+    if name == "mpc-preview":
+        return _mpc(preview_config(), name, params, dt, options)
     raise ConfigError("controller", " | ".join(f'"{c}"' for c in CONTROLLERS), name)

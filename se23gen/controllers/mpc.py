@@ -62,6 +62,7 @@ from se23gen.controllers.mpc_config import (
     MPCConfig,
     default_config,
     paper_config,
+    preview_config,
 )
 from se23gen.controllers.riccati import sda, sda_exact
 from se23gen.exceptions import ConfigError, Se23genError
@@ -85,6 +86,7 @@ __all__ = [
     "SE23MPC",
     "condense",
     "default_config",
+    "preview_config",
     "hover_terminal_cost",
     "kkt_residuals",
     "paper_config",

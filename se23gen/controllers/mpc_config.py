@@ -27,10 +27,12 @@ __all__ = [
     "DEFAULT_MPC_C1",
     "DEFAULT_MPC_INTEGRAL_BAND",
     "DEFAULT_MPC_Q",
+    "PREVIEW_STEPS",
     "TERMINALS",
     "MPCConfig",
     "default_config",
     "paper_config",
+    "preview_config",
 ]
 
 
@@ -233,3 +235,24 @@ def default_config() -> MPCConfig:
         terminal="dare-hover",
         integral_band=DEFAULT_MPC_INTEGRAL_BAND,
     )
+
+
+#: The ``mpc-preview`` grid: h_0 = 2 ms (the control period), each stage 1.25 x the last,
+#: 22 stages, 1.08 s of preview (the last stage 0.22 s).
+PREVIEW_STEPS = tuple(0.002 * 1.25**k for k in range(22))
+
+
+def preview_config() -> MPCConfig:
+    """The project's ``mpc-preview``: ``mpc``'s weights on a 1.08 s non-uniform grid.
+
+    The grid (:data:`PREVIEW_STEPS`) was chosen by measurement
+    (``python tests/preview_grid.py --duration 10 --scenario aggressive``:
+    circle-fast, the C step): with ~1 s of preview every candidate survives where the
+    20 ms ``mpc`` is marginal; among them the geometric grid (fine where the
+    warm start shifts, coarse where only the trend matters) tracked best (242 mm RMS
+    against 249-260 mm for 5-10 stages of 2 ms then 50-100 ms ones) at 2.1x ``mpc``'s
+    step time; a coarser ratio (1.4, last stage 0.31 s) diverges (Euler at 0.3 s).
+    The error on ``aggressive`` is the velocity estimate's lag, which no grid removes.
+    Solved by the stage-wise Riccati solver (a grid has no condensed form here).
+    """
+    return default_config().replace(horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS)

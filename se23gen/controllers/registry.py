@@ -7,7 +7,7 @@ companion read their choices from here.
 """
 
 #: Controller names accepted by ``make_controller`` (the CLI's spelling).
-CONTROLLERS = ("lqr", "lqr-dare", "mpc", "mpc-paper", "pid")
+CONTROLLERS = ("lqr", "lqr-dare", "mpc", "mpc-paper", "mpc-preview", "pid")
 #: Controllers with a generated-C backend; the others (the PIV baseline, the
 #: constant-gain LQR) run in Python under ``--backend c`` and say so in their metrics.
-C_CONTROLLERS = ("lqr", "mpc", "mpc-paper")
+C_CONTROLLERS = ("lqr", "mpc", "mpc-paper", "mpc-preview")
