@@ -175,29 +175,46 @@ def _rowmajor(M) -> ca.SX:
     return ca.reshape(M.T, r * c, 1)
 
 
-def bounds_function(params: QuadrotorParams, horizon: int, name: str = "se23_bounds"):
+def bounds_function(params: QuadrotorParams, horizon: int, name: str = "se23_bounds",
+                    steps=None):  # fmt: skip
     """``se23_bounds(window[(N+1)*19], dR[9] row-major) -> (lb[4N], ub[4N])``.
 
     The box of :func:`se23gen.controllers.mpc.qp_bounds` as a CasADi
     expression: ``du_f,k in [f_r,k - thrust_max, f_r,k - thrust_min]``,
     ``du_w,k in [c_k - rate_max, c_k + rate_max]``, ``c_0 = dR w_r,0``,
-    ``c_k = w_r,k``.
+    ``c_k = w_r,k``.  With ``steps`` (the N stage lengths of a model with the rate
+    lag, tau = ``params.rate_time_constant``) the rates are the commands
+    w_cmd_r,k = w_r,k + tau (w_r,k+1 - w_r,k) / h_k (SE23MPC._rate_references), and a
+    third output ``w0`` (3) is w_cmd_r,0, the rate the applied input is taken about.
     """
     N = int(horizon)
     W = ca.SX.sym("window", (N + 1) * STAGE_SIZE)
     dRv = ca.SX.sym("dR", 9)
     dR = ca.reshape(dRv, 3, 3).T
     rm = [float(x) for x in params.rate_max]
+    tau = float(params.rate_time_constant)
+
+    def w_ref(k):
+        st, nxt = W[k * STAGE_SIZE : (k + 1) * STAGE_SIZE], W[(k + 1) * STAGE_SIZE :]
+        if steps is None:
+            return st[16:19]
+        return st[16:19] + tau * (nxt[16:19] - st[16:19]) / float(steps[k])
+
     lb, ub = [], []
     for k in range(N):
         st = W[k * STAGE_SIZE : (k + 1) * STAGE_SIZE]
         f_r = st[15]
-        c = dR @ st[16:19] if k == 0 else st[16:19]
+        c = dR @ w_ref(k) if k == 0 else w_ref(k)
         lb.append(f_r - params.thrust_max)
         ub.append(f_r - params.thrust_min)
         for a in range(3):
             lb.append(c[a] - rm[a])
             ub.append(c[a] + rm[a])
+    if steps is not None:
+        return ca.Function(
+            name, [W, dRv], [ca.vertcat(*lb), ca.vertcat(*ub), w_ref(0)], ["window", "dR"],
+            ["lb", "ub", "w0"],
+        )  # fmt: skip
     return ca.Function(
         name, [W, dRv], [ca.vertcat(*lb), ca.vertcat(*ub)], ["window", "dR"], ["lb", "ub"]
     )
@@ -286,16 +303,19 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     s = ca.SX.sym("stage", STAGE_SIZE)
     D = common.model_drag_matrix(params, mc.model_drag)
     Ad, Bd = fn(s, params.mass, ca.DM(D))
-    derived: dict = {"grid": not mc.uniform}
-    if not mc.uniform:
-        # a non-uniform grid: h is the stage function's second input, and the entries
-        # that depend on it (the Euler constants too) vary per stage: the OCP structure
-        # is read off the symbolic model (ZERO / CONST / VAR), Av and Bv its outputs
+    # the generic model: a non-uniform grid or the rate lag.  h is the stage function's
+    # second input, the entries that depend on it (the Euler constants too) vary per
+    # stage, and the OCP structure is read off the symbolic model (ZERO / CONST / VAR),
+    # Av and Bv its outputs; the baked-constant kernels of the condensed step do not apply
+    generic = not mc.uniform or mc.rate_lag
+    derived: dict = {"generic": generic, "rate_lag": mc.rate_lag}
+    if generic:
         from se23gen import ocp_codegen
 
         h = ca.SX.sym("h")
+        tau = float(params.rate_time_constant) if mc.rate_lag else None
         Ad, Bd = common.stage_model_expr(
-            s, params.mass, ca.DM(D), mc.integral, mc.c1, h, mc.discretization
+            s, params.mass, ca.DM(D), mc.integral, mc.c1, h, mc.discretization, tau
         )
         st = ocp_codegen.structure_of(f"grid-{mc.discretization}", Ad, Bd, [s, h])
         Av, Bv = ocp_codegen.varying_entries(st, Ad, Bd)
@@ -318,7 +338,8 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
             f"{pfx}_stage_model", [s], [_rowmajor(Ad), _rowmajor(Bd)], ["stage"], ["A_d", "B_d"]
         )
         derived["n_model"] = nx * nx + nx * _NU
-    f_bounds = bounds_function(params, mc.horizon, name=f"{pfx}_bounds")
+    lag_steps = mc.grid if mc.rate_lag else None
+    f_bounds = bounds_function(params, mc.horizon, name=f"{pfx}_bounds", steps=lag_steps)
     if mc.terminal == "dare-hover":
         P = hover_terminal_cost(mc, params)
     else:
@@ -456,7 +477,7 @@ def qp_structure(cfg: CodegenConfig, derived: dict):
     """The sparsity structure of the stage model A_k, B_k the OCP solver is generated for."""
     from se23gen import ocp_codegen
 
-    if derived.get("grid"):
+    if derived.get("generic"):
         return derived["structure"]
     if cfg.mpc.discretization == "euler":
         return ocp_codegen.euler_structure(cfg.nx, derived)
@@ -486,7 +507,7 @@ def _ocp_sources(cfg: CodegenConfig, derived: dict, tdir: Path, header: str) -> 
     n_rows = len(cfg.qp.state_bounds)
     return ocp_codegen.render(
         qp_structure(cfg, derived), cfg.mpc.horizon, n_rows, n_rows, prefix=cfg.prefix,
-        banner=header, tv_cost=bool(derived.get("grid")), embedded=True, templates=tdir,
+        banner=header, tv_cost=bool(derived.get("generic")), embedded=True, templates=tdir,
     )  # fmt: skip
 
 
@@ -530,7 +551,11 @@ def context_of(cfg: CodegenConfig, derived: dict) -> dict:
         "n_state": 15,
         "n_window": (N + 1) * STAGE_SIZE,
         "integral": mc.integral,
-        "euler": mc.discretization == "euler" and mc.uniform,  # the baked-constant kernels
+        "euler": mc.discretization == "euler" and mc.uniform and not mc.rate_lag,  # the kernels
+        # the error state's components, in order (docs/CONVENTIONS.md): the Q comments
+        "state_names": [f"{b}_{a}" for b in ("theta", "v", "p") for a in "xyz"]
+        + ([f"int_{a}" for a in "xyz"] if mc.integral else [])
+        + ([f"w_{a}" for a in "xyz"] if mc.rate_lag else []),
         "config_sha256": cfg.sha256(),
         "hover_thrust": params.hover_thrust,
         **derived,
@@ -550,11 +575,12 @@ def resolved_solver(cfg: CodegenConfig, derived: dict) -> str:
     from se23gen import ocp_codegen
 
     st = qp_structure(cfg, derived)
-    if derived.get("grid"):
+    if derived.get("generic"):
         if cfg.qp.solver == "condensed":
             raise ConfigError(
-                "qp.solver", "'riccati' or 'auto' with mpc.steps (a non-uniform grid)",
-                cfg.qp.solver, "the condensed step's kernels assume one step h",
+                "qp.solver",
+                "'riccati' or 'auto' with mpc.steps (a non-uniform grid) or mpc.rate_lag",
+                cfg.qp.solver, "the condensed step's kernels assume the base model at one h",
             )  # fmt: skip
         return "riccati"
     return ocp_codegen.choose_solver(cfg.qp.solver, st, cfg.mpc.horizon, len(cfg.qp.state_bounds))

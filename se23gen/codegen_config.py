@@ -211,6 +211,9 @@ class CodegenConfig:
             )
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("params", "a QuadrotorParams", self.params)
+        from se23gen.controllers.mpc_config import check_rate_lag_steps
+
+        check_rate_lag_steps(self.mpc, self.params, "mpc")
         if not isinstance(self.qp, QPSettings):
             raise ConfigError("qp", "a QPSettings", self.qp)
         from se23gen.controllers.base import InputLimits

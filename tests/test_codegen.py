@@ -60,6 +60,8 @@ VARIANTS = {
     # a non-uniform grid (mpc.steps: the OCP solver, per-stage weights) with state bounds
     "grid": lambda: grid_config("v-grid", "euler"),
     "grid-zoh": lambda: grid_config("v-grid-zoh", "zoh"),
+    # the body-rate loop in the model (15 states)
+    "lag": lambda: base_config("v-lag", horizon=4, rate_lag=True, Q=(10.0,) * 15),
 }
 
 
@@ -430,7 +432,7 @@ def _variant_dirs(variants, *keys):
 def test_generated_c_compiles_warning_free(tmp_path, variants, cc, real):
     path = need_compiler(cc)
     jobs = []
-    for d in _variant_dirs(variants, "zoh", "grid", "grid-zoh"):
+    for d in _variant_dirs(variants, "zoh", "grid", "grid-zoh", "lag"):
         work = _sources_in(tmp_path, d)
         flags = [*STRICT, f"-DSE23_REAL={real}"]
         static = ["-DSE23_STATIC_WORKSPACE", "-DSE23_NO_TIMER"]

@@ -319,3 +319,75 @@ def test_the_grid_c_step_equals_the_python_mpc_on_the_grid(grid_lib):
     P = runtime._REAL_P
     assert c._lib.mpc_get_qp(c._open(), None, None, lb.ctypes.data_as(P), None, None) == 0
     np.testing.assert_allclose(lb, py.last_qp["lb"], rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# The body-rate loop in the generated model (mpc.rate_lag)
+# --------------------------------------------------------------------------------------
+
+
+def _lag_config(name, **mpc):
+    from se23gen.controllers.lqr import RATE_LAG_Q
+
+    base = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
+    mc = base.mpc.replace(rate_lag=True, Q=base.mpc.Q + RATE_LAG_Q, **mpc)
+    return dataclasses.replace(base, name=name, mpc=mc, qp=QPSettings(max_iter=500))
+
+
+def test_the_rate_lag_needs_a_sound_discretisation_and_the_riccati_solver(tmp_path):
+    tau = PARAMS.rate_time_constant
+    grid = (0.002,) * 4 + (0.03,) * 8  # 30 ms stages: 6 tau
+    with pytest.raises(ConfigError, match=r"mpc.steps = 0.03 is invalid: allowed every stage <= "):
+        _lag_config("t-x", horizon=12, steps=grid)
+    with pytest.raises(ConfigError, match=r"SE23MPC.config.steps"):
+        SE23MPC(_lag_config("t-x", horizon=12, steps=grid, discretization="zoh").mpc.replace(
+            discretization="euler"), PARAMS, 0.002)  # fmt: skip
+    assert 0.002 <= tau
+    cfg = _lag_config("t-lagc")
+    cfg = dataclasses.replace(cfg, qp=QPSettings(solver="condensed"))
+    with pytest.raises(ConfigError, match=r"qp.solver = 'condensed' is invalid.*rate_lag"):
+        codegen.generate(cfg, tmp_path / "x", compile=False)
+
+
+@pytest.mark.parametrize(
+    "key, mpc",
+    [
+        ("lag", {}),
+        (
+            "lag-grid-zoh",
+            {"horizon": 12, "steps": (0.002,) * 4 + (0.03,) * 8, "discretization": "zoh"},
+        ),
+    ],  # fmt: skip
+)
+def test_the_rate_lag_c_step_equals_the_python_mpc(tmp_path, key, mpc):
+    """15 states (the rate errors of the measured rates last), the inputs about the rate
+    commands: the C step equals the tight Python MPC (uniform Euler, and a ZOH grid of
+    30 ms stages); without the measured rates the step is INVALID_INPUT."""
+    from se23gen.sim.runner import WindowSampler
+
+    cfg = _lag_config(f"t-{key}", **mpc)
+    m = codegen.generate(cfg, tmp_path / cfg.name)
+    assert m["qp_solver"] == "riccati"
+    c = runtime.CMPC(directory=tmp_path / cfg.name, params=PARAMS, dt=0.002)
+    py = SE23MPC(cfg.mpc.replace(tight=True), PARAMS, 0.002)
+    ref = reference.circle_fast(params=PARAMS)
+    sc, sp = WindowSampler.of(ref, c), WindowSampler.of(ref, py)
+    rng = np.random.default_rng(11)
+    worst, saturated = 0.0, 0
+    for _ in range(12):
+        t = float(rng.uniform(0, 5))
+        x = _perturbed(rng, sc(t)[0], 0.3)
+        x[15:18] += rng.normal(0, 0.5, 3)  # measured rates off the reference's
+        c.reset()
+        py.reset()
+        for k in range(3):
+            tk = t + 0.002 * k
+            uc, ic = c.step(tk, x, sc(tk))
+            up, ip = py.step(tk, x, sp(tk))
+            assert ic.status == ip.status == Status.OK
+            worst = max(worst, float(np.max(np.abs(uc - up) / SPAN)))
+            saturated += bool(py.saturated)
+    assert worst <= 1e-9, worst
+    assert saturated >= 6
+    u, info = c.step(t, x[:15], sc(t))
+    assert info.status == Status.INVALID_INPUT and np.all(np.isfinite(u))

@@ -114,7 +114,7 @@ typedef struct se23_mpc_workspace {
     se23_qp_workspace qp;                          /* QP solver state: warm start across steps */
     se23_real P[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) terminal weight Q_N */
     se23_real model[SE23_MPC_N * SE23_MPC_NMODEL]; /* (N, NMODEL) the model of stages 0..N-1 */
-    se23_real xi0[SE23_MPC_NX];                    /* (NX) the QP's initial state: xi */
+    se23_real xi0[SE23_MPC_NX];                    /* (NX) the QP's xi_0: xi */
     se23_real dR[9];                               /* (3, 3) dR = R^T R_r of stage 0 */
     se23_real H[SE23_MPC_NV * SE23_MPC_NV];        /* (NV, NV) Hessian 2 (Bbar'Qbar Bbar + Rbar) */
     se23_real g[SE23_MPC_NV];                      /* (NV) gradient 2 Bbar'Qbar Abar xi0 */

@@ -120,7 +120,7 @@ typedef struct se23_mpc_workspace {
     se23_ocp_qp ocp_qp;                            /* the stage-wise QP of the step (its data) */
     se23_real P[SE23_MPC_NX * SE23_MPC_NX];        /* (NX, NX) terminal weight Q_N */
     se23_real model[SE23_MPC_N * SE23_MPC_NMODEL]; /* (N, NMODEL) the model of stages 0..N-1 */
-    se23_real xi0[SE23_MPC_NX];                    /* (NX) the QP's initial state: xi, xi_int */
+    se23_real xi0[SE23_MPC_NX];                    /* (NX) the QP's xi_0: xi, xi_int */
     se23_real dR[9];                               /* (3, 3) dR = R^T R_r of stage 0 */
     se23_real lb[SE23_MPC_NV];                     /* (NV) lower bounds on U */
     se23_real ub[SE23_MPC_NV];                     /* (NV) upper bounds on U */

@@ -60,6 +60,7 @@ from se23gen.controllers.mpc_config import (
     DEFAULT_MPC_Q,
     TERMINALS,
     MPCConfig,
+    check_rate_lag_steps,
     default_config,
     paper_config,
     preview_config,
@@ -379,6 +380,7 @@ class SE23MPC:
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("SE23MPC.params", "a QuadrotorParams", params)
         self.dt = validate.positive("SE23MPC.dt", dt, unit="s")
+        check_rate_lag_steps(self.config, self.params, "SE23MPC.config")
         self.limits = input_limits("SE23MPC.limits", limits)
         self.name = name
         c = self.config

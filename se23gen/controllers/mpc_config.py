@@ -31,6 +31,7 @@ __all__ = [
     "TERMINALS",
     "MPCConfig",
     "default_config",
+    "check_rate_lag_steps",
     "paper_config",
     "preview_config",
 ]
@@ -256,3 +257,22 @@ def preview_config() -> MPCConfig:
     Solved by the stage-wise Riccati solver (a grid has no condensed form here).
     """
     return default_config().replace(horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS)
+
+
+def check_rate_lag_steps(config: MPCConfig, params, field: str) -> None:
+    """ConfigError unless the config's discretisation of the rate lag is sound: with
+    ``rate_lag`` and Euler every stage must be at most the lag's time constant tau
+    (``params.rate_time_constant``): the lag's Euler factor 1 - h / tau turns negative
+    beyond it (and unstable beyond 2 tau); ZOH is exact at any h."""
+    if not config.rate_lag or config.discretization != "euler":
+        return
+    tau = float(params.rate_time_constant)
+    h = float(np.max(config.grid))
+    if h > tau:
+        raise ConfigError(
+            f"{field}.steps" if config.steps is not None else f"{field}.step",
+            f"every stage <= rate_time_constant = {tau:g} s with rate_lag and "
+            "discretization = 'euler' (or discretization = 'zoh')",
+            h,
+            "the lag's Euler factor 1 - h / tau is negative beyond tau",
+        )
