@@ -493,6 +493,8 @@ class Companion:
         """The fixed-rate loop until the flight ends; returns the summary."""
         clock = self.clock
         period = self.period
+        if self.cfg.cpu is not None:
+            self._say(f"placement: {sf.pin_to_cpu(self.cfg.cpu)}")
         if self.cfg.realtime:
             self._say(f"scheduling: {sf.realtime_priority(fifo=not self.cfg.spin)}")
         runq = None

@@ -66,6 +66,7 @@ class FlyConfig:
     max_start_offset_m: float = 0.5
     realtime: bool = True  # ask for SCHED_FIFO (or a negative nice) for the loop
     spin: bool = False  # busy-wait between cycles (at nice -10, not SCHED_FIFO): see run()
+    cpu: int | None = None  # pin the loop (and the threads it starts) to this CPU
     quiet: bool = False
 
 
@@ -111,5 +112,22 @@ def _check_limits(cfg: FlyConfig) -> None:
                 raise ConfigError("--fence", "XMIN < XMAX, YMIN < YMAX, ZMIN < ZMAX", cfg.fence)
         if cfg.thrust_poly is not None:
             validate.vector("--thrust-poly", list(cfg.thrust_poly))
+        if cfg.cpu is not None:
+            allowed = available_cpus()
+            if isinstance(cfg.cpu, bool) or not isinstance(cfg.cpu, int) or cfg.cpu not in allowed:
+                raise ConfigError(
+                    "--cpu", f"one of this process's CPUs {sorted(allowed)}", cfg.cpu
+                )
     except ConfigError as exc:
         raise FlyError(str(exc)) from None
+
+
+def available_cpus() -> set:
+    """The CPUs this process may run on (``os.sched_getaffinity``; all of them where the
+    platform has no affinity call)."""
+    import os
+
+    try:
+        return set(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return set(range(os.cpu_count() or 1))

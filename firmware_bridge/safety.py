@@ -615,6 +615,17 @@ def check_autopilot_params(autopilot: str, params: dict, max_loss_timeout_s: flo
     return out
 
 
+def pin_to_cpu(cpu: int) -> str:
+    """Pin the calling thread (and the threads it starts afterwards: the watchdog, which
+    inherits it) to ``cpu``; returns what was obtained.  On a companion computer the CPU
+    is best isolated from the scheduler's other work (``isolcpus=`` / ``nohz_full=``)."""
+    try:
+        os.sched_setaffinity(0, {int(cpu)})
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"not pinned (CPU {cpu}: {exc})"
+    return f"pinned to CPU {cpu}"
+
+
 def realtime_priority(priority: int = 20, lock_memory: bool = True, fifo: bool = True) -> str:
     """Ask the OS to schedule this thread first; returns what was obtained.
 

@@ -131,6 +131,42 @@ def test_tilt_max_is_refused_by_the_limiter_and_the_flight(tilt):
         Companion(FlyConfig(tilt_max_deg=tilt, backend="python"))
 
 
+@pytest.mark.parametrize("cpu", ["-1", "4096", "x"])
+def test_cpu_outside_the_process_cpus_is_refused(capsys, no_run, cpu):
+    import os
+
+    if cpu == "x":  # not an integer: argparse's own one-line error
+        with pytest.raises(SystemExit):
+            main(["fly", "--cpu", cpu])
+        assert "--cpu" in capsys.readouterr().err
+        return
+    allowed = sorted(os.sched_getaffinity(0))
+    _one_line_error(
+        capsys, ["fly", f"--cpu={cpu}"], "--cpu", f"one of this process's CPUs {allowed}"
+    )
+
+
+def test_pin_to_cpu_pins_the_calling_thread_and_says_so():
+    import os
+    import threading
+
+    from firmware_bridge.safety import pin_to_cpu
+
+    cpu = max(os.sched_getaffinity(0))
+    seen = {}
+
+    def worker():  # a thread of its own: the test process keeps its affinity
+        seen["said"] = pin_to_cpu(cpu)
+        seen["affinity"] = os.sched_getaffinity(0)
+        seen["bad"] = pin_to_cpu(10**6)
+
+    th = threading.Thread(target=worker)
+    th.start()
+    th.join()
+    assert seen["said"] == f"pinned to CPU {cpu}" and seen["affinity"] == {cpu}
+    assert seen["bad"].startswith("not pinned (CPU 1000000")
+
+
 # --------------------------------------------------------------------------------------
 # 5. output paths before the run; a finished run's results are never lost
 # --------------------------------------------------------------------------------------

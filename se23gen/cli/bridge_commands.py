@@ -12,6 +12,7 @@ firmware_bridge lazily, and ``se23gen --help`` never loads it.
 from __future__ import annotations
 
 import json
+import sys
 from operator import itemgetter
 from pathlib import Path
 
@@ -38,6 +39,7 @@ FLY = ConfigDefaults(
         "pose_rate": "pose_rate_hz",
         "params": "params_path",
         "tilt_max": "tilt_max_deg",
+        "cpu": "cpu",
         "scenario": "scenario",
     },
 )
@@ -139,6 +141,13 @@ def _add_fly_limits_and_scheduling(sp) -> None:
         "--no-realtime",
         action="store_true",
         help="do not ask for SCHED_FIFO / a negative nice for the loop",
+    )
+    FLY.add(
+        sp,
+        "--cpu",
+        type=int,
+        help="pin the loop to this CPU (one of the process's; a real companion isolates "
+        "it with isolcpus= and nohz_full= on the kernel command line, see the README)",
     )
     sp.add_argument(
         "--spin",
@@ -252,6 +261,7 @@ def _target_ids(args) -> tuple:
 
 def cmd_fly(args) -> int:
     from firmware_bridge.companion import FlyConfig, run_fly
+    from firmware_bridge.fly_config import FlyError, check_config
 
     _check_fly_numbers(args)
     if args.connect is not None and not args.lockstep:
@@ -268,6 +278,11 @@ def cmd_fly(args) -> int:
         realtime=not args.no_realtime,
         spin=args.spin,
     )
+    try:
+        check_config(cfg)  # every option before anything starts
+    except FlyError as exc:
+        print(f"se23gen fly: error: {exc}", file=sys.stderr)
+        return 2
     if args.lockstep:
         return _fly_lockstep(args, cfg)
     lockstep_only = {
