@@ -115,9 +115,7 @@ def _check_limits(cfg: FlyConfig) -> None:
         if cfg.cpu is not None:
             allowed = available_cpus()
             if isinstance(cfg.cpu, bool) or not isinstance(cfg.cpu, int) or cfg.cpu not in allowed:
-                raise ConfigError(
-                    "--cpu", f"one of this process's CPUs {sorted(allowed)}", cfg.cpu
-                )
+                raise ConfigError("--cpu", f"one of this process's CPUs {sorted(allowed)}", cfg.cpu)
     except ConfigError as exc:
         raise FlyError(str(exc)) from None
 
