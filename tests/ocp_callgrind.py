@@ -1,7 +1,8 @@
 """Instruction counts (callgrind) of the OCP QP solver against the condensed path.
 
     .venv/bin/python tests/ocp_callgrind.py [--N 10 20 50 100] [--steps 60] [--json FILE]
-                                            [--method eliminate|schur]
+                                            [--method eliminate|schur] [--runs NAME ...]
+                                            [--no-condensed] [--profile]
 
 Not a test (no ``test_`` prefix): the measurement behind the numbers quoted for
 se23gen.ocp_qp.  For each horizon N it
@@ -22,6 +23,11 @@ se23gen.ocp_qp.  For each horizon N it
    blocks and xi0, then se23_qp_shift + se23_qp_solve, warm);
 4. prints instructions per solve (the first, cold, step apart) and the flops
    per stage of se23gen.ocp_codegen.flops_per_stage.
+
+``--runs`` picks runs, ``--no-condensed`` skips the condensed path (its driver does not
+build against the prefixed MPC folder codegen writes now: se23_mpc_workspace,
+SE23_MPC_NV, ... undeclared), ``--profile`` prints callgrind_annotate's
+exclusive counts per function over the warm steps (``--toggle-collect=ocp_rest``).
 
 Callgrind counts are deterministic; wall-clock on this shared VM is not.
 """
@@ -217,7 +223,21 @@ def callgrind(exe: Path, data: Path, mode: str, funcs) -> dict:
     return res
 
 
-def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
+def profile(exe: Path, data: Path, top: int = 25) -> str:
+    """callgrind_annotate's exclusive counts per function of the warm steps (ocp_rest)
+    of a run (the top ``top``)."""
+    out = exe.parent / f"cg.{data.stem}.profile.out"
+    subprocess.run(["valgrind", "--tool=callgrind", "--toggle-collect=ocp_rest",
+                    f"--callgrind-out-file={out}", str(exe), str(data), "ocp"], check=True,
+                   capture_output=True)  # fmt: skip
+    ann = subprocess.run(["callgrind_annotate", str(out)], check=True, capture_output=True,
+                         text=True).stdout  # fmt: skip
+    lines = [ln for ln in ann.splitlines() if re.match(r"^\s*[\d,]+ \(", ln)]
+    return "\n".join(lines[: top + 1])
+
+
+def measure(N: int, steps: int, work: Path, method: str = "eliminate", runs=None,
+            condensed: bool = True, prof: bool = False) -> dict:  # fmt: skip
     cfg = default_config().replace(horizon=N)
     qp = codegen.QPSettings(max_iter=10000, solver="condensed")  # the condensed path's C
     cgc = codegen.CodegenConfig(name=f"mpc-n{N}", mpc=cfg, qp=qp)
@@ -228,6 +248,8 @@ def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
     res = {"N": N, "flops": ocg.flops_per_stage(st), "dense_flops": ocg.flops_per_stage(
         ocg.dense_structure(12, 4))["factor"], "runs": {}}  # fmt: skip
     for name, scen in SCENARIOS.items():
+        if runs and name not in runs:
+            continue
         nc = 3 if scen["rows"] else 0
         src = ch.render(work / f"ocp-n{N}-nc{nc}-{method}", st, N, nc, nc, tv_cost=False,
                         method=method)  # fmt: skip
@@ -237,7 +259,7 @@ def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
         data = src / f"{name}.bin"
         dump(data, c, probs)
         exe = src / f"driver_{name}"
-        cond = not scen["rows"]
+        cond = condensed and not scen["rows"]
         (src / "driver.c").write_text(DRIVER)
         cmd = ["gcc", "-O2", "-std=c99", "-DSE23_NO_TIMER", f"-DWITH_CONDENSED={int(cond)}",
                f"-I{src}", str(src / "driver.c"), str(src / "se23_ocp.c")]  # fmt: skip
@@ -266,6 +288,8 @@ def measure(N: int, steps: int, work: Path, method: str = "eliminate") -> dict:
             run["condensed_Ir_first"] = ir["cond_first"]
             run["condensed_Ir_per_step"] = ir["cond_rest"] / (steps - 1)
         res["runs"][name] = run
+        if prof:
+            print(profile(exe, data), flush=True)
         print(N, name, json.dumps(run), flush=True)
     return res
 
@@ -278,10 +302,18 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", default=None, help="work directory (default: a tmp dir)")
     ap.add_argument("--method", default="eliminate", choices=["eliminate", "schur"],
                     help="the C's method for the rows held as equalities (render option)")  # fmt: skip
+    ap.add_argument("--runs", nargs="+", default=None, choices=list(SCENARIOS),
+                    help="only these runs (default: all)")  # fmt: skip
+    ap.add_argument("--no-condensed", action="store_true", help="skip the condensed path")
+    ap.add_argument("--profile", action="store_true",
+                    help="print callgrind_annotate's exclusive counts per function of each run")  # fmt: skip
     args = ap.parse_args(argv)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ocp-cg-"))
     work.mkdir(parents=True, exist_ok=True)
-    results = [measure(N, args.steps, work, args.method) for N in args.N]
+    results = [
+        measure(N, args.steps, work, args.method, args.runs, not args.no_condensed, args.profile)
+        for N in args.N
+    ]
     print()
     print(
         "| N | run | OCP Ir first (cold) | OCP Ir / step | condensed Ir first | condensed Ir / step | iters first / mean / max |"
