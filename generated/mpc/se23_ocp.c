@@ -44,6 +44,8 @@
 #define NBV MPC_OCP_NBV
 #define ME MPC_OCP_MAX_ACTIVE
 #define ME1 MPC_OCP_ME1
+#define NCK MPC_OCP_NCK
+#define CKG 4 /* stages between two checkpoints of a sweep */
 #define TVC MPC_OCP_TV_COST
 
 #define EPS ((sizeof(se23_real) < sizeof(double)) ? (se23_real)FLT_EPSILON : (se23_real)DBL_EPSILON)
@@ -425,6 +427,11 @@ static int mpc_ocp_factor(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp)
     }
     ws->kdirty = -1;
     ws->fresh = 0;
+    for (i = 0; i < ws->m && i < ME; ++i) {
+        if (kd > ws->wkd[i]) {
+            ws->wkd[i] = kd; /* its l~_k at stages <= kd are stale */
+        }
+    }
     if (kd >= NN) {
         se23_real* PN = ws->P + (NN - 1) * NX * NX;
         for (i = 0; i < NX * NX; ++i) {
@@ -549,6 +556,11 @@ static int mpc_ocp_factor(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp)
                 Kt[1 * NX + j] = k1;
                 Kt[2 * NX + j] = k2;
                 Kt[3 * NX + j] = k3;
+            }
+        }
+        for (i = nf; i < NU; ++i) {
+            for (j = 0; j < NX; ++j) {
+                Kt[i * NX + j] = 0; /* rows past nf: zero (the sweeps run over all NU) */
             }
         }
         for (i = 0; i < nf && nf < NU; ++i) {
@@ -694,16 +706,14 @@ static void mpc_ocp_pass(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int hom, s
             }
             lt[i] = s / Ls[i * NU + i];
         }
-        mpc_ocp_At_vec(a, w, y);
-        for (j = 0; j < NX; ++j) {
-            pc[j] = ws->eq[k * NX + j] + (hom ? 0 : ws->qt[k * NX + j]) + y[j];
+        for (i = nf; i < NU; ++i) {
+            lt[i] = 0;
         }
-        for (i = 0; i < nf; ++i) {
-            const se23_real li = lt[i];
-            const se23_real* Ki = Kt + i * NX;
-            for (j = 0; j < NX; ++j) {
-                pc[j] -= Ki[j] * li;
-            }
+        mpc_ocp_At_vec(a, w, y);
+        /* the adjoint's update unrolled over all NU (Kt's rows and lt's entries past nf
+         * are zero) */
+        for (j = 0; j < NX; ++j) {
+            pc[j] = ws->eq[k * NX + j] + (hom ? 0 : ws->qt[k * NX + j]) + y[j] - Kt[0 * NX + j] * lt[0] - Kt[1 * NX + j] * lt[1] - Kt[2 * NX + j] * lt[2] - Kt[3 * NX + j] * lt[3];
         }
     }
     for (i = 0; i < NX; ++i) {
@@ -771,8 +781,14 @@ static void mpc_ocp_pass(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int hom, s
 }
 
 /* l~_k (k <= the row's stage) of the homogeneous problem with the row as gradient,
- * into sweep slot `slot`, and its uncancelled size ws->ref[slot]. */
-static void mpc_ocp_sweep(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int slot, const mpc_ocp_row* r)
+ * into sweep slot `slot` (entries nf..NU-1 of a stage zero), and its uncancelled size
+ * ws->ref[slot].  Stages above kd keep the slot's l~_k (their factors have not changed
+ * since it was swept): the sweep restarts from the slot's lowest checkpoint at or above
+ * kd (the adjoint and partial ref it had on entering that stage, kept every CKG
+ * stages) and carries the adjoint through the stages above kd; kd >= the row's stage
+ * sweeps it all.  The same operations in the same order either way. */
+static void mpc_ocp_sweep(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int slot, const mpc_ocp_row* r,
+                         int kd)
 {
     se23_real p[NX] = {0}, y[NX] = {0}, bp[NU] = {0}, lF[NU] = {0};
     se23_real ref = 0;
@@ -789,6 +805,17 @@ static void mpc_ocp_sweep(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int slot,
         }
         start = r->k;
     }
+    if (kd < start) {
+        const int c = (kd + CKG - 1) / CKG * CKG; /* the lowest checkpoint >= kd */
+        if (c < start) {
+            const se23_real* pc = ws->Pc + (slot * NCK + c / CKG) * (NX + 1);
+            for (i = 0; i < NX; ++i) {
+                p[i] = pc[i];
+            }
+            ref = pc[NX];
+            start = c;
+        }
+    }
     for (k = start; k >= 0; --k) {
         const se23_real* a = mpc_ocp_Av(qp, k);
         const se23_real* bv = mpc_ocp_Bv(qp, k);
@@ -796,8 +823,53 @@ static void mpc_ocp_sweep(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int slot,
         const se23_real* Kt = ws->Kt + k * NU * NX;
         const int* F = ws->F + k * NU;
         const int nf = ws->nf[k];
+        const int fresh = k <= kd;
         se23_real* lt = Wslot + k * NU;
         se23_real lhat = 0;
+        if (k % CKG == 0) {
+            se23_real* pc = ws->Pc + (slot * NCK + k / CKG) * (NX + 1);
+            for (i = 0; i < NX; ++i) {
+                pc[i] = p[i];
+            }
+            pc[NX] = ref;
+        }
+        if (k != r->k) {
+            /* a stage above the row's: the same operations, the adjoint's update
+             * unrolled over all NU (Kt's rows past nf are zero, as are lt's entries) */
+            se23_real pp = 0;
+            if (fresh) {
+                mpc_ocp_Bt_vec(bv, p, bp);
+                if (nf == NU) {
+                    lt[0] = (bp[0]) / Ls[0 * NU + 0];
+                    lt[1] = (bp[1] - Ls[1 * NU + 0] * lt[0]) / Ls[1 * NU + 1];
+                    lt[2] = (bp[2] - Ls[2 * NU + 0] * lt[0] - Ls[2 * NU + 1] * lt[1]) / Ls[2 * NU + 2];
+                    lt[3] = (bp[3] - Ls[3 * NU + 0] * lt[0] - Ls[3 * NU + 1] * lt[1] - Ls[3 * NU + 2] * lt[2]) / Ls[3 * NU + 3];
+                } else {
+                    for (i = 0; i < nf; ++i) {
+                        se23_real s = bp[F[i]];
+                        for (j = 0; j < i; ++j) {
+                            s -= Ls[i * NU + j] * lt[j];
+                        }
+                        lt[i] = s / Ls[i * NU + i];
+                    }
+                    for (i = nf; i < NU; ++i) {
+                        lt[i] = 0;
+                    }
+                }
+            }
+            for (i = 0; i < NX; ++i) {
+                pp += p[i] * p[i];
+            }
+            lhat = ws->bn[k] * mpc_ocp_sqrt(pp);
+            if (nf > 0) {
+                ref += lhat * lhat / ws->dmin[k];
+            }
+            mpc_ocp_At_vec(a, p, y);
+            for (j = 0; j < NX; ++j) {
+                p[j] = y[j] - Kt[0 * NX + j] * lt[0] - Kt[1 * NX + j] * lt[1] - Kt[2 * NX + j] * lt[2] - Kt[3 * NX + j] * lt[3];
+            }
+            continue;
+        }
         if (k == r->k) {
             for (i = 0; i < nf; ++i) {
                 se23_real v = 0;
@@ -812,21 +884,28 @@ static void mpc_ocp_sweep(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int slot,
             lhat = mpc_ocp_sqrt(lhat);
         } else {
             se23_real pp = 0;
-            mpc_ocp_Bt_vec(bv, p, bp);
-            for (i = 0; i < nf; ++i) {
-                lF[i] = bp[F[i]];
+            if (fresh) {
+                mpc_ocp_Bt_vec(bv, p, bp);
+                for (i = 0; i < nf; ++i) {
+                    lF[i] = bp[F[i]];
+                }
             }
             for (i = 0; i < NX; ++i) {
                 pp += p[i] * p[i];
             }
             lhat = ws->bn[k] * mpc_ocp_sqrt(pp);
         }
-        for (i = 0; i < nf; ++i) {
-            se23_real s = lF[i];
-            for (j = 0; j < i; ++j) {
-                s -= Ls[i * NU + j] * lt[j];
+        if (fresh) {
+            for (i = 0; i < nf; ++i) {
+                se23_real s = lF[i];
+                for (j = 0; j < i; ++j) {
+                    s -= Ls[i * NU + j] * lt[j];
+                }
+                lt[i] = s / Ls[i * NU + i];
             }
-            lt[i] = s / Ls[i * NU + i];
+            for (i = nf; i < NU; ++i) {
+                lt[i] = 0;
+            }
         }
         if (nf > 0) {
             ref += lhat * lhat / ws->dmin[k];
@@ -850,24 +929,29 @@ static void mpc_ocp_sweep(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int slot,
         }
     }
     ws->ref[slot] = ref;
-    ws->wk[slot] = start;
+    ws->wk[slot] = r->k == NN ? NN - 1 : r->k;
+    ws->wkd[slot] = -1;
 }
 
+/* sum_k l~_k^(a) . l~_k^(b) over the stages both sweeps reach (the entries past nf are
+ * zero: fixed trip counts) */
 static se23_real mpc_ocp_wdot(const mpc_ocp_workspace* ws, int a, int b)
 {
     const int kmax = ws->wk[a] < ws->wk[b] ? ws->wk[a] : ws->wk[b];
     const se23_real* Wa = ws->W + a * NN * NU;
     const se23_real* Wb = ws->W + b * NN * NU;
     se23_real s = 0;
-    int k, i;
+    int k;
     for (k = kmax; k >= 0; --k) {
-        for (i = 0; i < ws->nf[k]; ++i) {
-            s += Wa[k * NU + i] * Wb[k * NU + i];
-        }
+        const se23_real* wa = Wa + k * NU;
+        const se23_real* wb = Wb + k * NU;
+        s += wa[0] * wb[0];
+        s += wa[1] * wb[1];
+        s += wa[2] * wb[2];
+        s += wa[3] * wb[3];
     }
     return s;
 }
-
 /* ------------------------------------------------------------------------------------ */
 /* EQP(W) with a pending row                                                             */
 /* ------------------------------------------------------------------------------------ */
@@ -938,10 +1022,13 @@ static int mpc_ocp_eqp(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_oc
         return EQP_FAIL;
     }
     if (!(ws->fresh & FRESH_SWEEPS)) {
+        /* re-sweep the stale slots, each from its highest changed stage down */
         for (j = 0; j < m; ++j) {
             const int g = ws->E[j];
             const mpc_ocp_row r = mpc_ocp_grow(qp, g, ws->cstate[g] > 0 ? 1 : -1);
-            mpc_ocp_sweep(ws, qp, j, &r);
+            if (ws->wkd[j] >= 0) {
+                mpc_ocp_sweep(ws, qp, j, &r, ws->wkd[j]);
+            }
         }
         ws->fresh |= FRESH_SWEEPS;
     }
@@ -968,33 +1055,41 @@ static int mpc_ocp_eqp(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_oc
                     }
                 }
                 ws->fresh |= FRESH_SMAT;
+                ws->nL = 0;
             }
             for (j = 0; j < m; ++j) {
                 const int g = ws->E[j];
                 ws->lamE0[j] = mpc_ocp_h(qp, g, ws->cstate[g] > 0 ? 1 : -1, ws->xb, ws->ub);
             }
-            /* Cholesky of S_EE in E order; a dependent row is reported */
-            for (j = 0; j < m; ++j) {
-                const se23_real sjj = ws->S[j * ME1 + j];
-                se23_real piv = sjj;
+            /* Cholesky of S_EE in E order, by rows from the first row not yet factored
+             * (rows 0..nL-1 of L stay valid while S_EE's leading block does: a row
+             * joining E appends one row; a row leaving refactors from its position);
+             * a dependent row is reported */
+            for (j = ws->nL > 0 ? ws->nL : 0; j < m; ++j) {
+                se23_real piv = ws->S[j * ME1 + j];
+                for (i = 0; i < j; ++i) {
+                    se23_real s = ws->S[j * ME1 + i];
+                    for (l = 0; l < i; ++l) {
+                        s -= L[j * ME1 + l] * L[i * ME1 + l];
+                    }
+                    L[j * ME1 + i] = s / L[i * ME1 + i];
+                }
                 for (l = 0; l < j; ++l) {
                     piv -= L[j * ME1 + l] * L[j * ME1 + l];
                 }
-                if (!(piv > DEPF * (sjj > ws->ref[j] ? sjj : ws->ref[j]))) {
-                    out->dep = j;
-                    memcpy(ws->xf, ws->xb, sizeof(ws->xb));
-                    memcpy(ws->uf, ws->ub, sizeof(ws->ub));
-                    return EQP_DEP;
+                {
+                    const se23_real sjj = ws->S[j * ME1 + j];
+                    if (!(piv > DEPF * (sjj > ws->ref[j] ? sjj : ws->ref[j]))) {
+                        ws->nL = j;
+                        out->dep = j;
+                        memcpy(ws->xf, ws->xb, sizeof(ws->xb));
+                        memcpy(ws->uf, ws->ub, sizeof(ws->ub));
+                        return EQP_DEP;
+                    }
                 }
                 L[j * ME1 + j] = mpc_ocp_sqrt(piv);
-                for (i = j + 1; i < m; ++i) {
-                    se23_real s = ws->S[i * ME1 + j];
-                    for (l = 0; l < j; ++l) {
-                        s -= L[i * ME1 + l] * L[j * ME1 + l];
-                    }
-                    L[i * ME1 + j] = s / L[j * ME1 + j];
-                }
             }
+            ws->nL = m;
             /* lam_E^0 = S^-1 r_E */
             for (j = 0; j < m; ++j) {
                 se23_real s = ws->lamE0[j];
@@ -1041,7 +1136,7 @@ static int mpc_ocp_eqp(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_oc
     {
         se23_real spp = 0, refp = 0, vv = 0, slack_piv = 0;
         if (has_row) {
-            mpc_ocp_sweep(ws, qp, ME, &pr);
+            mpc_ocp_sweep(ws, qp, ME, &pr, NN);
             spp = mpc_ocp_wdot(ws, ME, ME);
             refp = ws->ref[ME];
             ws->spp = spp;
@@ -1158,10 +1253,16 @@ static void mpc_ocp_E_remove(mpc_ocp_workspace* ws, int g)
         ws->E[j] = ws->E[j + 1];
         ws->ref[j] = ws->ref[j + 1];
         ws->wk[j] = ws->wk[j + 1];
+        ws->wkd[j] = ws->wkd[j + 1];
+    }
+    if (ws->nL > pos) {
+        ws->nL = pos; /* rows of L from pos on change */
     }
     if (pos + 1 < m) {
         memmove(ws->W + pos * NN * NU, ws->W + (pos + 1) * NN * NU,
                 (size_t)(m - pos - 1) * NN * NU * sizeof(se23_real));
+        memmove(ws->Pc + pos * NCK * (NX + 1), ws->Pc + (pos + 1) * NCK * (NX + 1),
+                (size_t)(m - pos - 1) * NCK * (NX + 1) * sizeof(se23_real));
     }
     if (ws->fresh & FRESH_SMAT) {
         /* delete row and column pos of S */
@@ -1197,8 +1298,10 @@ static void mpc_ocp_E_append(mpc_ocp_workspace* ws, int g, int have_sweep)
         const int m = ws->m;
         int j;
         memcpy(ws->W + m * NN * NU, ws->W + ME * NN * NU, (size_t)NN * NU * sizeof(se23_real));
+        memcpy(ws->Pc + m * NCK * (NX + 1), ws->Pc + ME * NCK * (NX + 1), (size_t)NCK * (NX + 1) * sizeof(se23_real));
         ws->ref[m] = ws->ref[ME];
         ws->wk[m] = ws->wk[ME];
+        ws->wkd[m] = -1;
         if (ws->fresh & FRESH_SMAT) {
             for (j = 0; j < m; ++j) {
                 ws->S[m * ME1 + j] = ws->sep[j];
@@ -1207,6 +1310,7 @@ static void mpc_ocp_E_append(mpc_ocp_workspace* ws, int g, int have_sweep)
             ws->S[m * ME1 + m] = ws->spp;
         }
     } else {
+        ws->wkd[ws->m] = NN;
         ws->fresh &= ~(FRESH_SWEEPS | FRESH_SMAT);
     }
     ws->m += 1;
@@ -1756,6 +1860,10 @@ int mpc_ocp_solve(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, se23_real* u, se2
     ws->kdirty = NN;
     ws->fresh = 0;
     ws->qf_ok = 0;
+    for (i = 0; i < ME1; ++i) {
+        ws->wkd[i] = NN; /* no sweep is current */
+    }
+    ws->nL = 0;
 
     /* warm start: dual feasibility by rounds of drops */
     for (;;) {

@@ -67,6 +67,7 @@ extern "C" {
 #define MPC_OCP_NAV1 27
 #define MPC_OCP_NBV1 1
 #define MPC_OCP_ME1 1
+#define MPC_OCP_NCK 3            /* checkpoints of a sweep: its adjoint at stages 0, 4, 8, ... */
 
 /* A generous iteration cap (each working-set change is one iteration). */
 #define MPC_OCP_DEFAULT_MAX_ITER (4 * (MPC_OCP_N * MPC_OCP_NU + MPC_OCP_NG) + 10)
@@ -160,6 +161,9 @@ typedef struct mpc_ocp_workspace {
     se23_real W[MPC_OCP_ME1 * MPC_OCP_N * MPC_OCP_NU]; /* (MAX_ACTIVE + 1, N, NU) sweeps l~_k; slot MAX_ACTIVE: the pending row */
     se23_real ref[MPC_OCP_ME1];                     /* (MAX_ACTIVE + 1) uncancelled size of each sweep */
     int wk[MPC_OCP_ME1];                            /* (MAX_ACTIVE + 1) last stage of each sweep */
+    se23_real Pc[MPC_OCP_ME1 * MPC_OCP_NCK * (MPC_OCP_NX + 1)]; /* (MAX_ACTIVE + 1, NCK, NX + 1) each sweep's adjoint and partial ref on entering stages 0, 4, 8, ... */
+    int wkd[MPC_OCP_ME1];                           /* (MAX_ACTIVE + 1) highest stage whose factors changed since the sweep (-1: current) */
+    int nL;                                          /* scalar: leading rows of L that factor the current S_EE */
     se23_real S[MPC_OCP_ME1 * MPC_OCP_ME1];       /* (MAX_ACTIVE + 1)^2 S_EE (kept while the factors stay) */
     se23_real sep[MPC_OCP_ME1];                     /* (MAX_ACTIVE + 1) S_Ep of the pending row */
     se23_real spp;                                   /* scalar: S_pp of the pending row */

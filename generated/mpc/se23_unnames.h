@@ -145,6 +145,7 @@
 #undef SE23_OCP_NBV
 #undef SE23_OCP_NBV1
 #undef SE23_OCP_NC
+#undef SE23_OCP_NCK
 #undef SE23_OCP_NCN
 #undef SE23_OCP_NG
 #undef SE23_OCP_NG1
