@@ -118,36 +118,64 @@ same horizon, warm, on the same QPs).  Flops per stage (no rows): factorisation
 ==== ============================ =========== =========== =========== ===========
 N    run                          elim, cold  elim, warm  Schur, warm condensed
 ==== ============================ =========== =========== =========== ===========
-10   quiet (no bound binds)             100 k       100 k        94 k       153 k
-20   quiet                              200 k       200 k       187 k       689 k
-50   quiet                              500 k       500 k       466 k     7 090 k
-100  quiet                            1 026 k     1 025 k       974 k    49 180 k
+10   quiet (no bound binds)             100 k       100 k        91 k       153 k
+20   quiet                              200 k       200 k       181 k       689 k
+50   quiet                              500 k       500 k       453 k     7 090 k
+100  quiet                            1 026 k     1 025 k       947 k    49 180 k
 10   box (thrust, rates saturate)     2 302 k       111 k       106 k       103 k
 20   box                              8 953 k       241 k       229 k       382 k
-50   box                             36 897 k       646 k       619 k     3 281 k
-100  box                            103 962 k     1 567 k     1 551 k    24 857 k
-10   box + xi_v rows (fixed)          5 827 k       487 k       290 k           -
-20   box + xi_v rows (fixed)         33 311 k     1 309 k       865 k           -
-50   box + xi_v rows (fixed)        330 492 k     2 868 k     3 450 k           -
-100  box + xi_v rows (fixed)      1 638 768 k 1 081 536 k    78 932 k           -
-10   box + xi_v rows (moving)         5 827 k       480 k           -           -
-20   box + xi_v rows (moving)        33 311 k     1 914 k     1 019 k           -
-50   box + xi_v rows (moving)       330 492 k     9 445 k     8 000 k           -
-100  box + xi_v rows (moving)     1 638 768 k    42 069 k    92 382 k           -
+50   box                             36 897 k       646 k       614 k     3 281 k
+100  box                            103 962 k     1 567 k     1 525 k    24 857 k
+10   box + xi_v rows (fixed)          5 827 k       487 k       281 k           -
+20   box + xi_v rows (fixed)         33 311 k     1 309 k       797 k           -
+50   box + xi_v rows (fixed)        330 492 k     2 868 k     2 726 k           -
+100  box + xi_v rows (fixed)      1 638 768 k 1 081 536 k    52 521 k           -
+10   box + xi_v rows (moving)         5 827 k       480 k       298 k           -
+20   box + xi_v rows (moving)        33 311 k     1 914 k       978 k           -
+50   box + xi_v rows (moving)       330 492 k     9 445 k     5 868 k           -
+100  box + xi_v rows (moving)     1 638 768 k    42 069 k    60 183 k           -
 ==== ============================ =========== =========== =========== ===========
 
 (warm = mean over steps 2..40; the rows: soft, exact-penalty weight, xi_v <=
 xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N, with the first step's xi_v(0)
 (fixed) or each step's (moving); they bind over most of the horizon.  The Schur
-C cold, N = 10 / 20 / 50 / 100: box 2 342 k / 9 109 k / 37 423 k / 107 768 k, rows
-4 287 k / 20 923 k / 144 937 k / 664 291 k.)  A pass
+column: ``python tests/ocp_callgrind.py --method schur --steps 40 --no-condensed``
+after the sweeps' checkpoints (below); the other columns are the earlier run's,
+their code unchanged.  The Schur C cold, N = 10 / 20 / 50 / 100: box 2 294 k /
+8 900 k / 36 011 k / 102 369 k, rows 4 255 k / 20 722 k / 137 339 k / 603 801 k.)
+
+Where the Schur method's warm step with rows goes (``--profile``, N = 50 moving: 7
+iterations, 25 EQP solves, about 4 refactorisations a step -- the shift's, then a
+stage whose box or penalty changes, typically a penalised row going inactive (-c,
++s) or a rate saturating): every refactorisation at stage k re-sweeps the rows of E
+(m ~ 37 at N = 50, ~ 88 at 100), rebuilds S_EE (m^2 / 2 dots of O(N)) and refactors
+it (m^3 / 6). What the C does to keep that cheap, with the same operations in the
+same order as before (its inputs and iteration counts on these runs are bit for bit
+those of the C before; the twin is unchanged): a sweep restarts from the lowest
+checkpoint of its adjoint (and partial ref) at or above the changed stage, kept
+every 4 stages (``..._OCP_NCK`` per row), instead of from the row's stage; the
+adjoint updates and the S_EE dots run over all NU (Kt's rows and l~'s entries past
+nf are zero); the Cholesky of S_EE runs by rows from the first row that changed (a
+row joining E appends one row, a row leaving refactors from its position). N = 50
+moving: 8.0 M -> 5.9 M a step (sweeps 2.3 M -> 1.3 M, S_EE dots 2.2 M -> 1.1 M);
+N = 100 moving: 92 M -> 60 M, where S_EE's dots (~35 %) and its Cholesky (~20 %, in
+``eqp``) now lead: ~10 refactorisations a step, each O(m^2 N + m^3). Updating S_EE
+in place for the low stages only (subtract the old low sums, add the new) costs
+twice the low part and did not pay (kd is mid-horizon as often as not); the open
+item is to stop rebuilding S_EE at all on a one-stage change: a penalty leaving or a
+box row joining is a rank-one change of the KKT matrix, so S_EE and its Cholesky
+take a rank-one update (O(m N + m^2)) if the sweeps are kept on the old factors and
+corrected the same way -- a change of method the twin would have to follow.
+
+A pass
 costs O(N) in both methods when no row is held (quiet: 1 025 k / 500 k = 2.05
 from N = 50 to 100); a warm step costs about one factorisation plus a few
 partial refactorisations (box: 0.5-0.7 working-set changes per step).  With
 rows held the elimination's pass stays O(N) (the Schur method's S_EE is O(m N +
 m^2 N), m ~ N), but each pass is refined (1-2 corrections of a pass and its
 residuals on these rows) and each pending row costs a trial factorisation of
-W + the row, so at N = 10-20 the Schur method is the cheaper one.  Two costs are
+W + the row, so at N = 10-50 the Schur method is the cheaper one (N = 100 moving: the
+elimination, 42 M against 60 M).  Two costs are
 not linear in N in either method: a cold start adds O(N) rows one
 partial refactorisation each (O(N^2)), and the iterations a warm step takes grow
 with N where the rows move (moving rows: 7.0 a step at N = 50, 11.4 at 100).
