@@ -952,6 +952,17 @@ static se23_real mpc_ocp_wdot(const mpc_ocp_workspace* ws, int a, int b)
     }
     return s;
 }
+
+/* out[i] = wdot(i, b) for i < n: four rows at a time over the stages all four reach
+ * (sharing b's loads), each pair's own stages above those first; every pair's sum
+ * in wdot's order */
+static void mpc_ocp_wdots(const mpc_ocp_workspace* ws, int b, int n, se23_real* out)
+{
+    int i = 0;
+    for (; i < n; ++i) {
+        out[i] = mpc_ocp_wdot(ws, i, b);
+    }
+}
 /* ------------------------------------------------------------------------------------ */
 /* EQP(W) with a pending row                                                             */
 /* ------------------------------------------------------------------------------------ */
@@ -1048,10 +1059,10 @@ static int mpc_ocp_eqp(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_oc
                 /* S_EE from the sweeps (kept up to date on adds and drops until the
                  * factors change) */
                 for (j = 0; j < m; ++j) {
+                    mpc_ocp_wdots(ws, j, j + 1, ws->v);
                     for (i = 0; i <= j; ++i) {
-                        const se23_real sij = mpc_ocp_wdot(ws, i, j);
-                        ws->S[j * ME1 + i] = sij;
-                        ws->S[i * ME1 + j] = sij;
+                        ws->S[j * ME1 + i] = ws->v[i];
+                        ws->S[i * ME1 + j] = ws->v[i];
                     }
                 }
                 ws->fresh |= FRESH_SMAT;
@@ -1067,7 +1078,8 @@ static int mpc_ocp_eqp(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_oc
              * a dependent row is reported */
             for (j = ws->nL > 0 ? ws->nL : 0; j < m; ++j) {
                 se23_real piv = ws->S[j * ME1 + j];
-                for (i = 0; i < j; ++i) {
+                i = 0;
+                for (; i < j; ++i) {
                     se23_real s = ws->S[j * ME1 + i];
                     for (l = 0; l < i; ++l) {
                         s -= L[j * ME1 + l] * L[i * ME1 + l];
@@ -1140,9 +1152,9 @@ static int mpc_ocp_eqp(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_oc
             spp = mpc_ocp_wdot(ws, ME, ME);
             refp = ws->ref[ME];
             ws->spp = spp;
+            mpc_ocp_wdots(ws, ME, m, ws->sep);
             for (j = 0; j < m; ++j) {
-                se23_real s = mpc_ocp_wdot(ws, j, ME);
-                ws->sep[j] = s;
+                se23_real s = ws->sep[j];
                 for (l = 0; l < j; ++l) {
                     s -= ws->L[j * ME1 + l] * ws->v[l];
                 }

@@ -171,7 +171,7 @@ typedef struct mpc_ocp_workspace {
     se23_real lamE0[MPC_OCP_ME1];                   /* (MAX_ACTIVE + 1) S_EE^-1 r_E */
     se23_real lamE[MPC_OCP_ME1];                    /* (MAX_ACTIVE + 1) multipliers of E at the iterate */
     se23_real dlamE[MPC_OCP_ME1];                   /* (MAX_ACTIVE + 1) their rates per unit pending multiplier */
-    se23_real v[MPC_OCP_ME1];                       /* (MAX_ACTIVE + 1) scratch: L^-1 S_Ep */
+    se23_real v[MPC_OCP_ME1];                       /* (MAX_ACTIVE + 1) scratch: L^-1 S_Ep; a row of S_EE while it is built */
     se23_real gnorm[MPC_OCP_NG1];                   /* (NG) ||(C_j, D_j)|| (1 for a zero row) */
     int epos[MPC_OCP_NG1];                          /* (NG) scratch: position in E of a Schur row */
     signed char mark[MPC_OCP_N * MPC_OCP_NU + MPC_OCP_NG1]; /* (N NU + NG) scratch: rows to drop */
