@@ -120,20 +120,20 @@ N    run                          elim, cold  elim, warm  Schur, warm condensed
 ==== ============================ =========== =========== =========== ===========
 10   quiet (no bound binds)             100 k       100 k        91 k       153 k
 20   quiet                              200 k       200 k       181 k       689 k
-50   quiet                              500 k       500 k       453 k     7 090 k
+50   quiet                              500 k       500 k       452 k     7 090 k
 100  quiet                            1 026 k     1 025 k       947 k    49 180 k
 10   box (thrust, rates saturate)     2 302 k       111 k       106 k       103 k
 20   box                              8 953 k       241 k       229 k       382 k
 50   box                             36 897 k       646 k       614 k     3 281 k
 100  box                            103 962 k     1 567 k     1 525 k    24 857 k
-10   box + xi_v rows (fixed)          5 827 k       487 k       281 k           -
-20   box + xi_v rows (fixed)         33 311 k     1 309 k       797 k           -
-50   box + xi_v rows (fixed)        330 492 k     2 868 k     2 726 k           -
-100  box + xi_v rows (fixed)      1 638 768 k 1 081 536 k    52 521 k           -
+10   box + xi_v rows (fixed)          5 827 k       487 k       280 k           -
+20   box + xi_v rows (fixed)         33 311 k     1 309 k       786 k           -
+50   box + xi_v rows (fixed)        330 492 k     2 868 k     2 561 k           -
+100  box + xi_v rows (fixed)      1 638 768 k 1 081 536 k    45 265 k           -
 10   box + xi_v rows (moving)         5 827 k       480 k       298 k           -
 20   box + xi_v rows (moving)        33 311 k     1 914 k       978 k           -
-50   box + xi_v rows (moving)       330 492 k     9 445 k     5 868 k           -
-100  box + xi_v rows (moving)     1 638 768 k    42 069 k    60 183 k           -
+50   box + xi_v rows (moving)       330 492 k     9 445 k     5 521 k           -
+100  box + xi_v rows (moving)     1 638 768 k    42 069 k    51 682 k           -
 ==== ============================ =========== =========== =========== ===========
 
 (warm = mean over steps 2..40; the rows: soft, exact-penalty weight, xi_v <=
@@ -141,30 +141,31 @@ xi_v(0) + (0.1, 0.05, 0.15) m/s at stages 1..N, with the first step's xi_v(0)
 (fixed) or each step's (moving); they bind over most of the horizon.  The Schur
 column: ``python tests/ocp_callgrind.py --method schur --steps 40 --no-condensed``
 after the sweeps' checkpoints (below); the other columns are the earlier run's,
-their code unchanged.  The Schur C cold, N = 10 / 20 / 50 / 100: box 2 294 k /
-8 900 k / 36 011 k / 102 369 k, rows 4 255 k / 20 722 k / 137 339 k / 603 801 k.)
+their code unchanged.  The Schur C cold, N = 10 / 20 / 50 / 100: box 2 295 k /
+8 904 k / 36 021 k / 102 364 k, rows 4 257 k / 20 726 k / 137 240 k / 601 770 k.)
 
-Where the Schur method's warm step with rows goes (``--profile``, N = 50 moving: 7
-iterations, 25 EQP solves, about 4 refactorisations a step -- the shift's, then a
+Where the Schur method's warm step with rows goes (``--profile``, N = 50 moving:
+7 iterations, 25 EQP solves, about 4 refactorisations a step -- the shift's, then a
 stage whose box or penalty changes, typically a penalised row going inactive (-c,
-+s) or a rate saturating): every refactorisation at stage k re-sweeps the rows of E
-(m ~ 37 at N = 50, ~ 88 at 100), rebuilds S_EE (m^2 / 2 dots of O(N)) and refactors
-it (m^3 / 6). What the C does to keep that cheap, with the same operations in the
-same order as before (its inputs and iteration counts on these runs are bit for bit
-those of the C before; the twin is unchanged): a sweep restarts from the lowest
-checkpoint of its adjoint (and partial ref) at or above the changed stage, kept
-every 4 stages (``..._OCP_NCK`` per row), instead of from the row's stage; the
-adjoint updates and the S_EE dots run over all NU (Kt's rows and l~'s entries past
-nf are zero); the Cholesky of S_EE runs by rows from the first row that changed (a
-row joining E appends one row, a row leaving refactors from its position). N = 50
-moving: 8.0 M -> 5.9 M a step (sweeps 2.3 M -> 1.3 M, S_EE dots 2.2 M -> 1.1 M);
-N = 100 moving: 92 M -> 60 M, where S_EE's dots (~35 %) and its Cholesky (~20 %, in
-``eqp``) now lead: ~10 refactorisations a step, each O(m^2 N + m^3). Updating S_EE
-in place for the low stages only (subtract the old low sums, add the new) costs
-twice the low part and did not pay (kd is mid-horizon as often as not); the open
-item is to stop rebuilding S_EE at all on a one-stage change: a penalty leaving or a
-box row joining is a rank-one change of the KKT matrix, so S_EE and its Cholesky
-take a rank-one update (O(m N + m^2)) if the sweeps are kept on the old factors and
++s) or a rate saturating; N = 100: ~10): every refactorisation at stage k re-sweeps
+the rows of E (m ~ 37 at N = 50, ~ 88 at 100), rebuilds S_EE (m^2 / 2 dots of O(N))
+and refactors it (m^3 / 6).  What the C does to keep that cheap, with the same
+operations in the same order as before (its inputs and iteration counts on these
+runs are bit for bit those of the C before; the twin is unchanged): a sweep
+restarts from the lowest checkpoint of its adjoint (and partial ref) at or above
+the changed stage, kept every 4 stages (``..._OCP_NCK`` per row), instead of from
+the row's stage; the adjoint updates and the S_EE dots run over all NU (Kt's rows
+and l~'s entries past nf are zero); S_EE's rows and S_Ep are computed four dots at
+a time; the Cholesky of S_EE runs by rows from the first row that changed (a row
+joining E appends one row, a row leaving refactors from its position), four
+entries of a row at a time.  N = 50 moving: 8.0 M -> 5.5 M a step (sweeps 2.3 M ->
+1.3 M, S_EE dots 2.2 M -> ~0.9 M); N = 100 moving: 92 M -> 52 M, where S_EE's dots
+and its Cholesky still lead: ~10 refactorisations a step, each O(m^2 N + m^3).
+Updating S_EE in place for the low stages only (subtract the old low sums, add the
+new: not the same operations) gained 2-7 % and was left out.  The open item is to
+stop rebuilding S_EE at all on a one-stage change: a penalty leaving or a box row
+joining is a rank-one change of the KKT matrix, so S_EE and its Cholesky take a
+rank-one update (O(m N + m^2)) if the sweeps are kept on the old factors and
 corrected the same way -- a change of method the twin would have to follow.
 
 A pass
