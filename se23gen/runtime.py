@@ -261,6 +261,7 @@ def _declare(lib: GeneratedLibrary, qp_solver: str = "condensed") -> None:
         "mpc_get_integral": (ci, [vp, P]),
         "mpc_condense": (ci, [vp, P, P, P, P]),
         "mpc_config_sha256": (ctypes.c_char_p, []),
+        "mpc_get_offsets": (None, [P]),
         "lqr_create": (vp, [P, ci, ci, cd, cd, cd, cd]),
         "lqr_free": (None, [vp]),
         "lqr_reset": (None, [vp]),
@@ -433,6 +434,12 @@ class CMPC(_CWorkspace):
         self.nv = 4 * self.N
         self.n_stages = self.N + 1
         self.window_step = float(mc["step"])
+        #: the window's stage times after stage 0 on a non-uniform grid (mpc.steps), else None
+        self.window_offsets = (
+            None
+            if mc.get("steps") is None
+            else np.concatenate([[0.0], np.cumsum(np.asarray(mc["steps"], dtype=float))])
+        )
         self.params = QuadrotorParams(**cfg["params"])
         _check_params(f"CMPC({self.name!r}).params", params, cfg["params"])
         if dt is not None:
@@ -708,9 +715,9 @@ def make_c_controller(
     *,
     directory=None,
 ):
-    """The C backend of a named controller ("mpc", "mpc-paper", "lqr").
+    """The C backend of a named controller ("mpc", "mpc-paper", "mpc-preview", "lqr").
 
-    "mpc" / "mpc-paper" load ``generated/NAME/`` (or ``directory``: any
+    "mpc" / "mpc-paper" / "mpc-preview" load ``generated/NAME/`` (or ``directory``: any
     generated folder, e.g. another vehicle's); their baked params and step
     must equal ``params`` and ``dt``.  "lqr" computes the gain table with the
     Python :class:`~se23gen.controllers.lqr.TVLQR` (same arguments as
@@ -721,7 +728,7 @@ def make_c_controller(
     """
     if params is not None:
         check_reference_mass(f"make_c_controller({name!r}).ref", ref, params)
-    if name in ("mpc", "mpc-paper"):
+    if name in ("mpc", "mpc-paper", "mpc-preview"):
         return CMPC(name, params=params, dt=dt, directory=directory)
     if name == "lqr":
         from se23gen.controllers.lqr import TVLQR

@@ -24,10 +24,9 @@ se23gen.ocp_qp.  For each horizon N it
 4. prints instructions per solve (the first, cold, step apart) and the flops
    per stage of se23gen.ocp_codegen.flops_per_stage.
 
-``--runs`` picks runs, ``--no-condensed`` skips the condensed path (its driver does not
-build against the prefixed MPC folder codegen writes now: se23_mpc_workspace,
-SE23_MPC_NV, ... undeclared), ``--profile`` prints callgrind_annotate's
-exclusive counts per function over the warm steps (``--toggle-collect=ocp_rest``).
+``--runs`` picks runs, ``--no-condensed`` skips the condensed path, ``--profile``
+prints callgrind_annotate's exclusive counts per function over the warm steps
+(``--toggle-collect=ocp_rest``).
 
 Callgrind counts are deterministic; wall-clock on this shared VM is not.
 """
@@ -240,7 +239,8 @@ def measure(N: int, steps: int, work: Path, method: str = "eliminate", runs=None
             condensed: bool = True, prof: bool = False) -> dict:  # fmt: skip
     cfg = default_config().replace(horizon=N)
     qp = codegen.QPSettings(max_iter=10000, solver="condensed")  # the condensed path's C
-    cgc = codegen.CodegenConfig(name=f"mpc-n{N}", mpc=cfg, qp=qp)
+    # prefix se23: the driver spells the MPC's names se23_* like the standalone OCP's
+    cgc = codegen.CodegenConfig(name="se23", mpc=cfg, qp=qp)
     gen = work / f"mpc-n{N}"
     codegen.generate(cgc, gen, compile=False)
     _, derived = codegen.model_functions(cgc)

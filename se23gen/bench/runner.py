@@ -21,8 +21,8 @@ import numpy as np
 
 from se23gen import __version__
 from se23gen.bench.library import library_dir
-from se23gen.bench.options import BenchOptions, log
-from se23gen.bench.peers import PEER_ROWS, PEERS, ensure_peer_env, peer_rows
+from se23gen.bench.options import BenchOptions, log, steps_at
+from se23gen.bench.peers import ACADOS_ROWS, PEER_ROWS, PEERS, ensure_peer_env, peer_rows
 from se23gen.bench.realtime import realtime_factor, sim_subprocess
 from se23gen.bench.recording import (
     QPSet,
@@ -34,26 +34,32 @@ from se23gen.bench.recording import (
 )
 from se23gen.bench.scoring import (
     active_bounds_entry,
+    best_of_row,
     reference_solutions,
     scored_row,
     skipped_row,
 )
 from se23gen.bench.solvers import QP_ROWS, SolverContext
 from se23gen.bench.steps import checked_harness, harness_row, run_harness, time_ctypes
-from se23gen.bench.table import machine, print_table, settings, targets, write_json
+from se23gen.bench.table import growth, machine, print_table, settings, targets, write_json
 from se23gen.bench.timing import RowData, quiet_stdout, run_qp_solver, spread_order
 
+#: The computed row: the fastest right acados configuration at each (config, N).
+ACADOS_BEST = "acados_best"
 #: Row names of the JSON, in table order: the whole step from C and through ctypes,
-#: the QP-level rows, the peers.
+#: the QP-level rows, the peers (``acados_best`` after the acados configurations).
 ROW_NAMES = (
     "generated_c",
     "generated_ctypes",
     *(row.name for row in QP_ROWS),
-    *(peer.name for peer in PEER_ROWS),
+    *ACADOS_ROWS,
+    ACADOS_BEST,
+    *(peer.name for peer in PEER_ROWS if peer.name not in ACADOS_ROWS),
 )
 #: The rows whose answers seed the certified polish of the reference (the last one
-#: present wins: DAQP's answer where both exist).
-SEED_ROWS = ("generated_qp_only", "daqp")
+#: present wins: DAQP's answer where it ran, else the generated QP's, else the OCP
+#: solver's, which covers every step at every N).
+SEED_ROWS = ("ocp_riccati", "generated_qp_only", "daqp")
 
 
 def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
@@ -78,11 +84,18 @@ def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
 def _qp_rows(
     ctx: SolverContext, qps: QPSet, aq: QPSet, budget_s: float, N: int, config: str, tag: str
 ) -> list[RowData | dict]:
-    """Every row of QP_ROWS on the run's QPs (timed) and the active-bound QPs (untimed)."""
-    warm_order = np.arange(len(qps))
-    cold_order = spread_order(len(qps))
+    """Every row of QP_ROWS on the run's QPs and on the active-bound sequence, each
+    timed with the same budget (warm rows in order, cold ones in spread order)."""
+
+    def order(solver, K):
+        return np.arange(K) if solver.warm else spread_order(K)
+
     out: list[RowData | dict] = []
     for row in QP_ROWS:
+        if row.max_N is not None and N > row.max_N:
+            why = f"N = {N} > {row.max_N}: too slow for the bench's time budget (QPRow.max_N)"
+            out.append(skipped_row(row.name, N, config, why))
+            continue
         try:
             with quiet_stdout():
                 solver = row.make(ctx, qps)
@@ -92,14 +105,22 @@ def _qp_rows(
             out.append(skipped_row(row.name, N, config, f"set-up failed: {exc}"))
             continue
         log(f"{tag}: {row.name}")
-        order = warm_order if solver.warm else cold_order
         with quiet_stdout():
-            rd = run_qp_solver(solver, qps, order, budget_s)
+            rd = run_qp_solver(solver, qps, order(solver, len(qps)), budget_s)
             if row.active_bounds and len(aq):
-                # a fresh instance on the active-bound QPs (in order, no budget)
-                rd.U_active = run_qp_solver(row.make(ctx, aq), aq, np.arange(len(aq)), 0.0).U
+                # a fresh instance on the active-bound sequence, timed the same way
+                a = row.make(ctx, aq)
+                ra = run_qp_solver(a, aq, order(a, len(aq)), budget_s)
+                rd.U_active, rd.active_idx, rd.active_times_us = ra.U, ra.idx, ra.times_us
         out.append(rd)
     return out
+
+
+def _active_idx(rd: RowData, m: int) -> np.ndarray:
+    """The active-bound QPs ``rd.U_active`` answers (all of them, in order, by default)."""
+    if rd.active_idx is not None:
+        return rd.active_idx
+    return np.arange(min(m, rd.U_active.shape[0]))
 
 
 def _references(qps: QPSet, aq: QPSet, a_scale, by_name: dict, opts: BenchOptions, tag: str):
@@ -116,11 +137,11 @@ def _references(qps: QPSet, aq: QPSet, a_scale, by_name: dict, opts: BenchOption
     if not len(aq):
         return Ustar, ref_info, None, None
     log(f"{tag}: tight reference of {len(aq)} active-bound QPs")
-    a_seeds = None
+    a_seeds = np.full((len(aq), qps.n), np.nan)
     for src in SEED_ROWS:
         rd = by_name.get(src)
         if rd is not None and rd.U_active is not None:
-            a_seeds = rd.U_active
+            a_seeds[_active_idx(rd, len(aq))] = rd.U_active
     Ua, a_ref = reference_solutions(aq, a_seeds, opts.reference_budget_s, opts.workers)
     a_ref["scale_min"] = float(np.min(a_scale))
     a_ref["scale_max"] = float(np.max(a_scale))
@@ -136,8 +157,11 @@ def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, Ua, aq: QPSet, a_
             continue
         row = scored_row(r, N, config, Ustar, qps)
         if r.U_active is not None and a_ref is not None:
-            row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq)
+            idx = _active_idx(r, len(aq))
+            row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq, idx, r.active_times_us)
         out.append(row)
+    if any(r["name"] in ACADOS_ROWS for r in out):
+        out.append(best_of_row(out, ACADOS_ROWS, ACADOS_BEST, N, config))
     by = {r["name"]: r for r in out}
     py_med = (by.get("python_reference") or {}).get("median_us")
     for r in out:
@@ -156,8 +180,9 @@ def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list
     t_start = time.perf_counter()
     lib_dir, cfg, origin = library_dir(config, N, opts.work)
     build.ensure_built(lib_dir)
-    log(f"{tag}: {origin}; recording {opts.steps} closed-loop steps")
-    rec = record_closed_loop(lib_dir, opts.steps, opts.seed)
+    steps = steps_at(opts.steps, N)
+    log(f"{tag}: {origin}; recording {steps} closed-loop steps")
+    rec = record_closed_loop(lib_dir, steps, opts.seed)
     rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
@@ -224,7 +249,7 @@ def run(opts: BenchOptions) -> dict:
             rows, info = bench_one(config, N, opts, envs)
             results.extend(rows)
             runs.append(info)
-    doc: dict = {"results": results}
+    doc: dict = {"results": results, "growth": growth(results)}
     _add_realtime(doc, opts)
     doc["targets"] = targets(results, doc)
     doc["peers"] = peers_info

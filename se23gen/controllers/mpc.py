@@ -62,6 +62,7 @@ from se23gen.controllers.mpc_config import (
     MPCConfig,
     default_config,
     paper_config,
+    preview_config,
 )
 from se23gen.controllers.riccati import sda, sda_exact
 from se23gen.exceptions import ConfigError, Se23genError
@@ -85,6 +86,7 @@ __all__ = [
     "SE23MPC",
     "condense",
     "default_config",
+    "preview_config",
     "hover_terminal_cost",
     "kkt_residuals",
     "paper_config",
@@ -101,7 +103,8 @@ __all__ = [
 def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarray:
     """P of the DARE of the hover-stage model (``terminal="dare-hover"``), (nx, nx).
 
-    The model is the controller's own (``config``'s integral state, c1, step,
+    The model is the controller's own (``config``'s integral state, c1, step --
+    the last stage's on a non-uniform grid, with its cost weight --,
     discretisation and ``model_drag``) at the stationary hover stage of
     ``params`` (R_r = I, v_r = 0, f_r = m g, w_r = 0; at hover A, B do not
     depend on position or yaw).  Solved by
@@ -114,21 +117,22 @@ def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarra
         raise ConfigError("hover_terminal_cost.config", "an MPCConfig", config)
     if not isinstance(params, QuadrotorParams):
         raise ConfigError("hover_terminal_cost.params", "a QuadrotorParams", params)
+    c = float(config.cost_scale[-1])  # a non-uniform grid: the last stage's step and weight
     key = (
-        config.integral,
+        (config.integral, config.rate_lag),
         config.c1,
-        config.step,
+        float(config.grid[-1]),
         config.discretization,
         config.model_drag,
-        config.Q,
-        config.R,
+        config.Q if c == 1.0 else tuple(c * q for q in config.Q),
+        config.R if c == 1.0 else tuple(c * r for r in config.R),
     )
     return _hover_terminal_cost(key, params).copy()
 
 
 @lru_cache(maxsize=16)
 def _hover_terminal_cost(key, params: QuadrotorParams) -> np.ndarray:
-    integral, c1, h, method, model_drag, Q, R = key
+    (integral, rate_lag), c1, h, method, model_drag, Q, R = key
     As, Bs = stage_models(
         hover_stage(params),
         params,
@@ -137,6 +141,7 @@ def _hover_terminal_cost(key, params: QuadrotorParams) -> np.ndarray:
         c1=c1,
         h=h,
         method=method,
+        rate_lag=rate_lag,
     )
     P = sda_exact(As[0], Bs[0], Q, R)
     if P is None:
@@ -182,8 +187,9 @@ def condense(As, Bs, Q, R, P_terminal, xi0):
     return _condense(As, Bs, Qm, Rm, Pm, x0)
 
 
-def _condense(As, Bs, Qm, Rm, Pm, x0):
-    """:func:`condense` on validated arrays (the controller's per-step path)."""
+def _condense(As, Bs, Qm, Rm, Pm, x0, scale=None):
+    """:func:`condense` on validated arrays (the controller's per-step path); ``scale``
+    (N,): stage k's cost weight (a non-uniform grid's h_k / h_0; None: ones)."""
     N, n, _ = As.shape
     m = Bs.shape[2]
     Abar = np.empty((N * n, n))
@@ -203,16 +209,17 @@ def _condense(As, Bs, Qm, Rm, Pm, x0):
     QAbar = np.empty_like(Abar)
     for k in range(1, N + 1):
         row = slice((k - 1) * n, k * n)
-        W = Pm if k == N else Qm
+        W = Pm if k == N else (Qm if scale is None else scale[k] * Qm)
         QBbar[row] = W @ Bbar[row]
         QAbar[row] = W @ Abar[row]
-    H = 2.0 * (Bbar.T @ QBbar + np.kron(np.eye(N), Rm))
+    Rbar = np.kron(np.eye(N) if scale is None else np.diag(scale), Rm)
+    H = 2.0 * (Bbar.T @ QBbar + Rbar)
     H = 0.5 * (H + H.T)
     g = 2.0 * (Bbar.T @ (QAbar @ x0))
     return H, g, Abar, Bbar
 
 
-def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
+def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None, w_ref=None):
     """(lb, ub) (4 N,) on U = (du_0, ..., du_{N-1}) from the vehicle limits.
 
     ``window`` holds the stages k = 0..N (the controller's N + 1; ``horizon``
@@ -223,7 +230,8 @@ def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
         du_w,k in [c_k - rate_max, c_k + rate_max],  c_0 = dR w_r,0, c_k = w_r,k (k >= 1)
 
     Stage 0 is exact (the applied u then respects the limits); later stages take
-    dR ~ I, as on the nominal trajectory.
+    dR ~ I, as on the nominal trajectory.  ``w_ref`` (N, 3) replaces the stages' w_r
+    (the rate commands w_cmd_r of a model with the rate lag).
     """
     W = np.asarray(window, dtype=float).reshape(-1, STAGE_SIZE)
     N = max(1, W.shape[0] - 1) if horizon is None else int(horizon)
@@ -232,8 +240,9 @@ def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None):
     dR = np.asarray(dR, dtype=float).reshape(3, 3)
     rm = np.asarray(params.rate_max, dtype=float)
     f_r = W[:N, 15]
-    c = W[:N, 16:19].copy()
-    c[0] = dR @ W[0, 16:19]
+    w = W[:N, 16:19] if w_ref is None else np.asarray(w_ref, dtype=float).reshape(N, 3)
+    c = w.copy()
+    c[0] = dR @ w[0]
     lb = np.empty((N, 4))
     ub = np.empty((N, 4))
     lb[:, 0] = f_r - params.thrust_max
@@ -376,6 +385,9 @@ class SE23MPC:
         self.N = c.horizon
         self.n_stages = c.horizon + 1
         self.window_step = c.step
+        #: the window's stage times relative to stage 0 (a non-uniform grid's; None: uniform)
+        self.window_offsets = None if c.uniform else c.offsets
+        self._cost_scale = None if c.uniform else c.cost_scale
         self.nx = c.nx
         self.Q = np.diag(c.Q)
         self.R = np.diag(c.R)
@@ -409,8 +421,9 @@ class SE23MPC:
             model_drag=c.model_drag,
             integral=c.integral,
             c1=c.c1,
-            h=c.step,
+            h=c.step if c.uniform else np.append(c.grid, c.grid[-1])[:n],
             method=c.discretization,
+            rate_lag=c.rate_lag,
         )
 
     def terminal_cost(self, A_N=None, B_N=None) -> np.ndarray | None:
@@ -422,7 +435,8 @@ class SE23MPC:
             return None
         key = (A_N.tobytes(), B_N.tobytes())
         if key != self._terminal_key:
-            P = sda(A_N, B_N, self.Q, self.R)
+            c = 1.0 if self._cost_scale is None else float(self._cost_scale[-1])
+            P = sda(A_N, B_N, c * self.Q, c * self.R)
             if P is None:
                 raise Se23genError("SE23MPC: no stabilising DARE solution for the stage-N model")
             self._terminal_P = P
@@ -446,17 +460,32 @@ class SE23MPC:
         xp = xi[6:9]
         return band == 0.0 or float(xp[0] * xp[0] + xp[1] * xp[1] + xp[2] * xp[2]) <= band * band
 
+    def _rate_references(self, W: np.ndarray) -> np.ndarray:
+        """(N, 3) the rates the input errors are taken about: the reference rates w_r,k,
+        or with ``rate_lag`` the commands w_cmd_r,k = w_r,k + tau (w_r,k+1 - w_r,k) / h_k
+        under which the lagged rate follows w_r (:func:`se23gen.error.reference_rate_command`)."""
+        w = W[: self.N, 16:19]
+        if not self.config.rate_lag:
+            return w
+        w_dot = (W[1 : self.N + 1, 16:19] - w) / self.config.grid[:, None]
+        return error.reference_rate_command(w, w_dot, self.params.rate_time_constant)
+
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         t_start = time.perf_counter()
         checked = check_step(
-            t, state, window, self.n_stages, self.params, self.limits, self.window_step
-        )
+            t, state, window, self.n_stages, self.params, self.limits,
+            self.window_step if self._cost_scale is None else self.config.grid,
+        )  # fmt: skip
         if checked is None:
             u = fallback_input(window, self.params)
             return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
         t, x, W = checked
+        if self.config.rate_lag and x.size < 18:  # the rate errors need the measured rates
+            u = fallback_input(window, self.params)
+            return u, StepInfo(Status.INVALID_INPUT, time.perf_counter() - t_start, 0)
         stage = W[0]
         xi, dR = error_and_rotation(x, stage)
+        w_ref = self._rate_references(W)  # w_r, or the rate commands w_cmd_r with the lag
         try:
             As, Bs = self.models(W)
             if self.config.terminal == "dare":
@@ -464,10 +493,13 @@ class SE23MPC:
             else:
                 P = self._terminal_P  # None for "none"
             x0 = np.concatenate([xi, self.xi_int]) if self.config.integral else xi
+            if self.config.rate_lag:
+                x0 = np.concatenate([x0, dR @ stage[16:19] - x[15:18]])
             H, g, _, _ = _condense(
-                As[: self.N], Bs[: self.N], self.Q, self.R, self.Q if P is None else P, x0
-            )
-            lb, ub = qp_bounds(W, dR, self.params, horizon=self.N)
+                As[: self.N], Bs[: self.N], self.Q, self.R, self.Q if P is None else P, x0,
+                self._cost_scale,
+            )  # fmt: skip
+            lb, ub = qp_bounds(W, dR, self.params, horizon=self.N, w_ref=w_ref)
         except (Se23genError, np.linalg.LinAlgError, ValueError):
             u = self._fallback(t, stage, dR)
             self._failed()
@@ -483,7 +515,7 @@ class SE23MPC:
             status = _status_of(res)
         self.last_result = res
         if res.usable:
-            u_raw = error.input_from_error(res.U[:4], stage[15], stage[16:19], dR)
+            u_raw = error.input_from_error(res.U[:4], stage[15], w_ref[0], dR)
             u = saturate(u_raw, self.params)
             self.saturated = bool(
                 np.any(res.U[:4] <= lb[:4] + 1e-9 * (ub[:4] - lb[:4]))
@@ -510,8 +542,11 @@ class SE23MPC:
 
         t0 = time.perf_counter()
         N = self.N
+        sc = np.ones(N) if self._cost_scale is None else self._cost_scale
         qp = ocp_qp.OCPQP(
-            A=As[:N], B=Bs[:N], x0=x0, Q=2.0 * self.Q, R=2.0 * self.R,
+            A=As[:N], B=Bs[:N], x0=x0,
+            Q=2.0 * self.Q if self._cost_scale is None else 2.0 * sc[:, None, None] * self.Q,
+            R=2.0 * self.R if self._cost_scale is None else 2.0 * sc[:, None, None] * self.R,
             P=2.0 * (self.Q if P is None else P),
             lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
             **_state_rows(self.state_bounds, N, self.nx),

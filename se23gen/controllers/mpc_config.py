@@ -17,17 +17,22 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from se23gen import error, validate
 from se23gen.controllers.lqr import PAPER_C1, PAPER_LQR_Q, PAPER_LQR_R
+from se23gen.exceptions import ConfigError
 
 __all__ = [
     "DEFAULT_MPC_C1",
     "DEFAULT_MPC_INTEGRAL_BAND",
     "DEFAULT_MPC_Q",
+    "PREVIEW_STEPS",
     "TERMINALS",
     "MPCConfig",
     "default_config",
     "paper_config",
+    "preview_config",
 ]
 
 
@@ -64,6 +69,18 @@ class MPCConfig:
             conditions certify it.
         tol: Clarabel tolerances (gap, feasibility) when not ``tight``, in (0, 1e-3].
         max_iter: Clarabel iteration cap, integer in [1, 10000].
+        steps: a non-uniform prediction grid (h_0, .., h_{N-1}) in s, or None (the
+            default: every stage ``step``).  N values in (0, 1], h_0 = ``step`` (the
+            first stage is the control period: the warm start shifts by it).
+            Stage k's cost is weighted by h_k / h_0 (the integral of the running
+            cost, as acados scales a non-uniform grid's stages); the terminal cost
+            is the DARE of the hover model at h_{N-1} with those weights.  The
+            window's stages sit at the grid's times (:attr:`offsets`).
+        rate_lag: the vehicle's body-rate loop in the model (first order, time
+            constant ``params.rate_time_constant``; :func:`se23gen.error.with_rate_lag`):
+            three more states, the rate errors xi_w = dR w_r - w of the measured
+            rates (last, so Q has 15 values with ``integral``, 12 without), and the
+            inputs become rate commands about w_cmd_r = w_r + tau w_r'.
     """
 
     horizon: int = 10
@@ -81,20 +98,25 @@ class MPCConfig:
     polish: bool = True
     tol: float = 1e-8
     max_iter: int = 200
+    steps: tuple | None = None
+    rate_lag: bool = False
 
     def __post_init__(self) -> None:
         cls = "MPCConfig"
         s = object.__setattr__
-        for name in ("integral", "model_drag", "tight", "polish"):
+        for name in ("integral", "model_drag", "tight", "polish", "rate_lag"):
             s(self, name, validate.boolean(f"{cls}.{name}", getattr(self, name)))
         s(self, "horizon", validate.integer(f"{cls}.horizon", self.horizon, 1, 200))
         s(self, "step", validate.positive(f"{cls}.step", self.step, 1.0, unit="s"))
         validate.choice(f"{cls}.terminal", self.terminal, TERMINALS)
         validate.choice(f"{cls}.discretization", self.discretization, ("euler", "zoh"))
         nq = self.nx
-        what = "(theta, v, p, int)" if self.integral else "(theta, v, p)"
+        what = ("(theta, v, p, int" if self.integral else "(theta, v, p") + (
+            ", w)" if self.rate_lag else ")"
+        )
         strict = self.terminal != "none"
-        allowed = f"{nq} finite diagonal weights {what} for integral={self.integral}, " + (
+        lag = ", rate_lag=True" if self.rate_lag else ""
+        allowed = f"{nq} finite diagonal weights {what} for integral={self.integral}{lag}, " + (
             f"> 0 (terminal={self.terminal!r})" if strict else ">= 0"
         )
         s(self, "Q", validate.vector(f"{cls}.Q", self.Q, nq, 0.0, lo_open=strict, allowed=allowed))
@@ -113,17 +135,52 @@ class MPCConfig:
         )
         s(self, "tol", validate.positive(f"{cls}.tol", self.tol, 1e-3))
         s(self, "max_iter", validate.integer(f"{cls}.max_iter", self.max_iter, 1, 10000))
+        if self.steps is not None:
+            allowed = f"{self.horizon} steps (one per stage) in (0, 1] s"
+            steps = validate.vector(f"{cls}.steps", self.steps, self.horizon, 0.0, 1.0,
+                                    lo_open=True, allowed=allowed)  # fmt: skip
+            if steps[0] != self.step:
+                raise ConfigError(
+                    f"{cls}.steps[0]", f"= step = {self.step!r} s (the control period)", steps[0]
+                )
+            s(self, "steps", tuple(float(h) for h in steps))
 
     @property
     def nx(self) -> int:
-        return error.NXI_AUG if self.integral else error.NXI
+        base = error.NXI_AUG if self.integral else error.NXI
+        return base + (error.NXI_LAG if self.rate_lag else 0)
+
+    @property
+    def uniform(self) -> bool:
+        """Every stage of the grid is ``step`` long."""
+        return self.steps is None or all(h == self.step for h in self.steps)
+
+    @property
+    def grid(self) -> np.ndarray:
+        """(N,) the stage lengths h_0 .. h_{N-1} (s)."""
+        return np.full(self.horizon, self.step) if self.steps is None else np.array(self.steps)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """(N + 1,) the window's stage times relative to stage 0: 0, h_0, h_0 + h_1, .. (s)."""
+        return np.concatenate([[0.0], np.cumsum(self.grid)])
+
+    @property
+    def cost_scale(self) -> np.ndarray:
+        """(N,) the weight of stage k's cost, h_k / h_0 (ones on a uniform grid)."""
+        return self.grid / self.step
 
     def replace(self, **changes: Any) -> MPCConfig:
         """A validated copy with some fields changed."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if d["steps"] is None:  # absent when uniform: the hashes of the grid-less configs stay
+            del d["steps"]
+        if not d["rate_lag"]:  # likewise
+            del d["rate_lag"]
+        return d
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces): the form hashed by codegen."""
@@ -178,3 +235,24 @@ def default_config() -> MPCConfig:
         terminal="dare-hover",
         integral_band=DEFAULT_MPC_INTEGRAL_BAND,
     )
+
+
+#: The ``mpc-preview`` grid: h_0 = 2 ms (the control period), each stage 1.25 x the last,
+#: 22 stages, 1.08 s of preview (the last stage 0.22 s).
+PREVIEW_STEPS = tuple(0.002 * 1.25**k for k in range(22))
+
+
+def preview_config() -> MPCConfig:
+    """The project's ``mpc-preview``: ``mpc``'s weights on a 1.08 s non-uniform grid.
+
+    The grid (:data:`PREVIEW_STEPS`) was chosen by measurement
+    (``python tests/preview_grid.py --duration 10 --scenario aggressive``:
+    circle-fast, the C step): with ~1 s of preview every candidate survives where the
+    20 ms ``mpc`` is marginal; among them the geometric grid (fine where the
+    warm start shifts, coarse where only the trend matters) tracked best (242 mm RMS
+    against 249-260 mm for 5-10 stages of 2 ms then 50-100 ms ones) at 2.1x ``mpc``'s
+    step time; a coarser ratio (1.4, last stage 0.31 s) diverges (Euler at 0.3 s).
+    The error on ``aggressive`` is the velocity estimate's lag, which no grid removes.
+    Solved by the stage-wise Riccati solver (a grid has no condensed form here).
+    """
+    return default_config().replace(horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS)

@@ -40,6 +40,15 @@ command: u = NaN, status -1) and stops the run with ``diverged = True``.
 
 Errors in :meth:`SimResult.metrics` are ground truth (the true plant state
 against the reference), over the tracking phase only.
+
+Constraints: when the scenario has ``constraints`` (a
+:class:`~se23gen.sim.constraints.ConstraintSpec`), the run's geofence and tilt
+limit are derived from the reference flown and the tracked duration
+(:meth:`ConstraintSpec.derive`) and kept in :attr:`SimResult.constraints`; the
+metrics then add the violations of the tracking rows
+(:func:`se23gen.sim.constraints.violations`, keys ``VIOLATION_FIELDS``) and the
+constraints themselves.  Without constraints the metrics are exactly
+``METRIC_FIELDS``.
 """
 
 from __future__ import annotations
@@ -55,6 +64,7 @@ from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import NX_PLANT
 from se23gen.reference import STAGE_SIZE, Reference
+from se23gen.sim.constraints import Constraints, violations
 from se23gen.sim.scenarios import Scenario
 from se23gen.sim.vehicle import Gust, Vehicle
 
@@ -98,10 +108,13 @@ class WindowSampler:
     """``ref.window(t, n_stages, h)`` through a pre-bound buffer of the same mapped Function.
 
     ``sampler(t)`` returns a new (n_stages, 19) array equal to
-    ``ref.window(t, n_stages, h)`` (same Function, same times t + h k).
+    ``ref.window(t, n_stages, h)`` (same Function, same times t + h k), or, with
+    ``offsets`` (n_stages increasing times from 0: a non-uniform prediction grid),
+    the stages at t + offsets.  :meth:`of` samples for a controller (its
+    ``window_offsets`` when it has them, else ``n_stages`` at ``window_step``).
     """
 
-    def __init__(self, ref: Reference, n_stages: int, h: float) -> None:
+    def __init__(self, ref: Reference, n_stages: int, h: float, offsets=None) -> None:
         if isinstance(n_stages, bool) or int(n_stages) != n_stages or n_stages < 1:
             raise ConfigError("controller.n_stages", "an integer >= 1", n_stages)
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h > 0):
@@ -109,7 +122,15 @@ class WindowSampler:
         n = int(n_stages)
         self.n_stages = n
         self.h = float(h)
-        self._offsets = self.h * np.arange(n)
+        if offsets is None:
+            self._offsets = self.h * np.arange(n)
+        else:
+            o = np.asarray(offsets, dtype=float)
+            if o.shape != (n,) or o[0] != 0.0 or not np.all(np.diff(o) > 0):
+                raise ConfigError(
+                    "controller.window_offsets", f"{n} increasing times from 0 s", offsets
+                )
+            self._offsets = o.copy()
         self._ts = np.zeros(n)
         self._out = np.zeros((n, STAGE_SIZE))
         fn = ref.stage_function().map(n)
@@ -119,6 +140,13 @@ class WindowSampler:
         self._fn = fn
         self._buf = buf
         self._eval = ev
+
+    @classmethod
+    def of(cls, ref: Reference, controller) -> WindowSampler:
+        """The window of ``controller`` (the rule of controllers.base: ``window_offsets``
+        when the controller has them, else ``n_stages`` at ``window_step``)."""
+        offsets = getattr(controller, "window_offsets", None)
+        return cls(ref, controller.n_stages, controller.window_step, offsets)
 
     def __call__(self, t: float) -> np.ndarray:
         np.add(self._offsets, t, out=self._ts)
@@ -152,7 +180,8 @@ class SimResult:
     controller call; ``tracking`` (n,) bool, False in the hover phase.
     ``final_state`` (18,) is the state after the last recorded step (NaN if the
     run stopped on divergence).  ``limits`` = (thrust_min, thrust_max, rate_max)
-    of the plant, for bound violations.
+    of the plant, for bound violations.  ``constraints``: the run's geofence and
+    tilt limit (module docstring), or None.
     """
 
     t: np.ndarray
@@ -177,6 +206,7 @@ class SimResult:
     step_time_s: np.ndarray | None = None
     final_state: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    constraints: Constraints | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -215,7 +245,10 @@ class SimResult:
         tracking rows); rms and max over all tracking rows; rows with a
         non-finite state are left out of the error statistics (and make the
         run diverged).  Solve times (us) and bound violations count the
-        controller-under-test's steps.
+        controller-under-test's steps.  With :attr:`constraints`, the keys of
+        ``VIOLATION_FIELDS`` follow (ground truth over the tracking rows with a
+        finite state; percentages of all tracking rows), then ``constraints``
+        (their dict).
         """
         tr = np.asarray(self.tracking, dtype=bool)
         st = self.state[tr]
@@ -255,6 +288,9 @@ class SimResult:
             "bound_violations": int(np.count_nonzero(self.bound_violation_mask() & tr)),
             "diverged": bool(self.diverged or blown),
         }
+        if self.constraints is not None:
+            out |= violations(self.constraints, st[:, 0:3], st[:, 6:15], self.dt, n_samples=n)
+            out["constraints"] = self.constraints.to_dict()
         return out
 
 
@@ -308,7 +344,7 @@ def _check_run(controller, ref, scenario, duration, seed, hover_controller) -> t
 
 
 def _sampler(ref: Reference, controller) -> WindowSampler:
-    return WindowSampler(ref, controller.n_stages, controller.window_step)
+    return WindowSampler.of(ref, controller)
 
 
 class _Phases:
@@ -443,6 +479,7 @@ def simulate(
     backend: str = "python",
     trajectory: str | None = None,
     substeps: int | None = None,
+    constraints: Constraints | None = None,
 ) -> SimResult:
     """Fly ``controller`` on ``ref`` for ``duration`` s (tracking) under ``scenario``.
 
@@ -450,9 +487,16 @@ def simulate(
     ``hover_controller`` flies the hover phase (required when
     ``scenario.hover_start_s > 0``).  ``backend`` and ``trajectory`` (default
     ``ref.name``) label the metrics; ``substeps`` is passed to the plant stepper
-    (default: :func:`se23gen.sim.plant.default_substeps`).
+    (default: :func:`se23gen.sim.plant.default_substeps`).  ``constraints``
+    replaces those the scenario's spec derives (module docstring).
     """
     dur, n_track, n_hover = _check_run(controller, ref, scenario, duration, seed, hover_controller)
+    if constraints is None and scenario.constraints is not None:
+        constraints = scenario.constraints.derive(ref, n_track * scenario.dt, scenario.dt)
+    elif constraints is not None and not isinstance(constraints, Constraints):
+        raise ConfigError(
+            "simulate.constraints", "None or a se23gen.sim.Constraints", type(constraints).__name__
+        )
     n_total = n_hover + n_track
     phases = _Phases(controller, ref, scenario, hover_controller, n_hover)
     vehicle = Vehicle(
@@ -480,6 +524,7 @@ def simulate(
         diverged=diverged,
         backend=str(backend),
         final_state=final,
+        constraints=constraints,
         extra={
             "hover_steps": n_hover,
             "delay_steps": scenario.delay_steps,
