@@ -250,7 +250,12 @@ def test_acados_best_is_the_fastest_right_configuration():
     assert (b["name"], b["best_of"], b["median_us"]) == ("acados_best", "acados_pcond", 200.0)
     assert b["candidates"] == {"acados": 300.0, "acados_pcond": 200.0, "acados_qpoases": None}
     assert b["active_bounds"]["best_of"] == "acados" and b["active_bounds"]["median_us"] == 900.0
-    rows[1]["active_bounds"]["wrong"] = True  # wrong with active bounds: out too
+    # wrong only with active bounds (acados's default tolerances): still the fastest, and
+    # the row says so
+    rows[1]["active_bounds"]["wrong"] = True
+    b = best_of_row(rows, names, "acados_best", 50, "mpc")
+    assert b["best_of"] == "acados_pcond" and b["active_bounds"]["best_of"] == "acados"
+    rows[1]["wrong"] = True  # wrong on the run: out
     assert best_of_row(rows, names, "acados_best", 50, "mpc")["best_of"] == "acados"
 
 

@@ -326,16 +326,18 @@ def skipped_row(name: str, N: int, config: str, reason: str) -> dict:
 
 def best_of_row(rows: list[dict], names, name: str, N: int, config: str) -> dict:
     """The computed row ``name``: a copy of the row of ``names`` with the lowest median
-    among those that ran and are right (on the run and with active bounds), with
-    ``best_of`` naming it and ``candidates`` every one's median (None: skipped or
-    wrong), and as ``active_bounds`` that of the right row fastest on the
-    active-bound sequence (its own ``best_of``); a skipped row when none qualifies."""
+    among those that ran and are right on the run, with ``best_of`` naming it and
+    ``candidates`` every one's median (None: skipped or wrong on the run), and as
+    ``active_bounds`` that of the row fastest on the active-bound sequence (its own
+    ``best_of``); a skipped row when none qualifies.  A row wrong only on a few
+    active-bound QPs still competes (its ``active_bounds.wrong`` says so): acados at
+    its default HPIPM tolerances leaves 1-4 of 2000 of them 2-3e-6 of the range off,
+    and the fastest acados is the stricter peer to be measured against."""
     cands = {}
     for r in rows:
         if r["name"] not in names:
             continue
-        a = r.get("active_bounds") or {}
-        right = r.get("median_us") is not None and r.get("wrong") is False and not a.get("wrong")
+        right = r.get("median_us") is not None and r.get("wrong") is False
         cands[r["name"]] = r["median_us"] if right else None
     ok = {k: v for k, v in cands.items() if v is not None}
     if not ok:
