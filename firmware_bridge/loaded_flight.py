@@ -59,8 +59,15 @@ def table_row(load: str, s: dict, quiet_step_us: float | None = None) -> list[st
         f"{step:.0f} us",
         ratio,
         f"{int(s['missed_solves'])}",
-        f"{int(s['failsafe_events'])}",
+        _failsafes(s),
     ]
+
+
+def _failsafes(s: dict) -> str:
+    """The failsafe events' count, and their kinds when there are any (``1 (stale-pose)``)."""
+    kinds = s.get("failsafe_kinds") or {}
+    named = ", ".join(f"{k}" if int(v) == 1 else f"{k} x{int(v)}" for k, v in sorted(kinds.items()))
+    return f"{int(s['failsafe_events'])}" + (f" ({named})" if named else "")
 
 
 def format_table(rows: list[list[str]]) -> str:

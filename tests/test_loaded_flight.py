@@ -28,6 +28,11 @@ def test_a_row_states_shares_periods_and_the_ratio_to_the_quiet_step():
         "/", "quiet", "missed", "solves", "failsafe", "events",
     ]  # fmt: skip
     assert "0.10 %" in text.splitlines()[2]
+    # a failsafe says which kind it was
+    kinds = {"stale-pose": 1, "shifted-previous": 2}
+    assert lf.table_row("x", _summary(failsafe_events=3, failsafe_kinds=kinds))[7] == (
+        "3 (shifted-previous x2, stale-pose)"
+    )
 
 
 @pytest.mark.parametrize(
