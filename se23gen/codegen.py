@@ -210,14 +210,10 @@ def bounds_function(params: QuadrotorParams, horizon: int, name: str = "se23_bou
         for a in range(3):
             lb.append(c[a] - rm[a])
             ub.append(c[a] + rm[a])
-    if steps is not None:
-        return ca.Function(
-            name, [W, dRv], [ca.vertcat(*lb), ca.vertcat(*ub), w_ref(0)], ["window", "dR"],
-            ["lb", "ub", "w0"],
-        )  # fmt: skip
-    return ca.Function(
-        name, [W, dRv], [ca.vertcat(*lb), ca.vertcat(*ub)], ["window", "dR"], ["lb", "ub"]
-    )
+    outs, names = [ca.vertcat(*lb), ca.vertcat(*ub)], ["lb", "ub"]
+    if steps is not None:  # the rate the applied input is taken about
+        outs, names = [*outs, w_ref(0)], [*names, "w0"]
+    return ca.Function(name, [W, dRv], outs, ["window", "dR"], names)
 
 
 def _const(e, s) -> float | None:
@@ -299,10 +295,8 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     f_error = ca.Function(
         f"{pfx}_error", f_err.sx_in(), f_err.call(f_err.sx_in()), f_err.name_in(), f_err.name_out()
     )
-    fn = common.stage_model_function(mc.integral, mc.c1, mc.step, mc.discretization)
     s = ca.SX.sym("stage", STAGE_SIZE)
     D = common.model_drag_matrix(params, mc.model_drag)
-    Ad, Bd = fn(s, params.mass, ca.DM(D))
     # the generic model: a non-uniform grid or the rate lag.  h is the stage function's
     # second input, the entries that depend on it (the Euler constants too) vary per
     # stage, and the OCP structure is read off the symbolic model (ZERO / CONST / VAR),
@@ -321,23 +315,26 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
         Av, Bv = ocp_codegen.varying_entries(st, Ad, Bd)
         f_stage = ca.Function(f"{pfx}_stage_model", [s, h], [Av, Bv], ["stage", "h"], ["Av", "Bv"])
         derived["structure"] = st
-        derived["n_av"], derived["n_bv"] = st.nav, st.nbv
         derived["n_model"] = st.nav + st.nbv
         derived["steps"] = [float(x) for x in mc.grid]
         derived["offsets"] = [float(x) for x in mc.offsets]
         derived["cost_scale"] = [float(x) for x in mc.cost_scale]
-    elif mc.discretization == "euler":
-        derived.update(_euler_structure(Ad, Bd, s, nx))
-        blocks = ca.vertcat(
-            _rowmajor(Ad[3:6, 0:3]), _rowmajor(Ad[3:6, 3:6]), _rowmajor(Ad[6:9, 6:9])
-        )
-        f_stage = ca.Function(f"{pfx}_stage_model", [s], [blocks], ["stage"], ["blocks"])
-        derived["n_model"] = 27
     else:
-        f_stage = ca.Function(
-            f"{pfx}_stage_model", [s], [_rowmajor(Ad), _rowmajor(Bd)], ["stage"], ["A_d", "B_d"]
-        )
-        derived["n_model"] = nx * nx + nx * _NU
+        fn = common.stage_model_function(mc.integral, mc.c1, mc.step, mc.discretization)
+        Ad, Bd = fn(s, params.mass, ca.DM(D))
+        if mc.discretization == "euler":
+            derived.update(_euler_structure(Ad, Bd, s, nx))
+            blocks = ca.vertcat(
+                _rowmajor(Ad[3:6, 0:3]), _rowmajor(Ad[3:6, 3:6]), _rowmajor(Ad[6:9, 6:9])
+            )
+            f_stage = ca.Function(f"{pfx}_stage_model", [s], [blocks], ["stage"], ["blocks"])
+            derived["n_model"] = 27
+        else:
+            f_stage = ca.Function(
+                f"{pfx}_stage_model", [s], [_rowmajor(Ad), _rowmajor(Bd)], ["stage"],
+                ["A_d", "B_d"],
+            )  # fmt: skip
+            derived["n_model"] = nx * nx + nx * _NU
     lag_steps = mc.grid if mc.rate_lag else None
     f_bounds = bounds_function(params, mc.horizon, name=f"{pfx}_bounds", steps=lag_steps)
     if mc.terminal == "dare-hover":
@@ -438,12 +435,11 @@ def names_sources(files: dict[str, str], pfx: str, header: str) -> dict[str, str
     up = pfx.upper()
     lower: set[str] = set()
     upper: set[str] = set()
-    spelled_prefixed = ("se23_model.h", "se23_ocp.h")
     headers = [*PUBLIC_HEADERS, "se23_qp.h", "se23_ocp.h"]
     for fname in (f for f in headers if f in files):
         code = _COMMENT.sub(" ", files[fname])
         lower.update(re.findall(r"\bse23_(\w+)", code))
-        if fname in spelled_prefixed:
+        if fname == "se23_ocp.h":  # spells its own names prefixed, as CasADi's header does
             lower.update(re.findall(rf"\b{pfx}_(\w+)", code))
         for m in re.findall(rf"^#define {up}_(\w+)", code, re.M):
             if not m.endswith("_H"):  # include guards stay the headers' own
@@ -487,13 +483,7 @@ def qp_structure(cfg: CodegenConfig, derived: dict):
 def _state_rows(cfg: CodegenConfig) -> list[dict]:
     """The template's view of ``[[qp.state_bounds]]``: index, C bounds (None: absent), weights."""
     rows = []
-    for r in cfg.qp.state_bounds:
-        if r.index >= cfg.nx:
-            raise ConfigError(
-                f"qp.state_bounds: {r.state}",
-                "a component of the model's error state (int_* needs mpc.integral = true)",
-                r.state,
-            )
+    for r in cfg.qp.state_bounds:  # checked against the model by CodegenConfig
         rows.append({"index": r.index, "name": r.state, "lower": r.lower, "upper": r.upper,
                      "soft": r.soft, "l1": r.l1, "l2": r.l2})  # fmt: skip
     return rows
@@ -574,7 +564,6 @@ def resolved_solver(cfg: CodegenConfig, derived: dict) -> str:
     (:func:`se23gen.ocp_codegen.choose_solver`)."""
     from se23gen import ocp_codegen
 
-    st = qp_structure(cfg, derived)
     if derived.get("generic"):
         if cfg.qp.solver == "condensed":
             raise ConfigError(
@@ -583,6 +572,7 @@ def resolved_solver(cfg: CodegenConfig, derived: dict) -> str:
                 cfg.qp.solver, "the condensed step's kernels assume the base model at one h",
             )  # fmt: skip
         return "riccati"
+    st = qp_structure(cfg, derived)
     return ocp_codegen.choose_solver(cfg.qp.solver, st, cfg.mpc.horizon, len(cfg.qp.state_bounds))
 
 

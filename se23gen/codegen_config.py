@@ -39,6 +39,7 @@ __all__ = [
     "QP_SOLVERS",
     "StateBound",
     "c_prefix",
+    "check_state_bounds",
     "config_from_dict",
     "load_config",
     "packaged_configs",
@@ -118,6 +119,19 @@ class StateBound:
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+def check_state_bounds(rows, mpc, field: str) -> None:
+    """ConfigError unless every :class:`StateBound` of ``rows`` names a component of
+    ``mpc``'s error state: the ``int_*`` ones need ``mpc.integral`` (with the rate lag and
+    no integral, indices 9..11 are the rate errors, not an integral)."""
+    for r in rows:
+        if r.state.startswith("int_") and not mpc.integral:
+            raise ConfigError(
+                f"{field}: {r.state}",
+                "a component of the model's error state (int_* needs mpc.integral = true)",
+                r.state,
+            )
 
 
 @dataclass(frozen=True)
@@ -214,6 +228,7 @@ class CodegenConfig:
         from se23gen.controllers.mpc_config import check_rate_lag_steps
 
         check_rate_lag_steps(self.mpc, self.params, "mpc")
+        check_state_bounds(self.qp.state_bounds, self.mpc, "qp.state_bounds")
         if not isinstance(self.qp, QPSettings):
             raise ConfigError("qp", "a QPSettings", self.qp)
         from se23gen.controllers.base import InputLimits

@@ -352,8 +352,10 @@ def choose_solver(requested: str, st: Structure, N: int, n_rows: int = 0) -> str
     "riccati" with state rows (the condensed box QP has none), else the solver of
     fewer flops by :func:`flops_condensed` / :func:`flops_riccati` (condensed on a tie:
     the older path)."""
-    if requested not in ("auto", "condensed", "riccati"):
-        raise ConfigError("qp.solver", "'auto' | 'condensed' | 'riccati'", requested)
+    from se23gen import validate
+    from se23gen.codegen_config import QP_SOLVERS
+
+    validate.choice("qp.solver", requested, QP_SOLVERS)
     if requested != "auto":
         return requested
     if n_rows > 0:

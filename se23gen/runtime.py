@@ -50,7 +50,7 @@ from se23gen import build, codegen_config, validate
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers.base import Status, StepInfo
 from se23gen.controllers.common import check_reference_mass, fallback_input
-from se23gen.controllers.registry import C_CONTROLLERS
+from se23gen.controllers.registry import C_CONTROLLERS, MPC_CONFIGS
 from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
@@ -434,12 +434,12 @@ class CMPC(_CWorkspace):
         self.nv = 4 * self.N
         self.n_stages = self.N + 1
         self.window_step = float(mc["step"])
-        #: the window's stage times after stage 0 on a non-uniform grid (mpc.steps), else None
-        self.window_offsets = (
-            None
-            if mc.get("steps") is None
-            else np.concatenate([[0.0], np.cumsum(np.asarray(mc["steps"], dtype=float))])
-        )
+        #: the window's stage times after stage 0 on a non-uniform grid (mpc.steps), else
+        #: None: the library's own (PREFIX_mpc_get_offsets)
+        self.window_offsets = None
+        if mc.get("steps") is not None:
+            self.window_offsets, p = _buffer(self.N + 1)
+            self._lib.mpc_get_offsets(p)
         self.params = QuadrotorParams(**cfg["params"])
         _check_params(f"CMPC({self.name!r}).params", params, cfg["params"])
         if dt is not None:
@@ -728,7 +728,7 @@ def make_c_controller(
     """
     if params is not None:
         check_reference_mass(f"make_c_controller({name!r}).ref", ref, params)
-    if name in ("mpc", "mpc-paper", "mpc-preview"):
+    if name in MPC_CONFIGS:
         return CMPC(name, params=params, dt=dt, directory=directory)
     if name == "lqr":
         from se23gen.controllers.lqr import TVLQR

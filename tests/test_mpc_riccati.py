@@ -91,15 +91,20 @@ def test_qp_settings_validate_the_solver_and_the_state_bounds():
         config_from_dict(data, source="cfg")
 
 
-def test_integral_bounds_need_the_integral_state(tmp_path):
-    cfg = dataclasses.replace(
-        _config("t-noint", 10, "auto", [StateBound("int_x", upper=1.0)]),
-    )
-    cfg = dataclasses.replace(
-        cfg, mpc=dataclasses.replace(cfg.mpc, integral=False, Q=cfg.mpc.Q[:9])
-    )
-    with pytest.raises(ConfigError, match=r"qp.state_bounds: int_x"):
-        codegen.generate(cfg, tmp_path / "x", compile=False)
+def test_integral_bounds_need_the_integral_state():
+    """Refused when the config is made (CodegenConfig) and by the Python MPC; with the
+    rate lag and no integral, indices 9..11 are the rate errors, still refused."""
+    from se23gen.controllers.lqr import RATE_LAG_Q
+
+    cfg = _config("t-noint", 10, "auto", [StateBound("int_x", upper=1.0)])
+    for mc in (
+        cfg.mpc.replace(integral=False, Q=cfg.mpc.Q[:9]),
+        cfg.mpc.replace(integral=False, Q=cfg.mpc.Q[:9] + RATE_LAG_Q, rate_lag=True),
+    ):
+        with pytest.raises(ConfigError, match=r"qp.state_bounds: int_x"):
+            dataclasses.replace(cfg, mpc=mc)
+        with pytest.raises(ConfigError, match=r"SE23MPC.state_bounds: int_x"):
+            SE23MPC(mc, PARAMS, 0.002, solver="riccati", state_bounds=cfg.qp.state_bounds)
 
 
 def test_auto_picks_by_the_flop_model():

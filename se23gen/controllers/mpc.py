@@ -125,8 +125,8 @@ def hover_terminal_cost(config: MPCConfig, params: QuadrotorParams) -> np.ndarra
         float(config.grid[-1]),
         config.discretization,
         config.model_drag,
-        config.Q if c == 1.0 else tuple(c * q for q in config.Q),
-        config.R if c == 1.0 else tuple(c * r for r in config.R),
+        tuple(c * q for q in config.Q),
+        tuple(c * r for r in config.R),
     )
     return _hover_terminal_cost(key, params).copy()
 
@@ -266,16 +266,12 @@ _OCP_STATUS = {0: Status.OK, 1: Status.MAX_ITER, 3: Status.SOLVER_FAILED, 4: Sta
 
 def _state_bounds(rows, config: MPCConfig, solver: str) -> tuple:
     """The validated :class:`~se23gen.codegen_config.StateBound` rows of an SE23MPC."""
-    from se23gen.codegen_config import QPSettings
+    from se23gen.codegen_config import QPSettings, check_state_bounds
 
     rows = QPSettings(solver="riccati", state_bounds=tuple(rows)).state_bounds
     if rows and solver != "riccati":
         raise ConfigError("SE23MPC.state_bounds", "empty unless solver = 'riccati'", rows)
-    for r in rows:
-        if r.index >= config.nx:
-            raise ConfigError(
-                "SE23MPC.state_bounds", "components of the error state (int_* needs integral)", r
-            )
+    check_state_bounds(rows, config, "SE23MPC.state_bounds")
     return rows
 
 
@@ -373,9 +369,9 @@ class SE23MPC:
     ) -> None:
         self.config = default_config() if config is None else config
         self.solver = validate.one_of("SE23MPC.solver", solver, QP_SOLVERS)
-        self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
         if not isinstance(self.config, MPCConfig):
             raise ConfigError("SE23MPC.config", "an MPCConfig", config)
+        self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
         self.params = QuadrotorParams() if params is None else params
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("SE23MPC.params", "a QuadrotorParams", params)

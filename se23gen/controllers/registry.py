@@ -10,4 +10,6 @@ companion read their choices from here.
 CONTROLLERS = ("lqr", "lqr-dare", "mpc", "mpc-paper", "mpc-preview", "pid")
 #: Controllers with a generated-C backend; the others (the PIV baseline, the
 #: constant-gain LQR) run in Python under ``--backend c`` and say so in their metrics.
-C_CONTROLLERS = ("lqr", "mpc", "mpc-paper", "mpc-preview")
+#: The MPCs, one packaged config each (``se23gen/configs/NAME.toml``, ``generated/NAME/``).
+MPC_CONFIGS = ("mpc", "mpc-paper", "mpc-preview")
+C_CONTROLLERS = ("lqr", *MPC_CONFIGS)
