@@ -191,6 +191,7 @@ class Companion:
             self.failsafes,
             self.recorder,
             self._perf,
+            lambda: self._cpu_now(),  # read late: the cycle's instruments are set below
             self._say,
         )
         self.engagement = Engagement(

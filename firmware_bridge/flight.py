@@ -11,9 +11,15 @@ the phase's reference window, and:
 3. staleness of the pose: level hover past 0.5 s, the autopilot's landing
    past 2 s (:func:`firmware_bridge.safety.staleness_level`);
 4. the controller's ``step(t, state18, window)``, timed; its status, a
-   non-finite output or an overrun (past ``overrun_frac`` of the period) climb
-   the fallback ladder (:class:`firmware_bridge.safety.FallbackLadder`):
-   the shifted previous solution, level hover, the autopilot's landing;
+   non-finite output or an overrun climb the fallback ladder
+   (:class:`firmware_bridge.safety.FallbackLadder`): the shifted previous
+   solution, level hover, the autopilot's landing.  An overrun is a step that
+   took more than ``overrun_frac`` of the period both on the wall clock and in
+   the loop thread's CPU time: a step that only *waited* that long (the
+   hypervisor or an interrupt took the CPU away mid-step, the thread's CPU
+   clock did not advance) is a **stalled solve**, counted and logged but not a
+   controller failure -- its output is as good as ever, and a cheaper rung
+   would not have been any faster;
 5. the landing ends in a touchdown once the vehicle rests near the ground for
    0.25 s (and the autopilot agrees, when it reports a landed state).
 
@@ -84,7 +90,7 @@ class Flight:
     each flying cycle (:meth:`step`, module docstring)."""
 
     def __init__(
-        self, cfg, period, est, autopilot, limiter, ladder, failsafes, recorder, perf, say
+        self, cfg, period, est, autopilot, limiter, ladder, failsafes, recorder, perf, cpu, say
     ) -> None:
         self.cfg = cfg
         self.period = period
@@ -95,6 +101,7 @@ class Flight:
         self.failsafes = failsafes
         self.recorder = recorder  # solve times
         self.perf = perf  # the clock the step is timed on
+        self.cpu = cpu  # the loop thread's CPU clock (s): tells a slow step from a stalled one
         self.say = say
         self.mission = None
         self.fence: sf.Geofence | None = None
@@ -205,7 +212,7 @@ class Flight:
 
     def _solve(self, now, ph, t_ph, x, window, out: CycleOutput) -> np.ndarray | None:
         """The controller's setpoint, or the fallback ladder's; None: the ladder says land."""
-        t0 = self.perf()
+        t0, c0 = self.perf(), self.cpu()
         u = None
         try:
             u, info = ph.ctrl.step(t_ph, x, window)
@@ -216,10 +223,15 @@ class Flight:
         except Exception:  # noqa: BLE001 - a controller exception is a failed solve
             u, out.status = None, STEP_RAISED
         out.solve = self.perf() - t0
+        solve_cpu = self.cpu() - c0
         self.recorder.record_solve(ph.name == "track", out.solve, self.period)
         status = out.status
         finite = u is not None and np.shape(u) == (4,) and bool(np.isfinite(u).all())
-        overrun = self.cfg.overrun_check and out.solve > self.cfg.overrun_frac * self.period
+        budget = self.cfg.overrun_frac * self.period
+        late = self.cfg.overrun_check and out.solve > budget
+        overrun = late and solve_cpu > budget
+        if late and not overrun:
+            self.recorder.stalled_solves += 1
         ok = status == 0 and finite and not overrun
         reason = (
             ""

@@ -94,6 +94,7 @@ class FlightRecorder:
         self.t_stream0: float | None = None  # the first setpoint sent
         self.missed_deadlines = 0
         self.missed_solves = 0
+        self.stalled_solves = 0  # late on the wall clock, not in CPU time (firmware_bridge.flight)
         self.skipped_slots = 0
         self.compute_max = 0.0
         self.compute_cpu_max = 0.0
@@ -234,6 +235,7 @@ def summary_of(comp) -> dict:
         "interval_max_ms": _max(iv),
         "missed_deadlines": int(rec.missed_deadlines),
         "missed_solves": int(rec.missed_solves),
+        "stalled_solves": int(rec.stalled_solves),
         "skipped_slots": int(rec.skipped_slots),
         "compute_max_ms": rec.compute_max * 1e3,
         "compute_cpu_max_ms": rec.compute_cpu_max * 1e3,
@@ -285,6 +287,11 @@ def print_summary(s: dict, file=None) -> None:
         f"{s['solve_us_max']:.1f} us ({s['controller']}, "
         f"{s['backend']}); failsafe events {s['failsafe_events']}; position error RMS "
         f"{s['pos_err_rms_m']:.4f} m"
+        + (
+            f"; stalled solves {s['stalled_solves']} (late on the wall clock, not in CPU time)"
+            if s.get("stalled_solves")
+            else ""
+        )
         + (
             f"; stalls {s['stalls']} (max {s['stall_max_ms']:.0f} ms, counted, stream kept)"
             if s.get("stalls")

@@ -395,6 +395,30 @@ def test_missed_deadlines_and_missed_solves_are_counted_apart(where, stall, cpu,
     assert s["solve_us_max"] == pytest.approx(stall * T * 1e6 if where == "solve" else 0.0)
 
 
+@pytest.mark.parametrize(
+    "cpu, ladder, stalled",
+    [(0.9, 1, 0), (0.1, 0, 1)],
+    ids=["slow-step-overruns", "stalled-step-is-no-overrun"],
+)
+@pytest.mark.slow
+def test_an_overrun_needs_the_step_to_use_the_time_not_only_to_wait(cpu, ladder, stalled):
+    """A step past overrun_frac of the period climbs the ladder only if its thread's CPU
+    clock says it computed that long; a step the machine stalled is counted apart."""
+    comp, sitl, ls, _ = lockstep_flight(run=False, fly={"overrun_check": True})
+    cpu_clock = [0.0]
+    comp._cpu_now = lambda: cpu_clock[0]  # the thread's CPU clock, injected
+    T = comp.period
+    assert comp.cfg.overrun_frac < 0.9  # the stall below is past the budget on the wall clock
+    comp.ctrl.step = _stall_once(comp.ctrl.step, comp, 4.0, 0.9 * T, cpu_clock, cpu * T)
+    ls.run(120.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED))
+    s = comp.summary()
+    assert s["state"] == "done"
+    assert s["ladder_entries"]["shifted-previous"] == ladder
+    assert s["failsafe_events"] == ladder
+    assert s["stalled_solves"] == stalled
+    assert s["solve_us_max"] == pytest.approx(0.9 * T * 1e6)
+
+
 def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     import subprocess
     import sys
