@@ -5,7 +5,8 @@ flight-loaded``) starts ``--busy`` processes that keep a core busy each (at
 ``--nice``), ``se23gen sitl`` and ``se23gen fly`` against it, waits for the flight,
 stops everything and prints one row of the table of the "loop under load" issue:
 cycles, missed deadlines (count and share), p99 send interval (ms and periods),
-the C step's p50, missed solves and failsafe events, with the load it ran beside.
+the C step's p50, missed solves, stalled solves (late on the wall clock only: the
+machine took the CPU mid-step) and failsafe events, with the load it ran beside.
 ``--quiet-too`` flies once more with no busy process first, so the row's "step
 p50 / quiet" ratio is measured in the same run (the machine's speed drifts).
 
@@ -38,6 +39,7 @@ COLUMNS = (
     ("C step p50", "{:>11}"),
     ("/ quiet", "{:>8}"),
     ("missed solves", "{:>14}"),
+    ("stalled solves", "{:>15}"),
     ("failsafe events", "{:>16}"),
 )
 
@@ -59,6 +61,7 @@ def table_row(load: str, s: dict, quiet_step_us: float | None = None) -> list[st
         f"{step:.0f} us",
         ratio,
         f"{int(s['missed_solves'])}",
+        f"{int(s.get('stalled_solves', 0))}",
         _failsafes(s),
     ]
 

@@ -10,7 +10,7 @@ from firmware_bridge import loaded_flight as lf
 
 def _summary(**kw):
     s = dict(cycles=30000, rate_hz=500.0, missed_deadlines=30, interval_p99_ms=2.5,
-             solve_us_p50=40.0, missed_solves=1, failsafe_events=0)  # fmt: skip
+             solve_us_p50=40.0, missed_solves=1, stalled_solves=2, failsafe_events=0)  # fmt: skip
     s.update(kw)
     return s
 
@@ -19,18 +19,18 @@ def test_a_row_states_shares_periods_and_the_ratio_to_the_quiet_step():
     row = lf.table_row("2 busy at nice 0", _summary(), quiet_step_us=20.0)
     assert row == [
         "2 busy at nice 0", "30000", "30 (0.10 %)", "2.50 ms (1.25 T)", "40 us", "2.00x",
-        "1", "0",
+        "1", "2", "0",
     ]  # fmt: skip
     assert lf.table_row("quiet", _summary())[5] == "-"
     text = lf.format_table([row])
     assert text.splitlines()[0].split() == [
         "load", "cycles", "missed", "deadlines", "p99", "interval", "C", "step", "p50",
-        "/", "quiet", "missed", "solves", "failsafe", "events",
+        "/", "quiet", "missed", "solves", "stalled", "solves", "failsafe", "events",
     ]  # fmt: skip
     assert "0.10 %" in text.splitlines()[2]
     # a failsafe says which kind it was
     kinds = {"stale-pose": 1, "shifted-previous": 2}
-    assert lf.table_row("x", _summary(failsafe_events=3, failsafe_kinds=kinds))[7] == (
+    assert lf.table_row("x", _summary(failsafe_events=3, failsafe_kinds=kinds))[8] == (
         "3 (shifted-previous x2, stale-pose)"
     )
 
