@@ -50,8 +50,11 @@ def test_aggressive_is_realistic_from_the_trajectory_start_with_constraints():
     assert SCENARIOS["aggressive"] is aggressive and runs.SCENARIOS[-1] == "aggressive"
     assert sc.name == "aggressive" and sc.hover_start_s == 0.0 and sc.hover_steps == 0
     assert sc.constraints == ConstraintSpec(fence_margin_m=0.3, tilt_margin_deg=5.0)
-    same = r.replace(name="aggressive", hover_start_s=0.0, constraints=sc.constraints)
+    same = r.replace(
+        name="aggressive", hover_start_s=0.0, constraints=sc.constraints, estimator="model_kf"
+    )
     assert sc == same  # sensing, delay, rate lag, mass error and gust are realistic's
+    assert r.estimator == "none"  # realistic's controllers see the measurement itself
     assert sc.plant.mass == 1.05 and sc.controller_params.mass == 1.0
     assert sc.plant.rate_time_constant == 0.030 and sc.delay_steps == 5
     assert sc.vel_estimator == "fd_lowpass" and sc.pose_rate_hz == 100.0

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from se23gen import validate
+from se23gen.estimation import ESTIMATORS, EstimatorConfig
 from se23gen.exceptions import ConfigError
 from se23gen.model import QuadrotorParams
 from se23gen.sim.constraints import ConstraintSpec
@@ -76,6 +77,8 @@ __all__ = [
 
 #: The paper scenario's rotor drag (N s/m), diagonal.
 PAPER_DRAG = (0.26, 0.28, 0.42)
+#: The "model_kf" filter's default (accel_psd, bias_psd): EstimatorConfig's defaults.
+DEFAULT_ESTIMATOR_PSD = (EstimatorConfig.accel_psd, EstimatorConfig.bias_psd)
 #: Velocity estimators of the measurement model.
 VEL_ESTIMATORS = ("sampled", "fd_lowpass")
 _TOL = 1e-9
@@ -166,6 +169,15 @@ class Scenario:
             geofence and tilt limit derived from the reference flown, whose
             violations the run's metrics report.  Left out of ``to_dict`` when
             None, so the JSON of a scenario without constraints is unchanged.
+        estimator: what stands between the sensor and the controller, one of
+            :data:`se23gen.estimation.ESTIMATORS`: "none" (the controller sees the
+            measurement) or "model_kf" (the companion's model-aided Kalman filter
+            of :mod:`se23gen.estimation` on the poses and the commanded thrust,
+            with the controller's params and ``pos_noise_m``).  Left out of
+            ``to_dict`` when "none" (the JSON of older scenarios is unchanged).
+        estimator_psd: the "model_kf" filter's (accel_psd, bias_psd) (see
+            :class:`se23gen.estimation.EstimatorConfig`); left out of ``to_dict``
+            at its default.
     """
 
     name: str = "custom"
@@ -187,6 +199,8 @@ class Scenario:
     init_att_offset_rad: tuple = (0.0, 0.0, 0.0)
     init_vel_offset_mps: tuple = (0.0, 0.0, 0.0)
     constraints: ConstraintSpec | None = None
+    estimator: str = "none"
+    estimator_psd: tuple = DEFAULT_ESTIMATOR_PSD
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -235,6 +249,15 @@ class Scenario:
             )
         s(self, "init_att_offset_rad", att)
         s(self, "constraints", ConstraintSpec.of(f"{_CLS}.constraints", self.constraints))
+        s(self, "estimator", validate.one_of(f"{_CLS}.estimator", self.estimator, ESTIMATORS))
+        psd = validate.vector(f"{_CLS}.estimator_psd", self.estimator_psd, 2, 0.0)
+        s(self, "estimator_psd", tuple(psd))
+        try:  # the densities' ranges are EstimatorConfig's (one rule)
+            self.estimator_config  # noqa: B018
+        except ConfigError as exc:
+            raise ConfigError(
+                f"{_CLS}.estimator_psd", "(accel_psd, bias_psd) as " + str(exc), psd
+            ) from None
 
     def _validate_sensing(self, dt: float) -> None:
         """The measurement model's fields (pose rate, noises, velocity estimator)."""
@@ -308,6 +331,13 @@ class Scenario:
         return fd_lowpass_alpha(self.vel_noise_mps, self.pos_noise_m, self.pose_period_s)
 
     @property
+    def estimator_config(self) -> EstimatorConfig:
+        """The "model_kf" estimator's noise figures: the pose's position sigma (at least
+        0.1 mm: a noiseless pose still comes at the pose rate) and ``estimator_psd``."""
+        qa, qb = self.estimator_psd
+        return EstimatorConfig(pos_sigma_m=max(self.pos_noise_m, 1e-4), accel_psd=qa, bias_psd=qb)
+
+    @property
     def perfect_state(self) -> bool:
         """True when the controller sees the exact state every step."""
         return (
@@ -340,7 +370,11 @@ class Scenario:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name == "constraints" and v is None:
+            if (f.name, v) in (
+                ("constraints", None),
+                ("estimator", "none"),
+                ("estimator_psd", DEFAULT_ESTIMATOR_PSD),
+            ):
                 continue
             out[f.name] = v.to_dict() if isinstance(v, (QuadrotorParams, ConstraintSpec)) else v
         return out
@@ -434,7 +468,12 @@ def aggressive(**overrides: Any) -> Scenario:
       hover would be a step of that size;
     * ``constraints``: a geofence 0.3 m outside the reference's bounding box (its
       bottom face the altitude floor) and a tilt limit 5 deg above the reference's
-      peak tilt (definitions in :mod:`se23gen.sim.constraints`).
+      peak tilt (definitions in :mod:`se23gen.sim.constraints`);
+    * ``estimator = "model_kf"``: the controller sees the companion's model-aided
+      filter (:mod:`se23gen.estimation`) on those poses, not the fd_lowpass
+      velocity, whose 48 ms lag is 0.7 m/s of error at these speeds and dominated
+      every controller's tracking (``estimator="none"`` flies without it;
+      ``python tests/estimator_lag.py`` prints both).
 
     Meant for :data:`AGGRESSIVE_TRAJECTORIES` (the reference needs >= 70 % of
     thrust_max and >= 35 deg of tilt); any trajectory can be flown on it.
@@ -443,6 +482,7 @@ def aggressive(**overrides: Any) -> Scenario:
         name="aggressive",
         hover_start_s=0.0,
         constraints=ConstraintSpec(fence_margin_m=0.3, tilt_margin_deg=5.0),
+        estimator="model_kf",
     )
     return base.replace(**overrides) if overrides else base
 

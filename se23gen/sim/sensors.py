@@ -17,7 +17,12 @@ accelerometer.  One model, two noise sources:
 
 :class:`PoseEstimate` is the pose sample and the velocity estimator, on either
 source; :class:`Sensor` is the simulator's per-step measurement (pose every
-``pose_period_steps`` steps, held in between; gyro every step).  The SITL
+``pose_period_steps`` steps, held in between; gyro every step), and, when the
+scenario names one (``Scenario.estimator = "model_kf"``), the companion-side
+estimator after it (:class:`se23gen.estimation.ModelAidedKF`: the controller then
+sees the filter's p, v, R, predicted every step from the commanded thrust and the
+gyro and corrected at each pose; the vehicle tells it each command,
+:meth:`Sensor.commanded`).  The SITL
 samples a :class:`PoseEstimate` on its own clock (``firmware_bridge/sitl``).
 """
 
@@ -27,6 +32,7 @@ import math
 
 import numpy as np
 
+from se23gen.estimation import ModelAidedKF
 from se23gen.lie import so3_exp_fast
 from se23gen.model import QuadrotorParams
 from se23gen.sim.scenarios import Scenario
@@ -173,18 +179,39 @@ class Sensor:
         self.noise = DrawnNoise(scenario, n_steps, seed)
         self.pose = PoseEstimate(scenario, scenario.pose_period_s, self.noise, np.zeros(18))
         self._held = np.zeros(15)
+        self.dt = scenario.dt
+        # the companion's estimator (scenario.estimator): fed the poses and the commands
+        self.kf = None
+        if scenario.estimator == "model_kf" and not self.perfect:
+            self.kf = ModelAidedKF(scenario.controller_params, scenario.estimator_config)
+        self.thrust_cmd = scenario.controller_params.mass * scenario.controller_params.g
+
+    def commanded(self, u_cmd: np.ndarray) -> None:
+        """The command the controller issued this step (what the companion knows it sent)."""
+        self.thrust_cmd = float(u_cmd[0])
 
     def measure(self, i: int, x: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """Write the measurement of true state ``x`` at control step ``i`` into ``out``."""
+        """Write the measurement of true state ``x`` at control step ``i`` into ``out``
+        (with the scenario's estimator: its estimate from the measurements so far)."""
         if self.perfect:
             out[:] = x
             return out
         held = self._held
-        if i % self.period == 0:
+        new_pose = i % self.period == 0
+        if new_pose:
             pose = self.pose.sample(x, i // self.period)
             held[0:3] = pose.p
             held[3:6] = pose.v
             held[6:15] = pose.R.reshape(9)
         out[0:15] = held
         out[15:18] = x[15:18] + self.noise.gyro(i)
+        kf = self.kf
+        if kf is not None:
+            if not kf.started:
+                kf.reset(out)
+            else:
+                kf.predict(self.dt, self.thrust_cmd, out[15:18])
+                if new_pose:
+                    kf.correct(held[0:3], held[6:15])
+            out[0:15] = kf.state18()[0:15]
         return out

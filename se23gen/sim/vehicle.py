@@ -185,6 +185,8 @@ class Vehicle:
 
     def actuate(self, u_cmd, motors_on: bool = True) -> np.ndarray:
         """This period's command through the delay line and the saturation; returns :attr:`u`."""
+        if self.sensor is not None:
+            self.sensor.commanded(u_cmd)  # the companion's estimator knows what it sent
         u = self.delay.push(u_cmd, self.u)
         if motors_on:
             np.clip(u, self._lo, self._hi, out=u)
