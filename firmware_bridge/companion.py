@@ -82,14 +82,16 @@ from firmware_bridge.flight_log import (
     report_flight,
     summary_of,
 )
-from firmware_bridge.fly_config import FlyConfig, FlyError, check_config
+from firmware_bridge.fly_config import FlyConfig, FlyError, check_config, estimator_name
 from firmware_bridge.mavlink_io import mavlink
 from firmware_bridge.mission import (
     PHASES,
     PREFLIGHT_STEP_FRAC,
     Mission,
+    flight_limits,
     make_flight_controller,
     plan_flight,
+    track_reference,
 )
 from firmware_bridge.pose_input import PoseInput
 
@@ -141,8 +143,6 @@ class Companion:
     """
 
     def __init__(self, cfg: FlyConfig, *, link=None, clock=None, params=None) -> None:
-        from se23gen import reference
-
         self.cfg = cfg
         check_config(cfg)
         # --spin: never sleep (spin_s = inf): the vCPU of a VM that halts between cycles
@@ -151,7 +151,9 @@ class Companion:
         self.period = 1.0 / cfg.rate_hz
         self.pose_period = 1.0 / cfg.pose_rate_hz
         self.params = params if params is not None else self._load_params()
-        self.ref = reference.named(cfg.trajectory, self.params, cfg.duration)
+        self.ref, ramp_note = track_reference(cfg.trajectory, self.params, cfg.duration)
+        if ramp_note:
+            self._say(ramp_note)
         self.ctrl, self.backend, self.backend_note = make_flight_controller(
             cfg.controller, self.ref, self.params, self.period, cfg.duration, cfg.backend
         )
@@ -160,11 +162,14 @@ class Companion:
         self.link = link if link is not None else self._open_link()
         self.autopilot = Autopilot(self.link, cfg.target_ids)
         self.validator = sf.PoseValidator(source=tuple(cfg.pose_sender or cfg.target_ids))
-        self.est = StateEstimator(self.params, self.period, cfg.vel_alpha)
+        self.est = StateEstimator(self.params, self.period, cfg.vel_alpha, estimator_name(cfg))
         self.pose = PoseInput(
             cfg.pose_source, cfg.target_ids, self.validator, self.est, self.clock.now
         )
-        self.limiter = sf.SetpointLimiter(self.params, cfg.tilt_max_deg)
+        tilt_max, self.fence_margin_m, limits_note = flight_limits(cfg, self.ref, self.period)
+        if limits_note:
+            self._say(limits_note)
+        self.limiter = sf.SetpointLimiter(self.params, tilt_max)
         self.failsafes = sf.FailsafeCounter()
         shift = max(3 * self.period, (self.ctrl.n_stages - 1) * self.ctrl.window_step)
         self.ladder = sf.FallbackLadder(shift_s=shift, hover_s=1.0)
@@ -251,8 +256,9 @@ class Companion:
         """The flight's (mission, geofence) from the estimate, for the controller under test
         (``ctrl`` as it is then: tests wrap it before the flight)."""
         return plan_flight(
-            self.cfg, self.params, self.ref, self.ctrl, self.est.p.copy(), self.period, self.backend
-        )
+            self.cfg, self.params, self.ref, self.ctrl, self.est.p.copy(), self.period,
+            self.backend, self.fence_margin_m,
+        )  # fmt: skip
 
     # ---- the flight as seen from outside -------------------------------------------------
 

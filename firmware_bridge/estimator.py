@@ -7,13 +7,23 @@ model (``docs/CONVENTIONS.md``, "Models": ``p' = v``,
 and the gyro (``R' = R skew(w)``, integrated as ``R <- R exp(skew(w h))``, the
 SO(3) exponential of :mod:`se23gen.lie`), in steps of at most one period.
 
-Velocity: the source's when it carries one; otherwise (ATT_POS_MOCAP) a finite
-difference of consecutive positions, on the sender's timestamps, through the
-first-order low-pass ``v <- v + alpha (dp/dt - v)``; alpha = 0.19 by default
-(the ``realistic`` scenario's estimator: about 2 cm/s of noise for 1 mm of
-position noise at 100 Hz, and a lag of about T/2 + T (1 - alpha) / alpha =
-48 ms).  Body rates: the gyro when it is fresh (under 0.1 s old), else the
-commanded rates.
+Velocity, by ``estimator`` (``se23gen fly --estimator``):
+
+* ``"fd_lowpass"`` (default): the source's when it carries one; otherwise
+  (ATT_POS_MOCAP) a finite difference of consecutive positions, on the sender's
+  timestamps, through the first-order low-pass ``v <- v + alpha (dp/dt - v)``;
+  alpha = 0.19 by default (the ``realistic`` scenario's estimator: about 2 cm/s of
+  noise for 1 mm of position noise at 100 Hz, and a lag of about
+  T/2 + T (1 - alpha) / alpha = 48 ms);
+* ``"model_kf"``: the model-aided Kalman filter of :mod:`se23gen.estimation` (the
+  simulator's, one implementation) on the poses alone -- a source's velocity is
+  not used, since a motion-capture or EKF velocity carries its own filter's lag.
+  The filter's state lives at the samples' validity times: each sample is
+  predicted to from the previous one under the thrust last commanded, then
+  corrected; the prediction to each cycle below starts from it and adds the
+  filter's bias (the acceleration the model misses).
+
+Body rates: the gyro when it is fresh (under 0.1 s old), else the commanded rates.
 """
 
 from __future__ import annotations
@@ -23,8 +33,12 @@ import math
 import numpy as np
 
 from firmware_bridge import safety as sf
+from se23gen.estimation import BRIDGE_ESTIMATORS
 
-__all__ = ["PREDICT_MAX_STEPS", "StateEstimator"]
+__all__ = ["ESTIMATORS", "PREDICT_MAX_STEPS", "StateEstimator"]
+
+#: ``se23gen fly --estimator`` choices (module docstring; named once, in se23gen.estimation).
+ESTIMATORS = BRIDGE_ESTIMATORS
 
 #: The estimator's prediction takes at most this many steps per call.
 PREDICT_MAX_STEPS = 64
@@ -42,7 +56,10 @@ class StateEstimator:
     while ``on_ground_clamp`` holds (set once the flight is planned).
     """
 
-    def __init__(self, params, max_step: float, vel_alpha: float) -> None:
+    def __init__(
+        self, params, max_step: float, vel_alpha: float, estimator: str = "fd_lowpass",
+        pos_sigma_m: float = 1e-3,
+    ) -> None:  # fmt: skip
         # (imported here: se23gen.lie loads CasADi, which importing the bridge should not)
         # so3_exp_fast: the scalar Rodrigues (~10 us; so3_exp's general path costs ~80 us,
         # 3.5 % of a 2 ms period)
@@ -69,14 +86,42 @@ class StateEstimator:
         self.v_fd = np.zeros(3)
         self.on_ground_clamp = True
         self.floor = -math.inf
+        self.kf = None  # the model-aided filter (estimator "model_kf"), at t_sample
+        self.bias = np.zeros(3)  # its unmodelled acceleration, used by the prediction
+        if estimator == "model_kf":
+            from se23gen.estimation import EstimatorConfig, ModelAidedKF
+
+            self.kf = ModelAidedKF(params, EstimatorConfig(pos_sigma_m=pos_sigma_m))
+        elif estimator != "fd_lowpass":
+            raise ValueError(f"estimator {estimator!r}: allowed {', '.join(ESTIMATORS)}")
 
     def gyro_sample(self, w: np.ndarray, t_rx: float) -> None:
         self.gyro = w
         self.t_gyro = t_rx
 
+    def _filtered(self, s: sf.PoseSample) -> np.ndarray:
+        """The model-aided filter's velocity at the sample's validity time (p and R of
+        the filter too: the sample's position, filtered)."""
+        kf = self.kf
+        h = s.t_valid - self.t_sample
+        if not kf.started or not (0.0 <= h < TRANSLATION_HORIZON_S):
+            x18 = np.zeros(18)
+            x18[0:3] = s.p
+            x18[3:6] = self.v if (self.valid and kf.started) else 0.0
+            x18[6:15] = s.R.reshape(9)
+            kf.reset(x18)  # a first sample, or one after a gap the model cannot bridge
+        else:
+            kf.predict(h, self.f_cmd, self._rates(s.t_valid))
+            kf.correct(s.p, s.R)
+        self.bias = kf.bias
+        return kf.x[1].copy()
+
     def accept(self, s: sf.PoseSample, now: float) -> None:
         """Take a validated sample as the state at its validity time; predict to ``now``."""
-        if s.v is None:
+        if self.kf is not None:
+            v = self._filtered(s)
+            s_p = self.kf.x[0].copy()
+        elif s.v is None:
             # finite difference + low-pass on the sender's clock
             if self._fd_prev is None:
                 self.v_fd = np.zeros(3) if not self.valid else self.v.copy()
@@ -89,7 +134,9 @@ class StateEstimator:
             v = self.v_fd
         else:
             v = s.v
-        self.p = s.p.copy()
+        if self.kf is None:
+            s_p = s.p.copy()
+        self.p = s_p
         self.v = np.array(v, float)
         self.R = s.R.copy()
         if s.w is not None:
@@ -121,7 +168,7 @@ class StateEstimator:
             h = min(max_step, now - self.t)
             R = self.R
             if full:
-                a = (self.f_cmd / m) * R[:, 2] - (R @ (D @ (R.T @ self.v))) / m
+                a = (self.f_cmd / m) * R[:, 2] - (R @ (D @ (R.T @ self.v))) / m + self.bias
                 a[2] -= g
                 self.p = self.p + self.v * h + 0.5 * h * h * a
                 self.v = self.v + a * h

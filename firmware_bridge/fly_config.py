@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 
 from firmware_bridge import mavlink_io as mio
+from firmware_bridge.estimator import ESTIMATORS
 
 __all__ = ["FlyConfig", "FlyError", "check_config"]
 
@@ -43,8 +44,9 @@ class FlyConfig:
     pose_sender: tuple | None = None  # ids of the pose's sender (default: target_ids)
     pose_rate_hz: float = 100.0
     vel_alpha: float = 0.19
+    estimator: str | None = None  # fd_lowpass | model_kf; None: the scenario's (estimator_name)
     thrust_poly: tuple | None = None
-    tilt_max_deg: float = 35.0
+    tilt_max_deg: float | None = None  # None: 35, or the scenario's (mission.flight_limits)
     fence: tuple | None = None  # (xmin, xmax, ymin, ymax, zmin, zmax)
     takeoff_speed: float = 0.6
     land_speed: float = 0.5
@@ -70,6 +72,16 @@ class FlyConfig:
     quiet: bool = False
 
 
+def estimator_name(cfg: FlyConfig) -> str:
+    """The bridge's estimator: ``--estimator``, else the scenario's (``model_kf`` where the
+    simulator's scenario flies the model-aided filter, as ``aggressive`` does)."""
+    if cfg.estimator is not None:
+        return cfg.estimator
+    from se23gen.sim import scenarios
+
+    return "model_kf" if scenarios.make(cfg.scenario).estimator == "model_kf" else "fd_lowpass"
+
+
 def check_config(cfg: FlyConfig) -> None:
     """Refuse a flight's options (FlyError naming the first bad one), in this order:
     rate, duration, the safety limits, pose source, controller, trajectory."""
@@ -83,6 +95,8 @@ def check_config(cfg: FlyConfig) -> None:
     _check_limits(cfg)
     if cfg.pose_source not in ("odometry", "local", "mocap"):
         raise FlyError(f"pose source {cfg.pose_source!r}: allowed odometry | local | mocap")
+    if cfg.estimator is not None and cfg.estimator not in ESTIMATORS:
+        raise FlyError(f"--estimator {cfg.estimator!r}: allowed {' | '.join(ESTIMATORS)}")
     if cfg.controller not in CONTROLLERS:
         raise FlyError(f"--controller {cfg.controller!r}: allowed {', '.join(CONTROLLERS)}")
     if cfg.trajectory not in reference.TRAJECTORIES:
@@ -97,9 +111,10 @@ def _check_limits(cfg: FlyConfig) -> None:
     from se23gen.exceptions import ConfigError
 
     try:
-        validate.number(
-            "--tilt-max", cfg.tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
-        )
+        if cfg.tilt_max_deg is not None:
+            validate.number(
+                "--tilt-max", cfg.tilt_max_deg, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"
+            )
         validate.number("--pose-rate", cfg.pose_rate_hz, 0.0, 1000.0, lo_open=True, unit="Hz")
         ids = tuple(cfg.target_ids)
         if len(ids) != 2:

@@ -30,12 +30,16 @@ from firmware_bridge.fly_config import FlyConfig, FlyError
 
 __all__ = [
     "PHASES",
+    "RAMP_ACCEL",
+    "RAMP_START_SPEED",
     "PREFLIGHT_STEP_FRAC",
     "Mission",
     "Phase",
     "freeze_integral",
     "make_flight_controller",
+    "flight_limits",
     "plan_flight",
+    "track_reference",
 ]
 
 PHASES = ("takeoff", "hover", "track", "land")
@@ -53,6 +57,11 @@ LAND_BELOW_GROUND_M = 0.15
 #: is, at this fixed speed (m/s), slower than the planned landing's default 0.5 m/s and
 #: independent of ``--land-speed``.
 UNPLANNED_LAND_SPEED = 0.4
+#: A trajectory starting faster than this (m/s) is entered from rest (track_reference; a
+#: slower start, e.g. the 0.21 m/s of the default circle, is a step the controllers absorb) ...
+RAMP_START_SPEED = 0.5
+#: ... over a ramp whose clock acceleration adds at most this (m/s^2) along the path.
+RAMP_ACCEL = 1.5
 #: Shortest moves: distance (m), speed (m/s), take-off and landing times (s).
 MIN_MOVE_M, MIN_SPEED, TAKEOFF_MIN_S, LAND_MIN_S = 0.05, 0.05, 2.0, 2.5
 #: The land phase lasts this long past its reference (s), to settle and be detected;
@@ -61,6 +70,50 @@ LAND_SETTLE_S = 5.0
 #: The vehicle must start within this height (m) of the ground; the ground is taken
 #: at the start pose's height, at most this (m).
 ON_GROUND_MAX_Z, GROUND_MAX_Z = 0.3, 0.1
+
+
+def track_reference(trajectory: str, params, duration: float):
+    """The track phase's reference: the named trajectory, entered from rest when it starts
+    at speed (the aggressive ones: :func:`se23gen.reference.ramped`, over
+    ``RAMP_PEAK_RATE |v_r(0)| / RAMP_ACCEL`` s, at least 1 s), since the vehicle arrives
+    hovering; returns ``(ref, note)`` (note empty when not ramped)."""
+    from se23gen import reference
+
+    ref = reference.named(trajectory, params, duration)
+    speed = float(np.linalg.norm(ref.sample(ref.start).v))
+    if speed <= RAMP_START_SPEED:
+        return ref, ""
+    from se23gen.reference._ramp import RAMP_PEAK_RATE
+
+    T = max(1.0, RAMP_PEAK_RATE * speed / RAMP_ACCEL)
+    note = f"track: {trajectory} starts at {speed:.2f} m/s: entered from rest over {T:.2f} s"
+    return reference.ramped(ref, T), note
+
+
+#: The limits of a flight whose scenario has no constraints: tilt (deg), fence margin (m).
+DEFAULT_TILT_MAX_DEG, DEFAULT_FENCE_MARGIN_M = 35.0, 1.0
+
+
+def flight_limits(cfg: FlyConfig, ref, period: float) -> tuple[float, float, str]:
+    """The bridge's tilt limit (deg) and geofence margin (m) around the planned flight:
+    ``--tilt-max`` when given, else 35 deg; for a scenario with constraints (aggressive)
+    its own, derived from the track reference as the simulator derives them
+    (:meth:`se23gen.sim.constraints.ConstraintSpec.derive`: peak tilt + margin, the
+    fence margin) -- the last line of defence may not refuse what the scenario asks
+    for.  Returns ``(tilt_max_deg, fence_margin_m, note)``."""
+    from se23gen.sim import scenarios
+
+    spec = scenarios.make(cfg.scenario).constraints
+    if spec is None:
+        tilt = DEFAULT_TILT_MAX_DEG if cfg.tilt_max_deg is None else cfg.tilt_max_deg
+        return tilt, DEFAULT_FENCE_MARGIN_M, ""
+    c = spec.derive(ref, cfg.duration, period)
+    tilt = c.tilt_max_deg if cfg.tilt_max_deg is None else cfg.tilt_max_deg
+    note = (
+        f"limits: scenario {cfg.scenario}: tilt limit {tilt:.1f} deg, geofence "
+        f"{spec.fence_margin_m:g} m around the flight"
+    )
+    return tilt, spec.fence_margin_m, note
 
 
 def make_flight_controller(name, ref, params, dt, duration, backend="auto"):
@@ -195,7 +248,10 @@ class Mission:
         self.T_land = T
 
 
-def plan_flight(cfg: FlyConfig, params, ref, ctrl, p, period: float, backend: str):
+def plan_flight(
+    cfg: FlyConfig, params, ref, ctrl, p, period: float, backend: str,
+    fence_margin_m: float = DEFAULT_FENCE_MARGIN_M,
+):  # fmt: skip
     """(mission, geofence) for a vehicle at ``p``, or FlyError saying why not (module docstring).
 
     Also times the controller under test (which warms it up) and warms up the PIV.
@@ -218,7 +274,8 @@ def plan_flight(cfg: FlyConfig, params, ref, ctrl, p, period: float, backend: st
         f = np.asarray(cfg.fence, float)
         fence = sf.Geofence(lo=f[[0, 2, 4]], hi=f[[1, 3, 5]])
     else:
-        fence = sf.Geofence.around(mission.points)
+        margin = fence_margin_m
+        fence = sf.Geofence.around(mission.points, margin_xy=margin, margin_up=margin)
     if not all(fence.contains(q) for q in mission.points):
         raise FlyError("the planned flight leaves the geofence")
     x = np.zeros(18)  # at rest on the reference's start

@@ -41,11 +41,14 @@ import numpy as np
 from se23gen import validate
 from se23gen.exceptions import ConfigError
 
-__all__ = ["ESTIMATORS", "EstimatorConfig", "ModelAidedKF"]
+__all__ = ["BRIDGE_ESTIMATORS", "ESTIMATORS", "EstimatorConfig", "ModelAidedKF"]
 
 #: The companion-side estimators a run may put between the sensor and the controller:
 #: "none" (the controller sees the measurement as sampled) or "model_kf" (this module).
 ESTIMATORS = ("none", "model_kf")
+#: The bridge's velocity estimators (``se23gen fly --estimator``, firmware_bridge.estimator):
+#: "fd_lowpass" (the source's velocity, else a low-passed difference) or "model_kf".
+BRIDGE_ESTIMATORS = ("fd_lowpass", "model_kf")
 _CLS = "EstimatorConfig"
 
 

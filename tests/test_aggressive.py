@@ -415,3 +415,21 @@ def test_montecarlo_on_aggressive_reports_the_constraint_summary(tmp_path, capsy
     assert all(r["trajectory"] == "circle-fast" and r["scenario"] == "aggressive-mc"
                for r in data["records"])  # fmt: skip
     assert "fence_exit_past_5cm_runs=" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_the_bridge_flies_the_aggressive_circle_inside_its_limits_in_lockstep():
+    """``se23gen fly --lockstep --scenario aggressive --trajectory circle-fast``: the track is
+    entered from rest, the bridge's tilt limit and fence are the scenario's, the estimate
+    is the model-aided filter's; the flight completes with no failsafe and no tilt clip."""
+    from firmware_bridge.harness import lockstep_flight
+
+    fly = {"scenario": "aggressive", "trajectory": "circle-fast", "duration": 10.0,
+           "controller": "mpc", "backend": "auto"}  # fmt: skip
+    sitl_cfg = {"scenario": "aggressive", "trajectory": "circle-fast"}
+    comp, sitl, _, _ = lockstep_flight(fly=fly, sitl=sitl_cfg, seconds=400.0)
+    s = comp.summary()
+    assert (s["state"], s["exit_reason"]) == ("done", "flight complete")
+    assert s["failsafe_events"] == 0 and s["tilt_limited"] == 0
+    assert comp.est.kf is not None  # the scenario's estimator
+    assert s["pos_err_rms_m"] < 0.05  # (fd_lowpass: 0.17 m on the same flight)

@@ -87,6 +87,58 @@ def test_a_late_prediction_takes_a_bounded_number_of_steps():
     np.testing.assert_allclose(est.R, lie.so3_exp(est.gyro * 0.5), atol=1e-13)
 
 
+def test_the_model_kf_estimator_ignores_a_lagging_source_velocity():
+    """Poses of a climb at 1 m/s (hover thrust plus what the climb's start needs is not
+    modelled: the vehicle moves at constant velocity under hover thrust), each carrying
+    a source velocity that lags: the filter's velocity is the truth's, fd_lowpass's the
+    source's."""
+    from firmware_bridge.estimator import StateEstimator
+
+    p = QuadrotorParams(drag=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+    ests = {e: StateEstimator(p, 0.002, 0.19, e) for e in ("fd_lowpass", "model_kf")}
+    rng = np.random.default_rng(3)
+    for est in ests.values():
+        est.f_cmd = p.mass * p.g  # constant velocity: hover thrust
+    v_kf = []
+    for j in range(300):  # 3 s of 100 Hz poses
+        t = 1.0 + 0.01 * j
+        for est in ests.values():
+            s = sf.PoseSample(
+                t_rx=t, t_src=t, p=np.array([0.0, 0.0, t - 1.0]) + 1e-3 * rng.standard_normal(3),
+                R=np.eye(3), q_norm=1.0, v=np.array([0.0, 0.0, 0.5]),
+            )  # fmt: skip
+            s.t_valid = t
+            est.accept(s, t)
+        v_kf.append(ests["model_kf"].v[2])
+    assert ests["fd_lowpass"].v[2] == pytest.approx(0.5)
+    assert np.mean(v_kf[-100:]) == pytest.approx(1.0, abs=0.01)  # its last second, unbiased
+    with pytest.raises(ValueError, match="estimator"):
+        StateEstimator(p, 0.002, 0.19, "ekf")
+
+
+def test_a_scenario_with_constraints_sets_the_bridges_limits_and_estimator():
+    from firmware_bridge.fly_config import FlyConfig, estimator_name
+    from firmware_bridge.mission import flight_limits, track_reference
+    from se23gen.sim import scenarios
+
+    params = scenarios.aggressive().controller_params
+    ref, note = track_reference("circle-fast", params, 12.0)  # a 6.9 s ramp, then full speed
+    assert "entered from rest" in note and np.linalg.norm(ref.sample(0.0).v) == 0.0
+    cfg = FlyConfig(scenario="aggressive", trajectory="circle-fast", duration=12.0)
+    tilt, margin, note = flight_limits(cfg, ref, 0.002)
+    c = scenarios.aggressive().constraints.derive(ref, 12.0, 0.002)
+    assert (tilt, margin) == (c.tilt_max_deg, 0.3) and tilt > 56.0 and "61.5" in note
+    assert estimator_name(cfg) == "model_kf"
+    explicit = FlyConfig(scenario="aggressive", tilt_max_deg=40.0, estimator="fd_lowpass")
+    assert flight_limits(explicit, ref, 0.002)[0] == 40.0
+    assert estimator_name(explicit) == "fd_lowpass"
+    plain = FlyConfig(trajectory="circle")
+    circle, note = track_reference("circle", params, 4.0)
+    assert note == "" and circle.name == "circle"
+    assert flight_limits(plain, circle, 0.002) == (35.0, 1.0, "")
+    assert estimator_name(plain) == "fd_lowpass"
+
+
 # --------------------------------------------------------------------------------------
 # the pose input: LOCAL_POSITION_NED pairs with the ATTITUDE_QUATERNION of its time
 # --------------------------------------------------------------------------------------

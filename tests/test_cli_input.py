@@ -235,7 +235,8 @@ def test_fly_and_sitl_defaults_come_from_their_config_dataclasses(capsys):
         main(["fly", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     f = FlyConfig()
-    for text in (f"(default: {f.rate_hz})", f"(default: {f.tilt_max_deg})", f.connect):
+    assert f.tilt_max_deg is None  # the scenario decides (firmware_bridge.mission.flight_limits)
+    for text in (f"(default: {f.rate_hz})", "(default: 35 deg; a scenario", f.connect):
         assert text in out
     with pytest.raises(SystemExit):
         main(["sitl", "--help"])

@@ -542,6 +542,27 @@ def test_non_finite_reference_is_refused():
     assert not np.all(np.isfinite(ref.sample(0.5).R))
 
 
+def test_a_ramped_reference_starts_at_rest_and_joins_the_original_smoothly():
+    fast = ref_mod.circle_fast()
+    T = 4.0
+    ramp = ref_mod.ramped(fast, T)
+    s0 = ramp.sample(0.0)
+    assert np.all(s0.v == 0.0) and np.all(s0.a == 0.0) and np.all(s0.w == 0.0)
+    np.testing.assert_allclose(s0.p, fast.sample(0.0).p, atol=1e-12)
+    assert s0.f == pytest.approx(fast.params.mass * G)
+    # from T on it is the original, whose clock reads T / 2 behind
+    t = np.array([T, T + 0.37, T + 1.9])
+    np.testing.assert_allclose(ramp.stages(t), fast.stages(t - T / 2), atol=1e-9)
+    # continuous through T: thrust and rates a hair before and after
+    a, b = ramp.stages([T - 1e-6, T + 1e-6])
+    assert np.max(np.abs(a[15:19] - b[15:19])) < 1e-4
+    assert ramp.duration == pytest.approx(T / 2 + fast.duration) and ramp.start == 0.0
+    with pytest.raises(TrajectoryError, match="ramped.ramp_s"):
+        ref_mod.ramped(fast, 0.0)
+    with pytest.raises(TrajectoryError, match="ramp_s"):  # too short: past rate_max / thrust
+        ref_mod.ramped(fast, 0.05)
+
+
 def test_module_exports():
     for name in ref_mod.__all__:
         assert hasattr(ref_mod, name)

@@ -37,6 +37,7 @@ FLY = ConfigDefaults(
         "log": "log_path",
         "pose": "pose_source",
         "pose_rate": "pose_rate_hz",
+        "estimator": "estimator",
         "params": "params_path",
         "tilt_max": "tilt_max_deg",
         "cpu": "cpu",
@@ -105,6 +106,8 @@ def _add_fly_mission(sp, controllers, trajectories) -> None:
 
 def _add_fly_pose_and_vehicle(sp, scenarios) -> None:
     """Where the pose comes from and what the controller believes of the vehicle."""
+    from se23gen.estimation import BRIDGE_ESTIMATORS as ESTIMATORS
+
     FLY.add(
         sp,
         "--pose",
@@ -112,6 +115,17 @@ def _add_fly_pose_and_vehicle(sp, scenarios) -> None:
         help="pose input: ODOMETRY, LOCAL_POSITION_NED+ATTITUDE_QUATERNION, ATT_POS_MOCAP",
     )
     FLY.add(sp, "--pose-rate", type=float, help="nominal pose rate, (0, 1000] Hz")
+    FLY.add(
+        sp,
+        "--estimator",
+        choices=ESTIMATORS,
+        show=lambda v: (
+            "the scenario's: model_kf for aggressive, else fd_lowpass" if v is None else v
+        ),
+        help="velocity: fd_lowpass (the source's, else a low-passed difference of poses) "
+        "or model_kf (a Kalman filter on the poses and the commanded thrust, for 1 mm poses; "
+        "the source's velocity unused)",
+    )
     FLY.add(
         sp,
         "--scenario",
@@ -128,11 +142,18 @@ def _add_fly_pose_and_vehicle(sp, scenarios) -> None:
 
 def _add_fly_limits_and_scheduling(sp) -> None:
     """Tilt and geofence limits, the autopilot's ids, and how the loop is scheduled."""
-    FLY.add(sp, "--tilt-max", type=float, help="tilt limit, (0, 90) deg")
+    FLY.add(
+        sp,
+        "--tilt-max",
+        type=float,
+        show=lambda v: "35 deg; a scenario with constraints: its tilt limit" if v is None else v,
+        help="tilt limit, (0, 90) deg",
+    )
     sp.add_argument(
         "--fence",
         metavar="XMIN,XMAX,YMIN,YMAX,ZMIN,ZMAX",
-        help="geofence box in m, each MIN < MAX (default: the flight's box + 1 m)",
+        help="geofence box in m, each MIN < MAX (default: the flight's box + 1 m; a scenario "
+        "with constraints: + its fence margin)",
     )
     ids = {"field": "target_ids", "type": int}
     FLY.add(sp, "--target-system", **ids, show=itemgetter(0), help="[1, 255]")

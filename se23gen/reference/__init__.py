@@ -59,7 +59,9 @@ The package, one room per job behind this face (every name is imported from
   :func:`helix`, the aggressive :func:`circle_fast` and :func:`lemniscate_fast`,
   the registry :data:`TRAJECTORIES` and :func:`named`;
 * ``_minimum_snap`` and ``_waypoints`` -- :func:`minimum_snap_coefficients`,
-  :func:`snap_cost` and :func:`waypoints`.
+  :func:`snap_cost` and :func:`waypoints`;
+* ``_ramp`` -- :func:`ramped`: a trajectory that starts at speed, entered from
+  rest on a smoothly warped clock.
 """
 
 from se23gen.reference._minimum_snap import minimum_snap_coefficients, snap_cost
@@ -73,6 +75,7 @@ from se23gen.reference._named import (
     lemniscate_fast,
     named,
 )
+from se23gen.reference._ramp import ramped
 from se23gen.reference._trajectory import CHECK_SAMPLES, OUTPUTS, STAGE_SIZE, Reference, RefSample
 from se23gen.reference._waypoints import waypoints
 
@@ -91,6 +94,7 @@ __all__ = [
     "lemniscate_fast",
     "minimum_snap_coefficients",
     "named",
+    "ramped",
     "snap_cost",
     "waypoints",
 ]
