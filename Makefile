@@ -71,8 +71,9 @@ flight: install
 BUSY ?= 2
 NICE ?= 0
 DURATION ?= 60
+KIND ?= cpu
 flight-loaded: install
-	$(PY) -m firmware_bridge.loaded_flight --busy $(BUSY) --nice $(NICE) \
+	$(PY) -m firmware_bridge.loaded_flight --busy $(BUSY) --nice $(NICE) --kind $(KIND) \
 	  --duration $(DURATION) --quiet-too -- $(FLY)
 
 # ruff on the Python; clang-format (.clang-format) on the rendered C of generated/, as

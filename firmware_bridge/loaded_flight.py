@@ -26,8 +26,25 @@ import time
 from pathlib import Path
 
 PROG = "python -m firmware_bridge.loaded_flight"
-#: what a busy process runs: one core kept busy until it is killed
-BUSY_CODE = "while True:\n    pass\n"
+#: what a busy process runs, by ``--kind``: ``cpu`` keeps one core busy; ``io`` is a
+#: logger that never stops (formats lines in Python, writes them, fsyncs every 256 KiB:
+#: the interpreter, the page cache and the block layer all busy) -- until it is killed
+BUSY_CODE = {
+    "cpu": "while True:\n    pass\n",
+    "io": (
+        "import os, tempfile, time\n"
+        "fd, path = tempfile.mkstemp(prefix='se23gen-busy-log-')\n"
+        "os.unlink(path)\n"
+        "n = 0\n"
+        "while True:\n"
+        "    line = ('%.6f %d ' % (time.monotonic(), n) + 'x' * 100 + '\\n').encode()\n"
+        "    n += os.write(fd, line)\n"
+        "    if n >= 1 << 18:\n"
+        "        os.fsync(fd)\n"
+        "        os.lseek(fd, 0, 0)\n"
+        "        n = 0\n"
+    ),
+}
 #: seconds the SITL gets to start listening before the companion connects
 SITL_START_S = 2.0
 
@@ -84,10 +101,12 @@ def _se23gen(*args: str) -> list[str]:
     return [sys.executable, "-m", "se23gen", *args]
 
 
-def fly_once(busy: int, nice: int, duration: float, fly_args: list[str], work: Path) -> dict:
-    """One flight beside ``busy`` busy processes; returns the companion's summary."""
+def fly_once(
+    busy: int, nice: int, duration: float, fly_args: list[str], work: Path, kind: str = "cpu"
+) -> dict:
+    """One flight beside ``busy`` busy processes of ``kind``; returns the companion's summary."""
     hogs = [
-        subprocess.Popen([sys.executable, "-c", BUSY_CODE], preexec_fn=lambda: os.nice(nice))
+        subprocess.Popen([sys.executable, "-c", BUSY_CODE[kind]], preexec_fn=lambda: os.nice(nice))
         for _ in range(busy)
     ]
     sitl = None
@@ -118,6 +137,10 @@ def _args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog=PROG)
     ap.add_argument("--busy", type=int, default=2, help="busy processes (default 2)")
     ap.add_argument("--nice", type=int, default=0, help="their niceness, 0..19 (default 0)")
+    ap.add_argument(
+        "--kind", choices=tuple(BUSY_CODE), default="cpu",
+        help="what they do: cpu (a busy loop) or io (a logger: format, write, fsync)",
+    )  # fmt: skip
     ap.add_argument("--duration", type=float, default=60.0, help="tracked s (default 60)")
     ap.add_argument("--quiet-too", action="store_true", help="fly quiet first, same run")
     ap.add_argument("--json", metavar="FILE", help="also write the summaries as JSON")
@@ -144,8 +167,8 @@ def main(argv=None) -> int:
             quiet_step = float(s["solve_us_p50"])
             rows.append(table_row("quiet", s))
             out["quiet"] = s
-        s = fly_once(a.busy, a.nice, a.duration, a.fly_args, work)
-        load = f"{a.busy} busy at nice {a.nice}" if a.busy else "quiet"
+        s = fly_once(a.busy, a.nice, a.duration, a.fly_args, work, a.kind)
+        load = f"{a.busy} {a.kind} at nice {a.nice}" if a.busy else "quiet"
         rows.append(table_row(load, s, quiet_step))
         out["loaded"] = s
     print(format_table(rows))

@@ -41,6 +41,7 @@ def test_a_row_states_shares_periods_and_the_ratio_to_the_quiet_step():
         (["--busy", "-1"], "--busy"),
         (["--nice", "20"], "--nice"),
         (["--duration", "0"], "--duration"),
+        (["--kind", "gpu"], "--kind"),
     ],
 )
 def test_options_out_of_range_name_the_field(argv, field, capsys):
@@ -53,3 +54,19 @@ def test_options_out_of_range_name_the_field(argv, field, capsys):
 def test_fly_options_pass_through_after_the_separator():
     a = lf._args(["--busy", "0", "--", "--spin", "--rate", "250"])
     assert a.fly_args == ["--spin", "--rate", "250"]
+
+
+def test_each_kind_of_load_is_a_program_that_runs_until_killed():
+    import subprocess
+    import sys
+    import time
+
+    assert set(lf.BUSY_CODE) == {"cpu", "io"}
+    for kind, code in lf.BUSY_CODE.items():
+        p = subprocess.Popen([sys.executable, "-c", code])
+        try:
+            time.sleep(0.5)
+            assert p.poll() is None, kind  # still running: no exception, no exit
+        finally:
+            p.kill()
+            p.wait()
