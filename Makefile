@@ -33,15 +33,20 @@ demo: install
 	$(PY) -m se23gen verify --json report/verify.json
 	$(PY) -m se23gen compare --scenario paper --json report/paper.json --plots report/paper
 	$(PY) -m se23gen compare --scenario realistic --json report/realistic.json --plots report/realistic
+	$(PY) -m se23gen compare --scenario aggressive --backend c \
+	  --controllers mpc-preview,mpc,lqr,pid --json report/aggressive.json --plots report/aggressive
 	$(MAKE) --no-print-directory montecarlo
-	@echo "demo: wrote report/verify.json, report/{paper,realistic}/report.md (+ JSON, PNG), report/mc_*.json"
+	@echo "demo: wrote report/verify.json, report/{paper,realistic,aggressive}/ (report.md, JSON, PNG), report/mc_*.json"
 
-# Cohen-style robustness: 500 seeded runs per SE_2(3) controller, generated C backend.
+# Cohen-style robustness: 500 seeded runs per SE_2(3) controller, generated C backend;
+# and the preview MPC's 500 in the aggressive scenario's limits (starts inside its fence).
 montecarlo: install
 	@mkdir -p report
 	for c in mpc lqr mpc-paper; do \
 	  $(PY) -m se23gen montecarlo --controller $$c --runs 500 --backend c --no-progress --json report/mc_$$c.json || exit 1; \
 	done
+	$(PY) -m se23gen montecarlo --scenario aggressive --controller mpc-preview --runs 500 \
+	  --backend c --no-progress --json report/mc_aggressive_mpc-preview.json
 
 # Regenerate every packaged config into generated/NAME/ and build it; afterwards
 # `git diff --exit-code generated/` is a meaningful check (output is reproducible).
