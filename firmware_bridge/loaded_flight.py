@@ -102,7 +102,13 @@ def _se23gen(*args: str) -> list[str]:
 
 
 def fly_once(
-    busy: int, nice: int, duration: float, fly_args: list[str], work: Path, kind: str = "cpu"
+    busy: int,
+    nice: int,
+    duration: float,
+    fly_args: list[str],
+    work: Path,
+    kind: str = "cpu",
+    flight: tuple = ("mpc", "circle", "realistic"),
 ) -> dict:
     """One flight beside ``busy`` busy processes of ``kind``; returns the companion's summary."""
     hogs = [
@@ -112,13 +118,18 @@ def fly_once(
     sitl = None
     try:
         with open(work / "sitl.out", "w") as out:
+            controller, trajectory, scenario = flight
             sitl = subprocess.Popen(
-                _se23gen("sitl", "--log", str(work / "truth.csv")), stdout=out, stderr=out
-            )
+                _se23gen(
+                    "sitl", "--log", str(work / "truth.csv"),
+                    "--scenario", scenario, "--trajectory", trajectory,
+                ),
+                stdout=out, stderr=out,
+            )  # fmt: skip
         time.sleep(SITL_START_S)
         summary = work / "fly.json"
         cmd = _se23gen(
-            "fly", "--controller", "mpc", "--trajectory", "circle",
+            "fly", "--controller", controller, "--trajectory", trajectory, "--scenario", scenario,
             "--duration", f"{duration:g}", "--json", str(summary),
             "--log", str(work / "fly.npz"), *fly_args,
         )  # fmt: skip
@@ -143,6 +154,18 @@ def _args(argv=None) -> argparse.Namespace:
     )  # fmt: skip
     ap.add_argument("--duration", type=float, default=60.0, help="tracked s (default 60)")
     ap.add_argument("--quiet-too", action="store_true", help="fly quiet first, same run")
+    from se23gen.controllers.registry import CONTROLLERS
+    from se23gen.reference import TRAJECTORIES
+    from se23gen.sim.scenarios import SCENARIOS
+
+    ap.add_argument("--controller", choices=CONTROLLERS, default="mpc", help="(default mpc)")
+    ap.add_argument(
+        "--trajectory", choices=tuple(TRAJECTORIES), default="circle", help="(default circle)"
+    )
+    ap.add_argument(
+        "--scenario", choices=tuple(SCENARIOS), default="realistic",
+        help="the SITL's plant and the controller's params (default realistic)",
+    )  # fmt: skip
     ap.add_argument("--json", metavar="FILE", help="also write the summaries as JSON")
     ap.add_argument("fly_args", nargs=argparse.REMAINDER, help="after --: more fly options")
     a = ap.parse_args(argv)
@@ -158,16 +181,17 @@ def _args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     a = _args(argv)
+    flight = (a.controller, a.trajectory, a.scenario)
     rows, out = [], {}
     quiet_step = None
     with tempfile.TemporaryDirectory(prefix="se23gen-loaded-") as tmp:
         work = Path(tmp)
         if a.quiet_too:
-            s = fly_once(0, 0, a.duration, a.fly_args, work)
+            s = fly_once(0, 0, a.duration, a.fly_args, work, flight=flight)
             quiet_step = float(s["solve_us_p50"])
             rows.append(table_row("quiet", s))
             out["quiet"] = s
-        s = fly_once(a.busy, a.nice, a.duration, a.fly_args, work, a.kind)
+        s = fly_once(a.busy, a.nice, a.duration, a.fly_args, work, a.kind, flight)
         load = f"{a.busy} {a.kind} at nice {a.nice}" if a.busy else "quiet"
         rows.append(table_row(load, s, quiet_step))
         out["loaded"] = s

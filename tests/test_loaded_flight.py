@@ -42,6 +42,8 @@ def test_a_row_states_shares_periods_and_the_ratio_to_the_quiet_step():
         (["--nice", "20"], "--nice"),
         (["--duration", "0"], "--duration"),
         (["--kind", "gpu"], "--kind"),
+        (["--controller", "mpcc"], "--controller"),
+        (["--scenario", "windy"], "--scenario"),
     ],
 )
 def test_options_out_of_range_name_the_field(argv, field, capsys):
