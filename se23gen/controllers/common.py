@@ -129,17 +129,23 @@ def plausible(x: np.ndarray, w: np.ndarray, params: QuadrotorParams, limits: Inp
 
 
 def window_mass_plausible(
-    w: np.ndarray, h: float, params: QuadrotorParams, limits: InputLimits
+    w: np.ndarray, h: float, params: QuadrotorParams, limits: InputLimits, D=None
 ) -> bool:
     """A window of n + 1 >= 2 stages at spacing h (or n stage lengths h_k: a non-uniform
     grid) is flyable by the params' mass (:class:`~se23gen.controllers.base.InputLimits`,
     ``thrust_mass_tol``): m (v_n - v_0) / T + m g e3 against the time average over the
-    window of f_r R_r e3."""
+    window of f_r R_r e3 - R_r D R_r^T v_r (the control model's force balance; ``D`` the
+    drag the controller models, default none: a drag-aware reference then passes only
+    within the tolerance, which a long window at speed exceeds)."""
     n = w.shape[0] - 1
     if n < 1:
         return True
     m, g = params.mass, params.g
     f_dir = w[:n, 15:16] * w[:n, [8, 11, 14]]  # f_r R_r e3 (the third column of row-major R_r)
+    if D is not None and np.any(D):
+        R = w[:n, 6:15].reshape(n, 3, 3)
+        vb = np.einsum("kij,ki->kj", R, w[:n, 3:6])  # R^T v
+        f_dir = f_dir - np.einsum("kij,kj->ki", R, vb @ np.asarray(D, float).T)
     if np.ndim(h) == 0:
         a = (w[n, 3:6] - w[0, 3:6]) / (n * h)
         fz = np.mean(f_dir, axis=0)
@@ -158,6 +164,7 @@ def check_inputs(
     params: QuadrotorParams | None = None,
     limits: InputLimits | None = None,
     h: float | None = None,
+    D=None,
 ):
     """(state (15,) or (18,) with the measured rates, window (n_stages, 19)) as float
     arrays, or None if unusable.
@@ -192,21 +199,21 @@ def check_inputs(
     if params is not None and limits is not None:
         if not plausible(x, w, params, limits):
             return None
-        if h is not None and not window_mass_plausible(w, h, params, limits):
+        if h is not None and not window_mass_plausible(w, h, params, limits, D):
             return None
     return (x[:18] if x.size >= 18 else x[:15]), w
 
 
-def check_step(t, state, window, n_stages: int, params=None, limits=None, h=None):
+def check_step(t, state, window, n_stages: int, params=None, limits=None, h=None, D=None):
     """(t, state, window) of a controller step, or None if unusable.
 
     ``t`` must be a finite real number (a bool or a string is refused); state
-    and window as in :func:`check_inputs`.
+    and window as in :func:`check_inputs` (``D``: the drag the controller models).
     """
     if not validate.is_finite_real(t):
         return None
     t = float(t)
-    checked = check_inputs(state, window, n_stages, params, limits, h)
+    checked = check_inputs(state, window, n_stages, params, limits, h, D)
     return None if checked is None else (t, *checked)
 
 

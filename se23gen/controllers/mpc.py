@@ -50,6 +50,7 @@ from se23gen.controllers.common import (
     fallback_input,
     hover_stage,
     input_limits,
+    model_drag_matrix,
     saturate,
     stage_models,
     weight_matrix,
@@ -386,6 +387,8 @@ class SE23MPC:
         #: the window's stage times relative to stage 0 (a non-uniform grid's; None: uniform)
         self.window_offsets = None if c.uniform else c.offsets
         self._cost_scale = None if c.uniform else c.cost_scale
+        #: the drag the model carries (zero unless model_drag): the window check's too
+        self.model_drag = model_drag_matrix(self.params, c.model_drag)
         self.nx = c.nx
         self.Q = np.diag(c.Q)
         self.R = np.diag(c.R)
@@ -473,6 +476,7 @@ class SE23MPC:
         checked = check_step(
             t, state, window, self.n_stages, self.params, self.limits,
             self.window_step if self._cost_scale is None else self.config.grid,
+            self.model_drag,
         )  # fmt: skip
         if checked is None:
             u = fallback_input(window, self.params)
