@@ -21,7 +21,10 @@ config in ``se23gen/configs/`` into ``generated/NAME/``) writes:
     box of :func:`se23gen.controllers.mpc.qp_bounds`;
   - ``se23_terminal_cost() -> P[nx*nx]``: Q_N as data, the DARE solution of
     the hover-stage model (:func:`~se23gen.controllers.mpc.hover_terminal_cost`,
-    ``terminal="dare-hover"``) or diag(Q) (``terminal="none"``).
+    ``terminal="dare-hover"``) or diag(Q) (``terminal="none"``);
+  - with ``[constraints]``: ``se23_stage_constraints(stage[19], limits[9]) -> (C[5*9],
+    lo[5], hi[5])``, the linearised stage rows of
+    :func:`se23gen.controllers.stage_constraints.rows_function` (the Python MPC's).
 
   CodeGenerator options: ``casadi_real = se23_real``, ``casadi_int = int``,
   ``prefix = se23_model`` (internal symbols ``se23_model_*``: every symbol starts with ``se23_``),
@@ -346,6 +349,13 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     )
     derived["P"] = [float(x) for x in np.asarray(P).reshape(-1)]
     fns = [f_error, f_stage, f_bounds, f_term]
+    if cfg.constraints is not None:
+        from se23gen.controllers import stage_constraints
+
+        fns.append(stage_constraints.rows_function(f"{pfx}_stage_constraints"))
+        derived["constraints"] = _constraint_context(cfg.constraints)
+    else:
+        derived["constraints"] = None
     derived["work"] = {
         f.name().replace(pfx, "se23", 1): {
             "arg": int(f.sz_arg()),
@@ -489,12 +499,43 @@ def _state_rows(cfg: CodegenConfig) -> list[dict]:
     return rows
 
 
+def _c_limit(v: float) -> str:
+    """A limit as a C literal (an absent one is +-INFINITY)."""
+    return ("INFINITY" if v > 0 else "-INFINITY") if math.isinf(v) else c_real(v)
+
+
+def _constraint_context(cons) -> dict:
+    """The template's view of ``[constraints]``: the default limits (C literals), the
+    rows' softness and weights, and the setter's ranges (codegen_config's constants)."""
+    from se23gen import codegen_config as cc
+    from se23gen.controllers import stage_constraints
+
+    return {
+        "n": stage_constraints.NCONS,
+        "names": list(stage_constraints.ROW_NAMES),
+        "defaults": [_c_limit(v) for v in cons.limits_vector()],
+        "soft": cons.soft,
+        "l1": cons.l1 if cons.soft else 0.0,
+        "l2": cons.l2 if cons.soft else 1.0,
+        "position_max": cc.STAGE_POSITION_MAX,
+        "speed_lo": cc.STAGE_SPEED_RANGE[0],
+        "speed_hi": cc.STAGE_SPEED_RANGE[1],
+    }
+
+
+def _n_rows(cfg: CodegenConfig) -> int:
+    """General rows per stage: the state bounds, then the linearised stage rows."""
+    from se23gen.controllers import stage_constraints
+
+    return len(cfg.qp.state_bounds) + (0 if cfg.constraints is None else stage_constraints.NCONS)
+
+
 def _ocp_sources(cfg: CodegenConfig, derived: dict, tdir: Path, header: str) -> dict[str, str]:
-    """``se23_ocp.h`` / ``.c``: the stage-wise solver of a "riccati" folder (one row per
-    state bound at every stage, the same rows at the terminal stage)."""
+    """``se23_ocp.h`` / ``.c``: the stage-wise solver of a "riccati" folder (per stage the
+    state bounds' rows and the linearised stage rows, the same rows at the terminal stage)."""
     from se23gen import ocp_codegen
 
-    n_rows = len(cfg.qp.state_bounds)
+    n_rows = _n_rows(cfg)
     return ocp_codegen.render(
         qp_structure(cfg, derived), cfg.mpc.horizon, n_rows, n_rows, prefix=cfg.prefix,
         banner=header, tv_cost=bool(derived.get("generic")), embedded=True, templates=tdir,
@@ -573,7 +614,7 @@ def resolved_solver(cfg: CodegenConfig, derived: dict) -> str:
             )  # fmt: skip
         return "riccati"
     st = qp_structure(cfg, derived)
-    return ocp_codegen.choose_solver(cfg.qp.solver, st, cfg.mpc.horizon, len(cfg.qp.state_bounds))
+    return ocp_codegen.choose_solver(cfg.qp.solver, st, cfg.mpc.horizon, _n_rows(cfg))
 
 
 def generate(cfg: CodegenConfig, out, *, templates=None, compile: bool = True) -> dict:

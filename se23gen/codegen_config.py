@@ -37,6 +37,8 @@ __all__ = [
     "ERROR_STATE_NAMES",
     "QPSettings",
     "QP_SOLVERS",
+    "STAGE_CONSTRAINT_LIMITS",
+    "StageConstraints",
     "StateBound",
     "c_prefix",
     "check_state_bounds",
@@ -134,6 +136,136 @@ def check_state_bounds(rows, mpc, field: str) -> None:
             )
 
 
+#: The limits of a :class:`StageConstraints`, in the order of the C struct
+#: ``PREFIX_mpc_constraints`` and of :meth:`StageConstraints.limits_vector` (9 values:
+#: the fence's lower corner, its upper corner, the floor, the speed and the tilt limit).
+STAGE_CONSTRAINT_LIMITS = ("fence_lower", "fence_upper", "floor", "speed_max", "tilt_max_deg")
+#: Allowed ranges of the limits (the C setter checks the same, ``se23_mpc.c.j2``).
+STAGE_POSITION_MAX = 1e6  # m, |fence corner|, |floor|
+STAGE_SPEED_RANGE = (0.01, 1e3)  # m/s: above the speed row's smoothing eps (1e-3 m/s)
+STAGE_WEIGHT_MAX = 1e12
+
+
+@dataclass(frozen=True)
+class StageConstraints:
+    """Linearised state constraints along the MPC's window (``[constraints]``).
+
+    The physical quantities of the predicted state X_k = X_r,k exp(xi_k)^-1 -- world
+    position p, speed |v| and cos(tilt) = e3'R e3 -- linearised at the window's stage
+    k reference (:mod:`se23gen.controllers.stage_constraints`) and imposed on xi_k at
+    stages 1 .. N.  Every limit is optional (None / absent: that row side is free);
+    the rows exist whenever the table does, so each limit can be set at run time
+    (``PREFIX_mpc_set_constraints``, :meth:`SE23MPC.set_constraints`).  Fields:
+
+        tilt_max_deg: tilt <= tilt_max_deg, in (0, 90) deg.
+        speed_max: |v| <= speed_max, in [0.01, 1000] m/s.
+        floor: altitude p_z >= floor (m, world z up), |floor| <= 1e6.
+        fence_lower, fence_upper: the geofence box's corners (3 values each, m, world),
+            |x| <= 1e6, fence_lower[i] < fence_upper[i] when both are given (and floor <
+            fence_upper[2]).
+        soft: exact-penalty soft rows (default true): a hard row the inputs cannot meet
+            makes the step SE23_INFEASIBLE (the previous plan is flown).
+        l1, l2: the slack's penalty l1 s + 1/2 l2 s^2 of a soft row (l1 in [0, 1e12], l2
+            in (0, 1e12]).  Defaults :data:`DEFAULT_STAGE_L1` / :data:`DEFAULT_STAGE_L2`
+            (chosen by measurement, README "Stage constraints").
+
+    Needs the stage-wise Riccati solver (``[qp] solver`` "riccati" or "auto").
+    """
+
+    tilt_max_deg: float | None = None
+    speed_max: float | None = None
+    floor: float | None = None
+    fence_lower: tuple | None = None
+    fence_upper: tuple | None = None
+    soft: bool = True
+    l1: float = 1e5
+    l2: float = 1e2
+
+    def validated(self, field: str = "constraints") -> StageConstraints:
+        """A copy with every field checked (ConfigError naming ``field.NAME`` and its range)."""
+        pmax = STAGE_POSITION_MAX
+
+        def opt(name, fn):
+            v = getattr(self, name)
+            return None if v is None else fn(f"{field}.{name}", v)
+
+        tilt = opt("tilt_max_deg", lambda f, v: validate.number(
+            f, v, 0.0, 90.0, lo_open=True, hi_open=True, unit="deg"))  # fmt: skip
+        speed = opt("speed_max", lambda f, v: validate.number(f, v, *STAGE_SPEED_RANGE, unit="m/s"))
+        floor = opt("floor", lambda f, v: validate.number(f, v, -pmax, pmax, unit="m"))
+        lo = opt("fence_lower", lambda f, v: validate.vector(f, v, 3, -pmax, pmax, unit="m"))
+        hi = opt("fence_upper", lambda f, v: validate.vector(f, v, 3, -pmax, pmax, unit="m"))
+        if lo is not None and hi is not None:
+            for i, axis in enumerate("xyz"):
+                if not lo[i] < hi[i]:
+                    raise ConfigError(
+                        f"{field}.fence_upper", f"> fence_lower on every axis ({lo})", hi,
+                        f"{axis}: {lo[i]:g} >= {hi[i]:g}",
+                    )  # fmt: skip
+        if floor is not None and hi is not None and not floor < hi[2]:
+            raise ConfigError(f"{field}.floor", f"< fence_upper[2] = {hi[2]:g} m", floor)
+        return StageConstraints(
+            tilt_max_deg=tilt,
+            speed_max=speed,
+            floor=floor,
+            fence_lower=lo,
+            fence_upper=hi,
+            soft=validate.boolean(f"{field}.soft", self.soft),
+            l1=validate.number(f"{field}.l1", self.l1, 0.0, STAGE_WEIGHT_MAX),
+            l2=validate.positive(f"{field}.l2", self.l2, STAGE_WEIGHT_MAX),
+        )
+
+    @classmethod
+    def of(cls, field: str, value) -> StageConstraints | None:
+        """``value`` (None, a StageConstraints or a table of its fields), validated."""
+        if value is None:
+            return None
+        if isinstance(value, dict):
+            names = [f.name for f in dataclasses.fields(cls)]
+            bad = sorted(set(value) - set(names))
+            if bad:
+                raise ConfigError(f"{field}.{bad[0]}", ", ".join(names), value[bad[0]])
+            value = cls(**{k: _tuples(v) for k, v in value.items()})
+        if not isinstance(value, cls):
+            raise ConfigError(field, "a table of StageConstraints fields", value)
+        return value.validated(field)
+
+    def with_limits(self, limits, field: str = "set_constraints") -> StageConstraints:
+        """A validated copy with the limits of ``limits`` (a mapping of some of
+        :data:`STAGE_CONSTRAINT_LIMITS`; a name absent keeps this one's value, None
+        removes that limit) -- the run-time setters' rule."""
+        if not isinstance(limits, dict):
+            raise ConfigError(field, f"a mapping of {', '.join(STAGE_CONSTRAINT_LIMITS)}", limits)
+        bad = sorted(set(limits) - set(STAGE_CONSTRAINT_LIMITS))
+        if bad:
+            raise ConfigError(f"{field}.{bad[0]}", ", ".join(STAGE_CONSTRAINT_LIMITS), bad[0])
+        changes = {k: _tuples(v) for k, v in limits.items()}
+        return dataclasses.replace(self, **changes).validated(field)
+
+    def limits_vector(self) -> tuple:
+        """The 9 limits of the C struct ``PREFIX_mpc_constraints`` (and of the rows'
+        CasADi function): fence_lower (3), fence_upper (3), floor, speed_max,
+        tilt_max_deg, an absent limit as -inf (lower, floor) or +inf (upper, speed, tilt)."""
+        inf = float("inf")
+        lo = self.fence_lower if self.fence_lower is not None else (-inf,) * 3
+        hi = self.fence_upper if self.fence_upper is not None else (inf,) * 3
+        return (
+            *(float(x) for x in lo), *(float(x) for x in hi),
+            -inf if self.floor is None else float(self.floor),
+            inf if self.speed_max is None else float(self.speed_max),
+            inf if self.tilt_max_deg is None else float(self.tilt_max_deg),
+        )  # fmt: skip
+
+    def limits(self) -> dict:
+        """The limits as a mapping (None: absent), :meth:`with_limits`' form."""
+        return {k: getattr(self, k) for k in STAGE_CONSTRAINT_LIMITS}
+
+    def to_dict(self) -> dict:
+        """The fields given (absent limits left out: TOML has no None)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items() if v is not None}
+
+
 @dataclass(frozen=True)
 class QPSettings:
     """Settings of the generated QP solver (``[qp]``).
@@ -208,6 +340,7 @@ class CodegenConfig:
     params: QuadrotorParams = dataclasses.field(default_factory=QuadrotorParams)
     qp: QPSettings = dataclasses.field(default_factory=QPSettings)
     limits: Any = None  # InputLimits (default limits when None)
+    constraints: StageConstraints | None = None  # [constraints]: the linearised stage rows
 
     def __post_init__(self) -> None:
         from se23gen.controllers.mpc_config import MPCConfig
@@ -237,6 +370,14 @@ class CodegenConfig:
             object.__setattr__(self, "limits", InputLimits())
         if not isinstance(self.limits, InputLimits):
             raise ConfigError("limits", "an InputLimits", self.limits)
+        object.__setattr__(
+            self, "constraints", StageConstraints.of("constraints", self.constraints)
+        )
+        if self.constraints is not None and self.qp.solver == "condensed":
+            raise ConfigError(
+                "qp.solver", "'riccati' or 'auto' with [constraints]", self.qp.solver,
+                "the condensed box QP has no state rows",
+            )  # fmt: skip
 
     @property
     def prefix(self) -> str:
@@ -248,13 +389,16 @@ class CodegenConfig:
         return self.mpc.nx
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "name": self.name,
             "mpc": self.mpc.to_dict(),
             "params": self.params.to_dict(),
             "qp": self.qp.to_dict(),
             "limits": self.limits.to_dict(),
         }
+        if self.constraints is not None:  # absent without the table: the hashes stay
+            d["constraints"] = self.constraints.to_dict()
+        return d
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces): the template context and the hash."""
@@ -279,7 +423,7 @@ def c_prefix(name: str) -> str:
     return name.replace("-", "_")
 
 
-_SECTIONS = {"mpc", "params", "qp", "limits"}
+_SECTIONS = {"mpc", "params", "qp", "limits", "constraints"}
 
 
 def config_from_dict(data: dict, *, source: str = "config", default_name: str | None = None):
@@ -289,12 +433,16 @@ def config_from_dict(data: dict, *, source: str = "config", default_name: str | 
 
     if not isinstance(data, dict):
         raise ConfigError(
-            source, "a table with name, [mpc], [params], [qp], [limits]", type(data).__name__
+            source,
+            "a table with name, [mpc], [params], [qp], [limits], [constraints]",
+            type(data).__name__,
         )
     unknown = sorted(set(data) - _SECTIONS - {"name"})
     if unknown:
         raise ConfigError(
-            f"{source}: {unknown[0]}", "one of name, [mpc], [params], [qp], [limits]", unknown
+            f"{source}: {unknown[0]}",
+            "one of name, [mpc], [params], [qp], [limits], [constraints]",
+            unknown,
         )
     name = data.get("name", default_name)
     if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
@@ -305,7 +453,10 @@ def config_from_dict(data: dict, *, source: str = "config", default_name: str | 
         ("params", QuadrotorParams),
         ("qp", QPSettings),
         ("limits", InputLimits),
+        ("constraints", StageConstraints),
     ):
+        if sec == "constraints" and sec not in data:
+            continue  # optional: no rows
         table = data.get(sec, {})
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: [{sec}]", "a table", table)
@@ -317,7 +468,7 @@ def config_from_dict(data: dict, *, source: str = "config", default_name: str | 
             )
         args = {k: _tuples(v) for k, v in table.items()}
         try:
-            sections[sec] = cls(**args)
+            sections[sec] = cls.of(sec, args) if sec == "constraints" else cls(**args)
         except ConfigError as exc:
             raise ConfigError(f"{source}: {exc.field}", exc.allowed, exc.value) from exc
     # what the user did not write is named as missing, not as a default's error

@@ -14,7 +14,8 @@ sha256, generated from the present ``se23gen/configs/NAME.toml`` and
 codegen``"); a build that does not match the manifest (or none) is rebuilt
 automatically; the loaded library must report the manifest's config hash, and
 the memory layout of every struct mirrored here (:class:`_MPCInfo`,
-:class:`_LQRInfo`: sizeof, field count, each offsetof, as its
+:class:`_LQRInfo`, and :class:`_MPCConstraints` in a folder with ``[constraints]``:
+sizeof, field count, each offsetof, as its
 ``{prefix}_mpc_layout`` reports them) must be the ctypes copy's, else
 :class:`~se23gen.build.GeneratedCodeError` before any call.  Every symbol is
 looked up under the folder's C prefix (``manifest.json``'s ``prefix``,
@@ -50,7 +51,7 @@ from se23gen import build, codegen_config, validate
 from se23gen.build import GeneratedCodeError
 from se23gen.controllers.base import Status, StepInfo
 from se23gen.controllers.common import check_reference_mass, fallback_input
-from se23gen.controllers.registry import C_CONTROLLERS, MPC_CONFIGS
+from se23gen.controllers.registry import C_CONTROLLERS, MPC_CONFIGS, MPC_VARIANTS
 from se23gen.exceptions import ConfigError, Se23genError
 from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
@@ -102,8 +103,21 @@ class _LQRInfo(ctypes.Structure):
     ]
 
 
-#: The structs mirrored here, by the ``which`` of ``{prefix}_mpc_layout(which, field)``.
-MIRRORED_STRUCTS = {0: _MPCInfo, 1: _LQRInfo}
+class _MPCConstraints(ctypes.Structure):
+    """``PREFIX_mpc_constraints``: the limits of the linearised stage constraints."""
+
+    _fields_ = [
+        ("fence_lower", ctypes.c_double * 3),
+        ("fence_upper", ctypes.c_double * 3),
+        ("floor", ctypes.c_double),
+        ("speed_max", ctypes.c_double),
+        ("tilt_max_deg", ctypes.c_double),
+    ]
+
+
+#: The structs mirrored here, by the ``which`` of ``{prefix}_mpc_layout(which, field)``
+#: (2 only in a folder with ``[constraints]``).
+MIRRORED_STRUCTS = {0: _MPCInfo, 1: _LQRInfo, 2: _MPCConstraints}
 
 
 class GeneratedLibrary:
@@ -137,8 +151,9 @@ class GeneratedLibrary:
         return fn
 
 
-def check_layout(lib: GeneratedLibrary) -> None:
-    """GeneratedCodeError unless every mirrored struct has the C layout (sizeof, offsets)."""
+def check_layout(lib: GeneratedLibrary, constraints: bool = False) -> None:
+    """GeneratedCodeError unless every mirrored struct has the C layout (sizeof, offsets);
+    ``constraints``: the folder has ``[constraints]`` (its limits struct is checked too)."""
     try:
         layout = lib.mpc_layout
     except GeneratedCodeError as exc:
@@ -147,6 +162,8 @@ def check_layout(lib: GeneratedLibrary) -> None:
             "run `make codegen`"
         ) from exc
     for which, struct in MIRRORED_STRUCTS.items():
+        if which == 2 and not constraints:
+            continue
         fields = struct._fields_
         want = [ctypes.sizeof(struct), len(fields)]
         want += [getattr(struct, f).offset for f, _ in fields]
@@ -223,8 +240,9 @@ def load_library(name: str | None = "mpc", *, directory=None, check_fresh: bool 
             f"{lib_path}: cannot be loaded ({exc}): run `se23gen build {d}`"
         ) from exc
     lib = GeneratedLibrary(cdll, build.prefix_of(manifest), lib_path)
-    _declare(lib, manifest.get("qp_solver", "condensed"))
-    check_layout(lib)
+    constraints = manifest["config"].get("constraints") is not None
+    _declare(lib, manifest.get("qp_solver", "condensed"), constraints)
+    check_layout(lib, constraints)
     got = lib.mpc_config_sha256().decode()
     if got != manifest["config_sha256"]:
         raise GeneratedCodeError(
@@ -236,10 +254,13 @@ def load_library(name: str | None = "mpc", *, directory=None, check_fresh: bool 
     return lib, manifest
 
 
-def _declare(lib: GeneratedLibrary, qp_solver: str = "condensed") -> None:
+def _declare(
+    lib: GeneratedLibrary, qp_solver: str = "condensed", constraints: bool = False
+) -> None:
     """argtypes / restype of the library's API: PREFIX_mpc_*, PREFIX_lqr_*, the QP solver's
     (PREFIX_qp_* of a "condensed" folder, PREFIX_ocp_* of a "riccati" one), the
-    CasADi-generated model functions and the timer hook (not CasADi's meta functions)."""
+    CasADi-generated model functions and the timer hook (not CasADi's meta functions);
+    ``constraints``: the stage constraints' setter, getter and CasADi function too."""
     P = _REAL_P
     PP = ctypes.POINTER(_REAL_P)
     vp = ctypes.c_void_p
@@ -271,6 +292,12 @@ def _declare(lib: GeneratedLibrary, qp_solver: str = "condensed") -> None:
         "model_casadi_real_size": (ci, []),
         "mpc_layout": (ci, [ci, ci]),
     }
+    if constraints:
+        cp = ctypes.POINTER(_MPCConstraints)
+        sigs["mpc_set_constraints"] = (ci, [vp, cp])
+        sigs["mpc_get_constraints"] = (ci, [vp, cp])
+        sigs["mpc_get_rows"] = (ci, [vp, P, P, P])
+        sigs["stage_constraints"] = casadi_fn
     if qp_solver == "riccati":  # the stage-wise OCP solver (se23_ocp.h)
         sigs["ocp_init"] = (None, [vp])
         sigs["ocp_shift"] = (None, [vp])
@@ -410,7 +437,11 @@ class CMPC(_CWorkspace):
 
     Attributes: ``name``, ``n_stages``, ``window_step``, ``N``, ``nx``,
     ``config`` (the manifest's canonical config), ``saturated`` (last step),
-    ``freeze_integral`` (settable), ``xi_int``.
+    ``freeze_integral`` (settable), ``xi_int``; with ``[constraints]``,
+    ``constraints`` (the :class:`~se23gen.codegen_config.StageConstraints` in force) and
+    :meth:`set_constraints`; ``accepts_constraints`` (the simulator hands a run's
+    geofence and tilt limit over; ``accepts_constraints=False`` does not, as for
+    ``mpc-preview-free``).
     """
 
     _prefix = "mpc"
@@ -422,15 +453,25 @@ class CMPC(_CWorkspace):
         directory=None,
         params: QuadrotorParams | None = None,
         dt: float | None = None,
+        label: str | None = None,
+        accepts_constraints: bool = True,
     ) -> None:
         self._ws = None
         self._lib, self.manifest = load_library(name, directory=directory)
         cfg = self.manifest["config"]
         self.config = cfg
-        self.name = cfg["name"] if directory is not None else name
+        self.name = label or (cfg["name"] if directory is not None else name)
+        #: the limits in force (None: the folder has no [constraints])
+        self.constraints = codegen_config.StageConstraints.of(
+            f"CMPC({self.name!r}).constraints", cfg.get("constraints")
+        )
+        self.accepts_constraints = self.constraints is not None and validate.boolean(
+            f"CMPC({self.name!r}).accepts_constraints", accepts_constraints
+        )
         mc = cfg["mpc"]
         self.N = int(mc["horizon"])
-        self.nx = 12 if mc["integral"] else 9
+        # the model's error state: xi, xi_int with the integral, xi_w with the rate lag
+        self.nx = (12 if mc["integral"] else 9) + (3 if mc.get("rate_lag") else 0)
         self.nv = 4 * self.N
         self.n_stages = self.N + 1
         self.window_step = float(mc["step"])
@@ -469,6 +510,51 @@ class CMPC(_CWorkspace):
         self._dt_step = self.dt
         self._frozen = False
         self.saturated = False
+
+    # -- stage constraints -------------------------------------------------------------
+
+    def set_constraints(self, limits) -> None:
+        """New limits of the linearised stage constraints (``PREFIX_mpc_set_constraints``):
+        a mapping of some of :data:`~se23gen.codegen_config.STAGE_CONSTRAINT_LIMITS` (an
+        absent name keeps its value, None removes that limit) or a
+        :class:`se23gen.sim.Constraints`; checked by the config's rule first
+        (ConfigError naming the field, limits unchanged), then by the C's."""
+        field = f"CMPC({self.name!r}).set_constraints"
+        if self.constraints is None:
+            raise ConfigError(field, "a folder generated with [constraints]", None)
+        if hasattr(limits, "stage_limits"):
+            limits = limits.stage_limits()
+        new = self.constraints.with_limits(limits, field)
+        v = new.limits_vector()
+        c = _MPCConstraints((*v[0:3],), (*v[3:6],), v[6], v[7], v[8])
+        st = self._lib.mpc_set_constraints(self._open(), ctypes.byref(c))
+        if st != 0:
+            raise Se23genError(f"{self._lib.symbol('mpc_set_constraints')} refused {v} ({st})")
+        self.constraints = new
+
+    def get_constraints(self) -> tuple:
+        """The 9 limits the C workspace holds (``PREFIX_mpc_get_constraints``, the order of
+        :meth:`~se23gen.codegen_config.StageConstraints.limits_vector`)."""
+        if self.constraints is None:
+            raise ConfigError(f"CMPC({self.name!r}).get_constraints", "[constraints]", None)
+        c = _MPCConstraints()
+        self._lib.mpc_get_constraints(self._open(), ctypes.byref(c))
+        return (*c.fence_lower, *c.fence_upper, c.floor, c.speed_max, c.tilt_max_deg)
+
+    def last_rows(self) -> dict | None:
+        """The last step's general rows (``PREFIX_mpc_get_rows``): C (N + 1, nc, nx), lc,
+        uc (N + 1, nc), stage N's the terminal ones; None before a step."""
+        if self.constraints is None:
+            raise ConfigError(f"CMPC({self.name!r}).last_rows", "[constraints]", None)
+        from se23gen.controllers.stage_constraints import NCONS
+
+        nc = len(self.config["qp"].get("state_bounds", ())) + NCONS
+        C, pC = _buffer(self.N + 1, nc, self.nx)
+        lc, plc = _buffer(self.N + 1, nc)
+        uc, puc = _buffer(self.N + 1, nc)
+        if self._lib.mpc_get_rows(self._open(), pC, plc, puc) != 0:
+            return None
+        return {"C": C, "lc": lc, "uc": uc}
 
     # -- steps -----------------------------------------------------------------------
 
@@ -715,7 +801,8 @@ def make_c_controller(
     *,
     directory=None,
 ):
-    """The C backend of a named controller ("mpc", "mpc-paper", "mpc-preview", "lqr").
+    """The C backend of a named controller ("mpc", "mpc-paper", "mpc-preview",
+    "mpc-preview-free", "lqr").
 
     "mpc" / "mpc-paper" / "mpc-preview" load ``generated/NAME/`` (or ``directory``: any
     generated folder, e.g. another vehicle's); their baked params and step
@@ -730,6 +817,9 @@ def make_c_controller(
         check_reference_mass(f"make_c_controller({name!r}).ref", ref, params)
     if name in MPC_CONFIGS:
         return CMPC(name, params=params, dt=dt, directory=directory)
+    if name in MPC_VARIANTS:  # the same folder, not handed the run's constraints
+        return CMPC(MPC_VARIANTS[name], params=params, dt=dt, directory=directory, label=name,
+                    accepts_constraints=False)  # fmt: skip
     if name == "lqr":
         from se23gen.controllers.lqr import TVLQR
 

@@ -10,7 +10,11 @@
 * ``mpc-paper`` -- the same MPC with the paper's weights
   (:func:`~se23gen.controllers.mpc.paper_config`);
 * ``mpc-preview`` -- ``mpc`` on a 1.08 s non-uniform prediction grid
-  (:func:`~se23gen.controllers.mpc_config.preview_config`);
+  (:func:`~se23gen.controllers.mpc_config.preview_config`) on the stage-wise solver,
+  with linearised stage constraints (:func:`~se23gen.controllers.mpc_config.preview_constraints`:
+  the simulator hands it a run's geofence and tilt limit);
+* ``mpc-preview-free`` -- the same controller, not handed the run's constraints (its
+  rows keep no limits: the unconstrained preview MPC, for comparison);
 * ``pid`` -- :class:`~se23gen.controllers.piv.PIVController`, the cascaded PIV
   modelled on the QDrone default.
 
@@ -44,6 +48,7 @@ from se23gen.controllers.mpc_config import (
     default_config,
     paper_config,
     preview_config,
+    preview_constraints,
 )
 from se23gen.controllers.piv import PIVController, PIVGains
 from se23gen.controllers.registry import C_CONTROLLERS, CONTROLLERS
@@ -68,16 +73,20 @@ __all__ = [
     "make_controller",
     "paper_config",
     "preview_config",
+    "preview_constraints",
 ]
 
 
 _MPC_FIELDS = {f.name for f in dataclasses.fields(MPCConfig)}
 
 
-def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MPC:
+def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict, **preset) -> SE23MPC:
     config = options.pop("config", None)
     limits = options.pop("limits", None)
-    solver = options.pop("solver", "clarabel")
+    solver = options.pop("solver", preset.pop("solver", "clarabel"))
+    for key in ("constraints", "accepts_constraints"):
+        if key in options:
+            preset[key] = options.pop(key)
     if config is None:
         overrides = {k: options.pop(k) for k in list(options) if k in _MPC_FIELDS}
         overrides.setdefault("step", dt)  # h = dt unless told otherwise
@@ -85,16 +94,18 @@ def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict) -> SE23MP
     if options:
         raise ConfigError(
             f"make_controller({name!r}).options",
-            f"config=, solver= or MPCConfig fields ({', '.join(sorted(_MPC_FIELDS))})",
+            f"config=, solver=, constraints=, accepts_constraints= or MPCConfig fields "
+            f"({', '.join(sorted(_MPC_FIELDS))})",
             sorted(options),
         )
-    return SE23MPC(config, params, dt, name=name, limits=limits, solver=solver)
+    return SE23MPC(config, params, dt, name=name, limits=limits, solver=solver, **preset)
 
 
 def make_controller(
     name: str, ref, params, dt: float = 0.002, duration: float | None = None, **options
 ) -> Controller:
-    """A controller by name ("lqr", "lqr-dare", "mpc", "mpc-paper", "mpc-preview", "pid").
+    """A controller by name (:data:`CONTROLLERS`: "lqr", "lqr-dare", "mpc", "mpc-paper",
+    "mpc-preview", "mpc-preview-free", "pid").
 
     ``ref`` is the reference trajectory (used by "lqr" for its gain table; the
     others read the reference only through the window passed to ``step``);
@@ -128,6 +139,8 @@ def make_controller(
         return _mpc(default_config(), name, params, dt, options)
     if name == "mpc-paper":
         return _mpc(paper_config(), name, params, dt, options)
-    if name == "mpc-preview":
-        return _mpc(preview_config(), name, params, dt, options)
+    if name in ("mpc-preview", "mpc-preview-free"):  # the packaged config's solver and rows
+        return _mpc(preview_config(), name, params, dt, options, solver="riccati",
+                    constraints=preview_constraints(),
+                    accepts_constraints=name == "mpc-preview")  # fmt: skip
     raise ConfigError("controller", " | ".join(f'"{c}"' for c in CONTROLLERS), name)

@@ -43,6 +43,7 @@ from functools import lru_cache
 import numpy as np
 
 from se23gen import error, validate
+from se23gen.controllers import stage_constraints
 from se23gen.controllers.base import RESET_AFTER_FAILS, InputLimits, Status, StepInfo
 from se23gen.controllers.common import (
     check_step,
@@ -275,28 +276,51 @@ def _state_bounds(rows, config: MPCConfig, solver: str) -> tuple:
     return rows
 
 
-def _state_rows(rows, N: int, nx: int) -> dict:
-    """The OCP rows of state bounds (the generated step's, se23_mpc_ocp_constants): row j
-    of stage k is xi_k[index_j], imposed at stages 1 .. N (stage 0 is measured)."""
-    if not rows:
+def _constraints(constraints, solver: str):
+    """The validated :class:`~se23gen.codegen_config.StageConstraints` of an SE23MPC."""
+    from se23gen.codegen_config import StageConstraints
+
+    cons = StageConstraints.of("SE23MPC.constraints", constraints)
+    if cons is not None and solver != "riccati":
+        raise ConfigError("SE23MPC.constraints", "None unless solver = 'riccati'", constraints)
+    return cons
+
+
+def _state_rows(rows, N: int, nx: int, constraints=None, window=None) -> dict:
+    """The OCP rows of a step (the generated step's, se23_mpc_ocp_constants / _ocp_data),
+    imposed at stages 1 .. N (stage 0 is measured; its rows are free): first the state
+    bounds (row j of stage k is xi_k[index_j]), then with ``constraints`` (a
+    :class:`~se23gen.codegen_config.StageConstraints`) its linearised rows at the
+    window's stage k reference (:func:`~se23gen.controllers.stage_constraints.window_rows`)
+    on the first 9 components of xi_k."""
+    nb = len(rows)
+    nl = 0 if constraints is None else stage_constraints.NCONS
+    nc = nb + nl
+    if nc == 0:
         return {}
-    nc = len(rows)
-    C = np.zeros((N, nc, nx))
-    CN = np.zeros((nc, nx))
+    C = np.zeros((N + 1, nc, nx))  # stage N: the terminal rows
+    lo = np.empty((N + 1, nc))
+    hi = np.empty((N + 1, nc))
+    soft = np.empty(nc, dtype=bool)
+    z = np.empty(nc)
+    Z = np.empty(nc)
     for j, r in enumerate(rows):
         C[:, j, r.index] = 1.0
-        CN[j, r.index] = 1.0
-    lo = np.array([-np.inf if r.lower is None else r.lower for r in rows])
-    hi = np.array([np.inf if r.upper is None else r.upper for r in rows])
-    soft = np.array([r.soft for r in rows])
-    z = np.where(soft, [r.l1 for r in rows], 0.0)
-    Z = np.where(soft, [r.l2 for r in rows], 1.0)
-    lc, uc = np.tile(lo, (N, 1)), np.tile(hi, (N, 1))
-    lc[0], uc[0] = -np.inf, np.inf
+        lo[:, j] = -np.inf if r.lower is None else r.lower
+        hi[:, j] = np.inf if r.upper is None else r.upper
+        soft[j], z[j], Z[j] = r.soft, r.l1, r.l2
+    if nl:
+        Ck, lk, hk = stage_constraints.window_rows(window[1 : N + 1], constraints.limits_vector())
+        C[1:, nb:, :9] = Ck
+        lo[1:, nb:], hi[1:, nb:] = lk, hk
+        soft[nb:], z[nb:], Z[nb:] = constraints.soft, constraints.l1, constraints.l2
+    z = np.where(soft, z, 0.0)
+    Z = np.where(soft, Z, 1.0)
+    lo[0], hi[0] = -np.inf, np.inf
     return {
-        "C": C, "D": np.zeros((N, nc, 4)), "lc": lc, "uc": uc, "soft": np.tile(soft, (N, 1)),
-        "z": np.tile(z, (N, 1)), "Z": np.tile(Z, (N, 1)),
-        "CN": CN, "lcN": lo, "ucN": hi, "softN": soft, "zN": z, "ZN": Z,
+        "C": C[:N], "D": np.zeros((N, nc, 4)), "lc": lo[:N], "uc": hi[:N],
+        "soft": np.tile(soft, (N, 1)), "z": np.tile(z, (N, 1)), "Z": np.tile(Z, (N, 1)),
+        "CN": C[N], "lcN": lo[N], "ucN": hi[N], "softN": soft, "zN": z, "ZN": Z,
     }  # fmt: skip
 
 
@@ -349,7 +373,13 @@ class SE23MPC:
     step's, its ``last_result`` is a :class:`BoxQPResult` with ``status`` "ocp:K").
     ``state_bounds`` ("riccati" only): :class:`~se23gen.codegen_config.StateBound`
     rows (or their tables) on the predicted error xi_1 .. xi_N, the generated
-    step's ``[[qp.state_bounds]]``.
+    step's ``[[qp.state_bounds]]``.  ``constraints`` ("riccati" only): a
+    :class:`~se23gen.codegen_config.StageConstraints` (or its table), the generated
+    step's ``[constraints]``: tilt, speed, floor and geofence linearised along the
+    window (:mod:`se23gen.controllers.stage_constraints`); its limits change at run
+    time by :meth:`set_constraints` (kept across :meth:`reset`).
+    ``accepts_constraints`` says whether the simulator hands a run's geofence and
+    tilt limit over (:func:`se23gen.sim.simulate`).
 
     Attributes after a step: ``saturated`` (a bound on du_0 is active, i.e.
     the applied input sits at a vehicle limit), ``last_qp`` (H, g, lb, ub, xi0,
@@ -366,12 +396,18 @@ class SE23MPC:
         limits: InputLimits | None = None,
         solver: str = "clarabel",
         state_bounds=(),
+        constraints=None,
+        accepts_constraints: bool = True,
     ) -> None:
         self.config = default_config() if config is None else config
         self.solver = validate.one_of("SE23MPC.solver", solver, QP_SOLVERS)
         if not isinstance(self.config, MPCConfig):
             raise ConfigError("SE23MPC.config", "an MPCConfig", config)
         self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
+        self.constraints = _constraints(constraints, self.solver)
+        self.accepts_constraints = self.constraints is not None and validate.boolean(
+            "SE23MPC.accepts_constraints", accepts_constraints
+        )
         self.params = QuadrotorParams() if params is None else params
         if not isinstance(self.params, QuadrotorParams):
             raise ConfigError("SE23MPC.params", "a QuadrotorParams", params)
@@ -441,6 +477,20 @@ class SE23MPC:
             self._terminal_key = key
         return self._terminal_P
 
+    def set_constraints(self, limits) -> None:
+        """New limits of the linearised rows: a mapping of some of
+        :data:`~se23gen.codegen_config.STAGE_CONSTRAINT_LIMITS` (absent names keep their
+        value, None removes a limit) or a :class:`se23gen.sim.Constraints` (its fence,
+        floor and tilt limit); validated, ConfigError naming the field (limits unchanged).
+        """
+        if self.constraints is None:
+            raise ConfigError(
+                "SE23MPC.set_constraints", "a controller made with constraints=", None
+            )
+        if hasattr(limits, "stage_limits"):
+            limits = limits.stage_limits()
+        self.constraints = self.constraints.with_limits(limits, "SE23MPC.set_constraints")
+
     def _fallback(self, t, stage, dR) -> np.ndarray:
         du = np.zeros(4)
         if self._prev_U is not None and self._prev_t is not None:
@@ -505,7 +555,7 @@ class SE23MPC:
         self.last_qp = {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0, "dR": dR}
         c = self.config
         if self.solver == "riccati":
-            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub)
+            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub, W)
         else:
             res = solve_box_qp(
                 H, g, lb, ub, tight=c.tight, polish=c.polish, tol=c.tol, max_iter=c.max_iter
@@ -532,7 +582,7 @@ class SE23MPC:
             self._failed()  # a failed step never advances the integral
         return u, StepInfo(status, time.perf_counter() - t_start, res.iterations)
 
-    def _solve_stagewise(self, As, Bs, P, x0, lb, ub) -> tuple[BoxQPResult, Status]:
+    def _solve_stagewise(self, As, Bs, P, x0, lb, ub, W) -> tuple[BoxQPResult, Status]:
         """The same QP in its stage-wise form (x_{k+1} = A_k x_k + B_k du_k, stage costs
         2 Q (k >= 1), 2 R, terminal 2 P: the condensed H, g are its Hessian and
         gradient), solved by the OCP twin, warm-started from the shifted working set."""
@@ -547,7 +597,7 @@ class SE23MPC:
             R=2.0 * self.R if self._cost_scale is None else 2.0 * sc[:, None, None] * self.R,
             P=2.0 * (self.Q if P is None else P),
             lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
-            **_state_rows(self.state_bounds, N, self.nx),
+            **_state_rows(self.state_bounds, N, self.nx, self.constraints, W),
         )  # fmt: skip
         ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, 0)
         r = ocp_qp.solve(qp, ws)

@@ -34,6 +34,7 @@ __all__ = [
     "check_rate_lag_steps",
     "paper_config",
     "preview_config",
+    "preview_constraints",
 ]
 
 
@@ -257,6 +258,16 @@ def preview_config() -> MPCConfig:
     Solved by the stage-wise Riccati solver (a grid has no condensed form here).
     """
     return default_config().replace(horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS)
+
+
+def preview_constraints():
+    """The ``mpc-preview`` config's ``[constraints]``: soft linearised stage rows with no
+    limits of their own (the simulator sets a run's geofence, floor and tilt limit at
+    run time, ``set_constraints``) and the default penalty weights
+    (:class:`~se23gen.codegen_config.StageConstraints`)."""
+    from se23gen.codegen_config import StageConstraints
+
+    return StageConstraints(soft=True)
 
 
 def check_rate_lag_steps(config: MPCConfig, params, field: str) -> None:

@@ -7,9 +7,12 @@ companion read their choices from here.
 """
 
 #: Controller names accepted by ``make_controller`` (the CLI's spelling).
-CONTROLLERS = ("lqr", "lqr-dare", "mpc", "mpc-paper", "mpc-preview", "pid")
+CONTROLLERS = ("lqr", "lqr-dare", "mpc", "mpc-paper", "mpc-preview", "mpc-preview-free", "pid")
 #: Controllers with a generated-C backend; the others (the PIV baseline, the
 #: constant-gain LQR) run in Python under ``--backend c`` and say so in their metrics.
 #: The MPCs, one packaged config each (``se23gen/configs/NAME.toml``, ``generated/NAME/``).
 MPC_CONFIGS = ("mpc", "mpc-paper", "mpc-preview")
-C_CONTROLLERS = ("lqr", *MPC_CONFIGS)
+#: Variants of a packaged MPC: the same generated folder, flown differently
+#: (``mpc-preview-free``: the run's constraints are not handed to it).
+MPC_VARIANTS = {"mpc-preview-free": "mpc-preview"}
+C_CONTROLLERS = ("lqr", *MPC_CONFIGS, *MPC_VARIANTS)

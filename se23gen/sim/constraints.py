@@ -1,7 +1,8 @@
 """State constraints of a run (geofence, tilt limit) and how far a flight breaks them.
 
-One home for the numbers the simulator's metrics, the MPC (soft state constraints, to
-come) and the bridge (``--fence``, ``--tilt-max``) read:
+One home for the numbers the simulator's metrics, the MPC (its linearised stage
+constraints, :meth:`Constraints.stage_limits`) and the bridge (``--fence``,
+``--tilt-max``) read:
 
 * :class:`ConstraintSpec` is what a scenario says (``Scenario.constraints``): margins,
   independent of the trajectory;
@@ -136,6 +137,17 @@ class Constraints:
     def contains(self, p: Any) -> np.ndarray:
         """Per position (n, 3): inside the box (boundary included)."""
         return self.fence_excess(p) == 0.0
+
+    def stage_limits(self) -> dict:
+        """The limits an MPC with linearised stage constraints takes
+        (``set_constraints``, :data:`se23gen.codegen_config.STAGE_CONSTRAINT_LIMITS`):
+        the fence box, the floor (its bottom face) and the tilt limit; no speed limit."""
+        return {
+            "fence_lower": self.fence_min,
+            "fence_upper": self.fence_max,
+            "floor": self.floor_m,
+            "tilt_max_deg": self.tilt_max_deg,
+        }
 
     def to_dict(self) -> dict:
         return {

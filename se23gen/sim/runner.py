@@ -48,7 +48,12 @@ limit are derived from the reference flown and the tracked duration
 metrics then add the violations of the tracking rows
 (:func:`se23gen.sim.constraints.violations`, keys ``VIOLATION_FIELDS``) and the
 constraints themselves.  Without constraints the metrics are exactly
-``METRIC_FIELDS``.
+``METRIC_FIELDS``.  The run's constraints go to the controller under test when it
+takes them (the protocol: ``controller.accepts_constraints`` true and
+``controller.set_constraints(limits)``, given :meth:`Constraints.stage_limits`:
+the fence box, the floor = its bottom and the tilt limit), before the run starts, so
+an MPC with linearised stage constraints flies inside them; the bridge's geofence
+and tilt limit stay the last line of defence.
 """
 
 from __future__ import annotations
@@ -497,6 +502,8 @@ def simulate(
         raise ConfigError(
             "simulate.constraints", "None or a se23gen.sim.Constraints", type(constraints).__name__
         )
+    if constraints is not None and getattr(controller, "accepts_constraints", False):
+        controller.set_constraints(constraints.stage_limits())
     n_total = n_hover + n_track
     phases = _Phases(controller, ref, scenario, hover_controller, n_hover)
     vehicle = Vehicle(
