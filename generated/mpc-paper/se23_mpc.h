@@ -181,7 +181,9 @@ int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_rea
 /* The last step's QP (any output may be NULL) in its condensed form: H (NV x NV), g,
  * lb, ub (NV), xi0 (NX).  SE23_INVALID_INPUT before the first solved step. */
 int se23_mpc_get_qp(se23_mpc_workspace* ws, se23_real* H, se23_real* g, se23_real* lb,
-                    se23_real* ub, se23_real* xi0);/* The integral state xi_int (3). */
+                    se23_real* ub, se23_real* xi0);
+
+/* The integral state xi_int (3). */
 int se23_mpc_get_integral(const se23_mpc_workspace* ws, se23_real* xi_int);
 
 /* The structured condensing alone (tests, benchmarks): H (NV x NV) and g (NV)

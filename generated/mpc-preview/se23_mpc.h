@@ -217,6 +217,7 @@ int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_rea
  * (so both are given or both NULL); the state bounds are not in them. */
 int se23_mpc_get_qp(se23_mpc_workspace* ws, se23_real* H, se23_real* g, se23_real* lb,
                     se23_real* ub, se23_real* xi0);
+
 /* The last step's general rows of the stage-wise QP (any output may be NULL): C
  * ((N + 1) NC x NX), lc, uc ((N + 1) NC), stage k's NC = SE23_MPC_NROWS + SE23_MPC_NCONS
  * rows at k NC (the state bounds, then the linearised stage constraints; stage 0's free).

@@ -185,7 +185,9 @@ int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_rea
  * H and g are condensed on demand from the step's model in the workspace's scratch
  * (so both are given or both NULL); the state bounds are not in them. */
 int se23_mpc_get_qp(se23_mpc_workspace* ws, se23_real* H, se23_real* g, se23_real* lb,
-                    se23_real* ub, se23_real* xi0);/* The integral state xi_int (3). */
+                    se23_real* ub, se23_real* xi0);
+
+/* The integral state xi_int (3). */
 int se23_mpc_get_integral(const se23_mpc_workspace* ws, se23_real* xi_int);
 
 /* The structured condensing alone (tests, benchmarks): H (NV x NV) and g (NV)
