@@ -116,8 +116,14 @@ class _MPCConstraints(ctypes.Structure):
 
 
 #: The structs mirrored here, by the ``which`` of ``{prefix}_mpc_layout(which, field)``
-#: (2 only in a folder with ``[constraints]``).
+#: (2 only in a folder with ``[constraints]``: :func:`mirrored_structs`).
 MIRRORED_STRUCTS = {0: _MPCInfo, 1: _LQRInfo, 2: _MPCConstraints}
+
+
+def mirrored_structs(constraints: bool) -> dict:
+    """The structs a folder's ``{prefix}_mpc_layout`` reports: every one of
+    :data:`MIRRORED_STRUCTS`, the stage constraints' only with ``[constraints]``."""
+    return {w: s for w, s in MIRRORED_STRUCTS.items() if constraints or w != 2}
 
 
 class GeneratedLibrary:
@@ -161,9 +167,7 @@ def check_layout(lib: GeneratedLibrary, constraints: bool = False) -> None:
             f"{lib.path}: reports no struct layout ({lib.symbol('mpc_layout')} missing): "
             "run `make codegen`"
         ) from exc
-    for which, struct in MIRRORED_STRUCTS.items():
-        if which == 2 and not constraints:
-            continue
+    for which, struct in mirrored_structs(constraints).items():
         fields = struct._fields_
         want = [ctypes.sizeof(struct), len(fields)]
         want += [getattr(struct, f).offset for f, _ in fields]

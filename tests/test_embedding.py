@@ -245,9 +245,10 @@ def test_a_cpp_caller_links_the_c_of_both_configs(tmp_path):
 
 @pytest.mark.parametrize("name", PACKAGED)
 def test_the_c_reports_the_layout_of_every_mirrored_struct(name):
-    lib, _ = runtime.load_library(name)
+    lib, manifest = runtime.load_library(name)
     assert lib.prefix == name.replace("-", "_")
-    for which, struct in runtime.MIRRORED_STRUCTS.items():
+    structs = runtime.mirrored_structs("constraints" in manifest["config"])
+    for which, struct in structs.items():
         fields = struct._fields_
         assert lib.mpc_layout(which, -1) == ctypes.sizeof(struct)
         assert lib.mpc_layout(which, -2) == len(fields)
@@ -255,7 +256,7 @@ def test_the_c_reports_the_layout_of_every_mirrored_struct(name):
             assert lib.mpc_layout(which, k) == getattr(struct, field).offset, (struct, field)
         assert lib.mpc_layout(which, len(fields)) == -1
         assert lib.mpc_layout(which, -3) == -1
-    assert lib.mpc_layout(len(runtime.MIRRORED_STRUCTS), -1) == -1
+    assert lib.mpc_layout(len(structs), -1) == -1
 
 
 def test_a_library_whose_layout_differs_from_the_mirror_is_refused(monkeypatch):
