@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 import pytest
+from test_mpc_riccati import SPAN, _perturbed
 
 from se23gen import codegen, reference, runtime
 from se23gen.codegen_config import (
@@ -31,7 +32,6 @@ from se23gen.sim.constraints import Constraints
 from se23gen.sim.runner import WindowSampler
 
 PARAMS = QuadrotorParams()
-SPAN = np.array([PARAMS.thrust_max - PARAMS.thrust_min, *(2 * np.array(PARAMS.rate_max))])
 E3 = np.array([0.0, 0.0, 1.0])
 REFS = ("circle-fast", "lemniscate-fast", "helix")
 
@@ -257,15 +257,6 @@ def _twin(cfg, **kw):
                    state_bounds=cfg.qp.state_bounds, constraints=cfg.constraints, **kw)  # fmt: skip
 
 
-def _state(rng, stage, scale):
-    x = np.zeros(18)
-    x[0:3] = stage[0:3] + rng.normal(0, scale, 3)
-    x[3:6] = stage[3:6] + rng.normal(0, 2 * scale, 3)
-    x[6:15] = (stage[6:15].reshape(3, 3) @ so3_exp(rng.normal(0, scale, 3))).reshape(9)
-    x[15:18] = stage[16:19]
-    return x
-
-
 def _limits(rng, x):
     """Random limits near the state: each present or absent (None), the box around p."""
     lim = dict.fromkeys(STAGE_CONSTRAINT_LIMITS)
@@ -294,7 +285,7 @@ def test_the_c_rows_are_the_twins(folders, key):
         ref = reference.named(REFS[trial % 3], PARAMS, 20.0)
         t = float(rng.uniform(0, 10))
         W = WindowSampler.of(ref, c)(t)
-        x = _state(rng, W[0], 0.1)
+        x = _perturbed(rng, W[0], 0.1)
         lim = _limits(rng, x)
         c.set_constraints(lim)
         py.set_constraints(lim)
@@ -326,7 +317,7 @@ def test_the_c_step_equals_the_twin_with_active_rows(folders, key):
         ref = reference.named(REFS[trial % 2], PARAMS, 20.0)
         sc, sp = WindowSampler.of(ref, c), WindowSampler.of(ref, py)
         t = float(rng.uniform(0, 10))
-        x = _state(rng, sc(t)[0], 0.1)
+        x = _perturbed(rng, sc(t)[0], 0.1)
         lim = _limits(rng, x)
         c.set_constraints(lim)
         py.set_constraints(lim)
@@ -351,7 +342,7 @@ def test_hard_rows_that_cannot_be_met_are_infeasible_soft_rows_absorb(folders):
     for key, want in (("hard", Status.INFEASIBLE), ("uniform", Status.OK)):
         c, _ = folders[key]
         W = WindowSampler.of(ref, c)(1.0)
-        x = _state(np.random.default_rng(4), W[0], 0.0)
+        x = _perturbed(np.random.default_rng(4), W[0], 0.0)
         c.reset()
         c.set_constraints({"fence_lower": (-10, -10, -10), "fence_upper": tuple(x[0:3] - 1.0)})
         u, info = c.step(1.0, x, W)
