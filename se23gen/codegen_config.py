@@ -144,6 +144,12 @@ STAGE_CONSTRAINT_LIMITS = ("fence_lower", "fence_upper", "floor", "speed_max", "
 STAGE_POSITION_MAX = 1e6  # m, |fence corner|, |floor|
 STAGE_SPEED_RANGE = (0.01, 1e3)  # m/s: above the speed row's smoothing eps (1e-3 m/s)
 STAGE_WEIGHT_MAX = 1e12
+#: The default penalty weights of the stage rows.  l1 by measurement (README "Stage
+#: constraints": the C step on ``aggressive``, l1 = 1e1 .. 1e6): from 1e4 on the scenario's
+#: limits fly identical runs (the penalty is exact), with unreachable ones 1e4 still left
+#: the fence by 6 mm where 1e5 and 1e6 did not, and no value diverged.
+DEFAULT_STAGE_L1 = 1e5
+DEFAULT_STAGE_L2 = 1e2
 
 
 @dataclass(frozen=True)
@@ -178,8 +184,8 @@ class StageConstraints:
     fence_lower: tuple | None = None
     fence_upper: tuple | None = None
     soft: bool = True
-    l1: float = 1e5
-    l2: float = 1e2
+    l1: float = DEFAULT_STAGE_L1
+    l2: float = DEFAULT_STAGE_L2
 
     def validated(self, field: str = "constraints") -> StageConstraints:
         """A copy with every field checked (ConfigError naming ``field.NAME`` and its range)."""
