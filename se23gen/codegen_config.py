@@ -239,7 +239,10 @@ class StageConstraints:
     def with_limits(self, limits, field: str = "set_constraints") -> StageConstraints:
         """A validated copy with the limits of ``limits`` (a mapping of some of
         :data:`STAGE_CONSTRAINT_LIMITS`; a name absent keeps this one's value, None
-        removes that limit) -- the run-time setters' rule."""
+        removes that limit; or a :class:`se23gen.sim.Constraints`, whose
+        ``stage_limits()`` are its fence, floor and tilt limit) -- the run-time setters' rule."""
+        if hasattr(limits, "stage_limits"):
+            limits = limits.stage_limits()
         if not isinstance(limits, dict):
             raise ConfigError(field, f"a mapping of {', '.join(STAGE_CONSTRAINT_LIMITS)}", limits)
         bad = sorted(set(limits) - set(STAGE_CONSTRAINT_LIMITS))

@@ -526,8 +526,6 @@ class CMPC(_CWorkspace):
         field = f"CMPC({self.name!r}).set_constraints"
         if self.constraints is None:
             raise ConfigError(field, "a folder generated with [constraints]", None)
-        if hasattr(limits, "stage_limits"):
-            limits = limits.stage_limits()
         new = self.constraints.with_limits(limits, field)
         v = new.limits_vector()
         c = _MPCConstraints((*v[0:3],), (*v[3:6],), v[6], v[7], v[8])

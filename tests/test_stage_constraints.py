@@ -378,6 +378,10 @@ def test_set_constraints_validates_and_leaves_the_limits_on_refusal(folders):
             assert ctl.constraints == before
     want = StageConstraints(**good).validated().limits_vector()
     assert c.get_constraints() == want
+    # a run's Constraints: its fence, floor = the fence's bottom, tilt; the speed kept
+    run = Constraints(fence_min=(-2, -2, 0.5), fence_max=(2, 2, 3), tilt_max_deg=50.0)
+    py.set_constraints(run)
+    assert py.constraints.limits_vector() == (-2, -2, 0.5, 2, 2, 3, 0.5, 4.0, 50.0)
     # the C's own check: each bad value SE23_INVALID_INPUT, the limits unchanged
     lib, ws = c._lib, c._open()
     inf = float("inf")

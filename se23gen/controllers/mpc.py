@@ -487,8 +487,6 @@ class SE23MPC:
             raise ConfigError(
                 "SE23MPC.set_constraints", "a controller made with constraints=", None
             )
-        if hasattr(limits, "stage_limits"):
-            limits = limits.stage_limits()
         self.constraints = self.constraints.with_limits(limits, "SE23MPC.set_constraints")
 
     def _fallback(self, t, stage, dR) -> np.ndarray:
