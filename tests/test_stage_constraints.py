@@ -329,6 +329,7 @@ def test_the_c_step_equals_the_twin_with_active_rows(folders, key):
             up, ip = py.step(tk, x, sp(tk))
             uf, _ = free.step(tk, x, sp(tk))
             assert ic.status == ip.status == Status.OK, (trial, k, ic, ip)
+            assert ic.iterations == ip.iterations, (trial, k, ic, ip)  # the same decisions
             worst = max(worst, float(np.max(np.abs(uc - up) / SPAN)))
             changed += bool(np.max(np.abs(up - uf) / SPAN) > 1e-6)
     assert worst <= 1e-8, worst

@@ -597,7 +597,8 @@ class SE23MPC:
             lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
             **_state_rows(self.state_bounds, N, self.nx, self.constraints, W),
         )  # fmt: skip
-        ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, 0)
+        nc = len(self.state_bounds) + (0 if self.constraints is None else stage_constraints.NCONS)
+        ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, nc)  # as the C shifts
         r = ocp_qp.solve(qp, ws)
         self._ocp_ws = r.ws if r.status in (ocp_qp.OK, ocp_qp.MAX_ITER) else None
         status = _OCP_STATUS.get(r.status, Status.SOLVER_FAILED)
