@@ -151,7 +151,11 @@ class Companion:
         self.period = 1.0 / cfg.rate_hz
         self.pose_period = 1.0 / cfg.pose_rate_hz
         self.params = params if params is not None else self._load_params()
-        self.ref, ramp_note = track_reference(cfg.trajectory, self.params, cfg.duration)
+        from se23gen.controllers import models_drag
+
+        self.ref, ramp_note = track_reference(
+            cfg.trajectory, self.params, cfg.duration, models_drag(cfg.controller)
+        )
         if ramp_note:
             self._say(ramp_note)
         self.ctrl, self.backend, self.backend_note = make_flight_controller(

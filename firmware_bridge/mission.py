@@ -72,14 +72,15 @@ LAND_SETTLE_S = 5.0
 ON_GROUND_MAX_Z, GROUND_MAX_Z = 0.3, 0.1
 
 
-def track_reference(trajectory: str, params, duration: float):
-    """The track phase's reference: the named trajectory, entered from rest when it starts
-    at speed (the aggressive ones: :func:`se23gen.reference.ramped`, over
-    ``RAMP_PEAK_RATE |v_r(0)| / RAMP_ACCEL`` s, at least 1 s), since the vehicle arrives
-    hovering; returns ``(ref, note)`` (note empty when not ramped)."""
+def track_reference(trajectory: str, params, duration: float, drag_aware: bool = False):
+    """The track phase's reference: the named trajectory (drag-aware for a controller whose
+    model carries drag), entered from rest when it starts at speed (the aggressive ones:
+    :func:`se23gen.reference.ramped`, over ``RAMP_PEAK_RATE |v_r(0)| / RAMP_ACCEL`` s, at
+    least 1 s), since the vehicle arrives hovering; returns ``(ref, note)`` (note empty
+    when not ramped)."""
     from se23gen import reference
 
-    ref = reference.named(trajectory, params, duration)
+    ref = reference.named(trajectory, params, duration, drag_aware=drag_aware)
     speed = float(np.linalg.norm(ref.sample(ref.start).v))
     if speed <= RAMP_START_SPEED:
         return ref, ""

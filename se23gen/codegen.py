@@ -306,6 +306,9 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     # Av and Bv its outputs; the baked-constant kernels of the condensed step do not apply
     generic = not mc.uniform or mc.rate_lag
     derived: dict = {"generic": generic, "rate_lag": mc.rate_lag}
+    # the window check's force balance carries the drag the model carries (common.
+    # window_mass_plausible); row-major, None without
+    derived["drag"] = [float(x) for x in np.asarray(D).reshape(-1)] if np.any(D) else None
     if generic:
         from se23gen import ocp_codegen
 

@@ -2,10 +2,12 @@
 
 Joins the rooms by name: a trajectory from :mod:`se23gen.reference` built with
 the parameters the *controller* believes (drag-free, as in the paper's model
-mismatch), a controller from :func:`se23gen.controllers.make_controller`, a
-scenario from :mod:`se23gen.sim.scenarios`, and the simulator.  The hover
-phase of the ``realistic`` scenario is flown by the PIV controller, as the
-paper's flights took off under the vehicle's default controller.
+mismatch, unless the controller's model carries the drag: then drag-aware,
+:func:`se23gen.controllers.models_drag`), a controller from
+:func:`se23gen.controllers.make_controller`, a scenario from
+:mod:`se23gen.sim.scenarios`, and the simulator.  The hover phase of the
+``realistic`` scenario is flown by the PIV controller, as the paper's flights
+took off under the vehicle's default controller.
 
 A scenario may name what ``compare`` flies on it by default (``COMPARE_DEFAULTS``:
 ``aggressive`` compares ``mpc``, ``lqr`` and ``pid`` on both fast trajectories);
@@ -85,7 +87,7 @@ def run_named(
     backend: str = DEFAULT_BACKEND,
 ):
     """One closed-loop run; returns the simulator's ``SimResult``."""
-    from se23gen.controllers import make_controller
+    from se23gen.controllers import make_controller, models_drag
     from se23gen.sim import simulate
 
     validate.one_of("controller", controller, CONTROLLERS)
@@ -93,8 +95,17 @@ def run_named(
     validate.positive("duration", duration, 1e5, hi_open=True, unit="s")
     sc = scenarios.make(scenario) if isinstance(scenario, str) else scenario
     params = sc.controller_params
-    ref = reference.named(trajectory, params, duration)
     dt = sc.dt
+    # a controller whose model carries drag flies the drag-aware reference (the same path,
+    # the attitude and thrust of its model); the run's constraints come from the drag-free
+    # one for every controller, the numbers constraint_summary prints
+    ref = reference.named(trajectory, params, duration, drag_aware=models_drag(controller))
+    constraints = None
+    if sc.constraints is not None:
+        n_track = max(1, int(round(duration / dt)))
+        constraints = sc.constraints.derive(
+            reference.named(trajectory, params, duration), n_track * dt, dt
+        )
     if backend == "c":
         from se23gen.runtime import make_c_controller
 
@@ -107,8 +118,9 @@ def run_named(
         hover_ref = reference.hover(position=tuple(start.p), yaw=float(start.psi), params=params)
         hover_ctrl = make_controller("pid", hover_ref, params, dt=dt)
     return simulate(
-        ctrl, ref, sc, duration, seed, hover_ctrl, backend=backend, trajectory=trajectory
-    )
+        ctrl, ref, sc, duration, seed, hover_ctrl, backend=backend, trajectory=trajectory,
+        constraints=constraints,
+    )  # fmt: skip
 
 
 def trace_of(result):

@@ -79,7 +79,8 @@ extern "C" {
  *   every |p_i| of the state and of every stage <= SE23_MPC_POSITION_MAX (m);
  *   every stage's f_r in [thrust_min, thrust_max] and R_r a rotation;
  *   the window flyable by the baked mass m: with a = (v_r,N - v_r,0) / (N h),
- *   |m (a + g e3) - mean_{k<N} f_r,k R_r,k e3| <= SE23_MPC_THRUST_MASS_TOL m g
+ *   |m (a + g e3) - mean_{k<N} (f_r,k R_r,k e3 - R_r,k D R_r,k' v_r,k)| <=
+ *   SE23_MPC_THRUST_MASS_TOL m g, D the drag the model carries (zero without model_drag)
  *   (a reference built for another vehicle is refused). */
 #ifndef MPC_PAPER_MPC_SPEED_MAX
 #define MPC_PAPER_MPC_SPEED_MAX 20.0

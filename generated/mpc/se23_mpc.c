@@ -285,7 +285,8 @@ static int se23_mpc_plausible(const se23_real* state, const se23_real* window)
         }
         if (k < NN) {
             for (i = 0; i < 3; ++i) {
-                fz[i] += x[15] * x[6 + 3 * i + 2];
+                se23_real f_i = x[15] * x[6 + 3 * i + 2];
+                fz[i] += f_i;
             }
         }
     }

@@ -70,7 +70,9 @@ __all__ = [
     "StepInfo",
     "dare",
     "default_config",
+    "MPC_PRESETS",
     "make_controller",
+    "models_drag",
     "paper_config",
     "preview_config",
     "preview_constraints",
@@ -78,6 +80,25 @@ __all__ = [
 
 
 _MPC_FIELDS = {f.name for f in dataclasses.fields(MPCConfig)}
+#: The MPC names' preset configs (each packaged config equals its preset; a test pins it).
+MPC_PRESETS = {
+    "mpc": default_config,
+    "mpc-paper": paper_config,
+    "mpc-preview": preview_config,
+    "mpc-preview-free": preview_config,
+}
+
+
+def models_drag(name: str, **options) -> bool:
+    """Whether the named controller's model carries rotor drag (``model_drag``; ``options``
+    as given to :func:`make_controller`): its reference must then be drag-aware, a
+    trajectory of the same model (docs/CONVENTIONS.md, "Models")."""
+    if name not in MPC_PRESETS:
+        return bool(options.get("model_drag", False))
+    config = options.get("config")
+    if config is not None:
+        return bool(config.model_drag)
+    return bool(options.get("model_drag", MPC_PRESETS[name]().model_drag))
 
 
 def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict, **preset) -> SE23MPC:
@@ -136,11 +157,11 @@ def make_controller(
             str(exc),
         ) from exc
     if name == "mpc":
-        return _mpc(default_config(), name, params, dt, options)
+        return _mpc(MPC_PRESETS[name](), name, params, dt, options)
     if name == "mpc-paper":
-        return _mpc(paper_config(), name, params, dt, options)
+        return _mpc(MPC_PRESETS[name](), name, params, dt, options)
     if name in ("mpc-preview", "mpc-preview-free"):  # the packaged config's solver and rows
-        return _mpc(preview_config(), name, params, dt, options, solver="riccati",
+        return _mpc(MPC_PRESETS[name](), name, params, dt, options, solver="riccati",
                     constraints=preview_constraints(),
                     accepts_constraints=name == "mpc-preview")  # fmt: skip
     raise ConfigError("controller", " | ".join(f'"{c}"' for c in CONTROLLERS), name)

@@ -254,10 +254,14 @@ def preview_config() -> MPCConfig:
     warm start shifts, coarse where only the trend matters) tracked best (242 mm RMS
     against 249-260 mm for 5-10 stages of 2 ms then 50-100 ms ones) at 2.1x ``mpc``'s
     step time; a coarser ratio (1.4, last stage 0.31 s) diverges (Euler at 0.3 s).
-    The error on ``aggressive`` is the velocity estimate's lag, which no grid removes.
     Solved by the stage-wise Riccati solver (a grid has no condensed form here).
+    Its model carries the rotor drag of the vehicle's params (``model_drag``; the named
+    runs and the bridge give it the drag-aware reference): over a second of preview at
+    5-8 m/s the drag is 1.2-2 N, which a drag-free plan would leave to the integral.
     """
-    return default_config().replace(horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS)
+    return default_config().replace(
+        horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True
+    )
 
 
 def preview_constraints():
