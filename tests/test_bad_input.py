@@ -437,3 +437,50 @@ def test_validate_positive_and_one_of_name_the_field_and_the_range():
     for bad in ("Paper", ["paper"], None):
         with pytest.raises(ConfigError, match=r"scenario = .* allowed one of paper, realistic"):
             validate.one_of("scenario", bad, {"paper": 1, "realistic": 2})
+
+
+@pytest.mark.parametrize("kind", ["c", "py"])
+def test_a_drag_aware_window_passes_the_mass_check_of_a_model_that_carries_drag(kind):
+    """mpc-preview models the rotor drag (model_drag): its one-second window of the
+    drag-aware aggressive circle carries 1-2 N of drag in f_r R_r e3, which the check's
+    force balance subtracts (C: R_r D R_r' v_r baked; Python: common.window_mass_plausible
+    with the model's D), so the window is flown; the same window for a 2 kg vehicle is
+    still INVALID_INPUT."""
+    from se23gen.sim.runner import WindowSampler
+
+    if kind == "c":
+        c = runtime.CMPC("mpc-preview", params=P, dt=0.002)
+    else:
+        c = make_controller("mpc-preview", REF, P, dt=0.002, duration=2.0)
+    t = 1.0
+
+    def status(params, drag_aware):
+        ref = reference.named("circle-fast", params, 3.0, drag_aware=drag_aware)
+        W = WindowSampler.of(ref, c)(t)
+        s = W[0]
+        x = np.zeros(18)
+        x[0:15], x[15:18] = s[0:15], s[16:19]
+        return c.step(t, x, W)[1].status
+
+    assert status(P, True) == Status.OK
+    assert status(P.replace(mass=2.0, thrust_max=40.0), True) == Status.INVALID_INPUT
+
+
+def test_the_c_and_python_mass_checks_agree_on_drag_free_and_drag_aware_windows():
+    """The C window check is the twin of common.window_mass_plausible with the model's D:
+    both controllers judge the same windows alike, at speeds where the drag decides."""
+    from se23gen.sim.runner import WindowSampler
+
+    cc = runtime.CMPC("mpc-preview", params=P, dt=0.002)
+    pc = make_controller("mpc-preview", REF, P, dt=0.002, duration=2.0)
+    seen = set()
+    for drag_aware in (False, True):
+        for mass in (0.78, 0.8, 0.85, 1.0, 1.2, 1.3):
+            ref = reference.named("circle-fast", P.replace(mass=mass), 3.0, drag_aware=drag_aware)
+            W = WindowSampler.of(ref, cc)(1.0)
+            x = np.zeros(18)
+            x[0:15], x[15:18] = W[0][0:15], W[0][16:19]
+            a, b = cc.step(1.0, x, W)[1].status, pc.step(1.0, x, W)[1].status
+            assert a == b, (drag_aware, mass, a, b)
+            seen.add(a)
+    assert seen == {Status.OK, Status.INVALID_INPUT}  # both sides of the tolerance met
