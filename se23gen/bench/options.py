@@ -57,6 +57,8 @@ class BenchOptions:
     row_budget_s: float = 10.0
     reference_budget_s: float = 30.0
     active_qps: int = 2000
+    #: closed-loop steps of the state-row problem (se23gen.bench.state_rows; 0 = skip it)
+    state_steps: int = 2000
     peer_install_timeout_s: float = 600.0
     peer_run_timeout_s: float = 900.0
     realtime_duration_s: float = 30.0
@@ -97,6 +99,11 @@ class BenchOptions:
         aq = self.active_qps
         if isinstance(aq, bool) or not isinstance(aq, int) or aq < 0:
             raise Se23genError(f"--active-qps = {aq!r} is invalid: allowed an integer >= 0")
+        ss = self.state_steps
+        if isinstance(ss, bool) or not isinstance(ss, int) or (ss != 0 and ss < 10):
+            raise Se23genError(
+                f"--state-steps = {ss!r} is invalid: allowed 0 (skip) or an integer >= 10"
+            )
         if not isinstance(self.workers, int) or self.workers < 1:
             raise Se23genError(f"workers = {self.workers!r} is invalid: allowed an integer >= 1")
         self.work = Path(self.work)

@@ -1,7 +1,8 @@
 """The closed-loop recording every row replays, and the QPs the generated step built from it.
 
 * :func:`record_closed_loop` -- a closed-loop circle of ``steps`` control steps
-  (``paper`` scenario, seed 0, dt = h = 2 ms) flown by the generated C
+  (``paper`` scenario, seed 0, dt = h = 2 ms; the state-row problem flies
+  ``circle-fast`` under ``aggressive``) flown by the generated C
   controller of one (config, N); every step's time, measured state (18: [p, v,
   R, w]) and reference window (N + 1 stages) is kept, with the elapsed time
   the runtime passes to the step (its control period).
@@ -65,19 +66,26 @@ class _Recorder:
         return self.ctrl.step(t, state, window)
 
 
-def record_closed_loop(lib_dir: Path, steps: int, seed: int = 0) -> Recording:
-    """Fly the circle of the ``paper`` scenario with the C controller of ``lib_dir``."""
+def record_closed_loop(
+    lib_dir: Path,
+    steps: int,
+    seed: int = 0,
+    scenario: str = "paper",
+    trajectory: str = "circle",
+) -> Recording:
+    """Fly ``trajectory`` (default the circle) of ``scenario`` (default ``paper``) with
+    the C controller of ``lib_dir``."""
     from se23gen import reference
     from se23gen.runtime import CMPC
     from se23gen.sim import scenarios, simulate
 
-    sc = scenarios.make("paper")
+    sc = scenarios.make(scenario)
     params = sc.controller_params
     duration = steps * sc.dt
-    ref = reference.named("circle", params, duration)
+    ref = reference.named(trajectory, params, duration)
     ctrl = CMPC(directory=lib_dir, params=params, dt=sc.dt)
     rec = _Recorder(ctrl, steps)
-    simulate(rec, ref, sc, duration, seed, None, backend="c", trajectory="circle")
+    simulate(rec, ref, sc, duration, seed, None, backend="c", trajectory=trajectory)
     ctrl.close()
     K = rec.k
     t = rec.t[:K].copy()

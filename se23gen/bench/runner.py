@@ -6,7 +6,8 @@
 step built (:mod:`~se23gen.bench.steps`), the QP-level rows of
 :data:`~se23gen.bench.solvers.QP_ROWS` on those QPs and on the active-bound
 set, the peer rows (:mod:`~se23gen.bench.peers`), then the tight reference
-and every row's score (:mod:`~se23gen.bench.scoring`).  :func:`run` sets up
+and every row's score (:mod:`~se23gen.bench.scoring`); :func:`bench_state_rows`
+does the same for the state-row problem (:mod:`~se23gen.bench.state_rows`).  :func:`run` sets up
 the peers' environments, calls it for every (config, N), adds the real-time
 measurements (:mod:`~se23gen.bench.realtime`) and assembles the JSON document
 (:mod:`~se23gen.bench.table`); :func:`main` prints the table and writes the JSON.
@@ -20,7 +21,8 @@ import time
 import numpy as np
 
 from se23gen import __version__
-from se23gen.bench.library import library_dir
+from se23gen.bench import state_rows as sr
+from se23gen.bench.library import generated_dir, library_dir
 from se23gen.bench.options import BenchOptions, log, steps_at
 from se23gen.bench.peers import ACADOS_ROWS, PEER_ROWS, PEERS, ensure_peer_env, peer_rows
 from se23gen.bench.realtime import realtime_factor, sim_subprocess
@@ -39,7 +41,7 @@ from se23gen.bench.scoring import (
     scored_row,
     skipped_row,
 )
-from se23gen.bench.solvers import QP_ROWS, SolverContext
+from se23gen.bench.solvers import QP_ROWS, STATE_ROWS_SKIP, SolverContext
 from se23gen.bench.steps import checked_harness, harness_row, run_harness, time_ctypes
 from se23gen.bench.table import growth, machine, print_table, settings, targets, write_json
 from se23gen.bench.timing import RowData, quiet_stdout, run_qp_solver, spread_order
@@ -82,16 +84,27 @@ def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
 
 
 def _qp_rows(
-    ctx: SolverContext, qps: QPSet, aq: QPSet, budget_s: float, N: int, config: str, tag: str
+    ctx: SolverContext,
+    qps: QPSet,
+    aq: QPSet,
+    budget_s: float,
+    N: int,
+    config: str,
+    tag: str,
+    state_rows: bool = False,
 ) -> list[RowData | dict]:
     """Every row of QP_ROWS on the run's QPs and on the active-bound sequence, each
-    timed with the same budget (warm rows in order, cold ones in spread order)."""
+    timed with the same budget (warm rows in order, cold ones in spread order);
+    ``state_rows``: the state-row problem's (rows without ``QPRow.state_rows`` skipped)."""
 
     def order(solver, K):
         return np.arange(K) if solver.warm else spread_order(K)
 
     out: list[RowData | dict] = []
     for row in QP_ROWS:
+        if state_rows and not row.state_rows:
+            out.append(skipped_row(row.name, N, config, STATE_ROWS_SKIP))
+            continue
         if row.max_N is not None and N > row.max_N:
             why = f"N = {N} > {row.max_N}: too slow for the bench's time budget (QPRow.max_N)"
             out.append(skipped_row(row.name, N, config, why))
@@ -148,17 +161,30 @@ def _references(qps: QPSet, aq: QPSet, a_scale, by_name: dict, opts: BenchOption
     return Ustar, ref_info, Ua, a_ref
 
 
-def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, Ua, aq: QPSet, a_ref) -> list:
-    """The JSON rows, scored, with their speed-up over the Python reference, in table order."""
+def _active_bounds_of(Ua, aq: QPSet, a_ref):
+    """A row's ``active_bounds`` on the active-bound sequence (None: not run there)."""
+
+    def entry(r: RowData):
+        if r.U_active is None or a_ref is None:
+            return None
+        idx = _active_idx(r, len(aq))
+        return active_bounds_entry(r.U_active, Ua, aq, idx, r.active_times_us)
+
+    return entry
+
+
+def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, active_of) -> list:
+    """The JSON rows, scored (``active_of(RowData)``: the row's ``active_bounds``, or
+    None), with their speed-up over the Python reference, in table order."""
     out = []
     for r in rows:
         if isinstance(r, dict):
             out.append(r)
             continue
         row = scored_row(r, N, config, Ustar, qps)
-        if r.U_active is not None and a_ref is not None:
-            idx = _active_idx(r, len(aq))
-            row["active_bounds"] = active_bounds_entry(r.U_active, Ua, aq, idx, r.active_times_us)
+        act = active_of(r)
+        if act is not None:
+            row["active_bounds"] = act
         out.append(row)
     if any(r["name"] in ACADOS_ROWS for r in out):
         out.append(best_of_row(out, ACADOS_ROWS, ACADOS_BEST, N, config))
@@ -191,7 +217,7 @@ def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list
         rows += peer_rows(cfg, config, rec, qps, opts, envs, tag, (aq, a_idx))
     by_name = {r.name: r for r in rows if isinstance(r, RowData)}
     Ustar, ref_info, Ua, a_ref = _references(qps, aq, a_scale, by_name, opts, tag)
-    out = _scored_rows(rows, N, config, Ustar, qps, Ua, aq, a_ref)
+    out = _scored_rows(rows, N, config, Ustar, qps, _active_bounds_of(Ua, aq, a_ref))
     info = {
         "config": config,
         "N": N,
@@ -199,6 +225,56 @@ def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list
         "steps_recorded": len(rec),
         "reference": ref_info,
         "active_bound_qps": a_ref,
+        "wall_s": time.perf_counter() - t_start,
+    }
+    return out, info
+
+
+def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
+    """The rows of the state-row problem of one configuration at horizon N (rows, info):
+    ``config`` plus the tube of :mod:`~se23gen.bench.state_rows`, flown on its own
+    recording; the rows' ``config`` is ``CONFIG+tube`` and their ``active_bounds`` is
+    their score and time on the QPs with an active state row."""
+    from se23gen import build
+    from se23gen.bench.peers.stage_data import stage_params
+    from se23gen.controllers.mpc import _state_rows
+
+    label = sr.problem_label(config)
+    tag = f"{config}-tube-n{N}"
+    t_start = time.perf_counter()
+    _, base, _ = library_dir(config, N, opts.work)
+    cfg = sr.tube_config(base)
+    lib_dir, origin = generated_dir(cfg, opts.work)
+    build.ensure_built(lib_dir)
+    steps = steps_at(opts.state_steps, N)
+    log(f"{tag}: {origin}; recording {steps} steps of {sr.TRAJECTORY} ({sr.SCENARIO})")
+    rec = record_closed_loop(lib_dir, steps, opts.seed, sr.SCENARIO, sr.TRAJECTORY)
+    rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
+    none = active_bound_set(qps, 0)[0]
+    ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
+    rows += _qp_rows(ctx, qps, none, opts.row_budget_s, N, label, tag, state_rows=True)
+    if envs:
+        rows += peer_rows(cfg, label, rec, qps, opts, envs, tag)
+    seed_row = next((r for r in rows if isinstance(r, RowData) and r.name == "ocp_riccati"), None)
+    seeds = None
+    if seed_row is not None:
+        seeds = np.full((len(qps), qps.n), np.nan)
+        seeds[seed_row.idx] = seed_row.U
+    log(f"{tag}: tight reference of {len(qps)} QPs with the state rows")
+    rows_ocp = _state_rows(cfg.qp.state_bounds, N, cfg.nx)
+    stage = stage_params(cfg, rec)
+    Ustar, ref_info, act = sr.reference_with_rows(
+        qps, rows_ocp, stage, seeds, opts.reference_budget_s, opts.workers
+    )
+    out = _scored_rows(rows, N, label, Ustar, qps, sr.active_rows_entry(Ustar, qps, act))
+    info = {
+        "config": label,
+        "N": N,
+        "library": origin,
+        "steps_recorded": len(rec),
+        "reference": ref_info,
+        "active_bound_qps": None,
+        "state_rows": sr.describe(cfg),
         "wall_s": time.perf_counter() - t_start,
     }
     return out, info
@@ -247,6 +323,10 @@ def run(opts: BenchOptions) -> dict:
     for config in opts.configs:
         for N in opts.horizons:
             rows, info = bench_one(config, N, opts, envs)
+            results.extend(rows)
+            runs.append(info)
+        for N in opts.horizons if opts.state_steps else ():
+            rows, info = bench_state_rows(config, N, opts, envs)
             results.extend(rows)
             runs.append(info)
     doc: dict = {"results": results, "growth": growth(results)}

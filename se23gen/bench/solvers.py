@@ -350,15 +350,16 @@ class QrqpCodegenQP:
         return self.x, self.flag == 0, 0
 
 
-def _ocp_library(cfg, st, work: Path) -> Path:
-    """The compiled OCP solver of ``cfg``'s horizon and Euler structure ``st`` in
-    ``work/gen/ocp-NAME/`` (rendered and compiled again only when its sources change)."""
+def _ocp_library(cfg, st, work: Path, nc: int = 0, method: str = "eliminate") -> Path:
+    """The compiled OCP solver of ``cfg``'s horizon and Euler structure ``st`` (``nc`` rows
+    a stage and at the terminal stage, E held by ``method``) in ``work/gen/ocp-NAME/``
+    (rendered and compiled again only when its sources change)."""
     from se23gen import build, ocp_runtime
 
     N = cfg.mpc.horizon
     d = Path(work) / "gen" / f"ocp-{cfg.name}"
     probe = d / "render"
-    ocp_runtime.render(probe, st, N, 0, 0, tv_cost=False, method="eliminate")
+    ocp_runtime.render(probe, st, N, nc, nc, tv_cost=False, method=method)
     key = {n: build.sha256_file(probe / n) for n in sorted(os.listdir(probe))}
     key["cc"] = build.compiler()
     stamp = d / "build.json"
@@ -371,7 +372,12 @@ def _ocp_library(cfg, st, work: Path) -> Path:
 
 class OcpRiccatiQP:
     """The generated stage-wise OCP QP solver (Riccati recursion, dual active set),
-    warm through ``se23_ocp_shift``, on the recorded QPs in the stage-wise form."""
+    warm through ``se23_ocp_shift``, on the recorded QPs in the stage-wise form.
+
+    With ``[[qp.state_bounds]]`` in the configuration (the state-row problem,
+    :mod:`se23gen.bench.state_rows`) the solver is rendered with those rows
+    (:func:`se23gen.controllers.mpc._state_rows`, constant along the run) and the
+    Schur method the generated step embeds; without, the elimination."""
 
     name = "ocp_riccati"
     warm = True
@@ -381,6 +387,7 @@ class OcpRiccatiQP:
     def __init__(self, ctx: SolverContext, qps: QPSet) -> None:
         from se23gen import ocp_codegen, ocp_qp, ocp_runtime
         from se23gen.bench.peers.stage_data import terminal_cost
+        from se23gen.controllers.mpc import _state_rows
 
         cfg = ctx.cfg
         mc = cfg.mpc
@@ -390,9 +397,12 @@ class OcpRiccatiQP:
         st = ocp_codegen.euler_structure(cfg.nx, consts)
         self.flops = ocp_codegen.flops_per_stage(st)
         self.N = N = mc.horizon
-        self.c = ocp_runtime.COCP(
-            _ocp_library(cfg, st, ctx.work), st, N, 0, 0, tv_cost=False, method="eliminate"
-        )
+        nc = len(cfg.qp.state_bounds)
+        method = "schur" if nc else "eliminate"
+        so = _ocp_library(cfg, st, ctx.work, nc, method)
+        self.c = ocp_runtime.COCP(so, st, N, nc, nc, tv_cost=False, method=method)
+        if nc:
+            self.note += f"; {N * nc + nc} state rows (Schur method, as in the generated step)"
         self.p = p
         A = np.array([st.matrices(p[0, k], np.zeros(0))[0] for k in range(N)])
         B = np.array([st.matrices(p[0, k], np.zeros(0))[1] for k in range(N)])
@@ -405,8 +415,9 @@ class OcpRiccatiQP:
             P=2.0 * terminal_cost(cfg),
             lbu=qps.lb[0].reshape(N, 4),
             ubu=qps.ub[0].reshape(N, 4),
+            **_state_rows(cfg.qp.state_bounds, N, cfg.nx),
         )
-        self.c.load(first)  # Q, R, P and the zero terms once; per step: Av, x0, box
+        self.c.load(first)  # Q, R, P, the rows, the zero terms once; per step: Av, x0, box
         self.Av = self.c.qp_field("Av", N * st.nav)
         self.x0 = self.c.qp_field("x0", cfg.nx)
         self.lbu = self.c.qp_field("lbu", N * 4)
@@ -414,7 +425,7 @@ class OcpRiccatiQP:
         self.u = np.zeros(N * 4)
         self.it = ctypes.c_int(0)
         self.p_it = ctypes.pointer(self.it)
-        self.max_iter = ocp_qp.default_max_iter(N, 4, 0, 0)
+        self.max_iter = ocp_qp.default_max_iter(N, 4, nc, nc)
         vp = ctypes.c_void_p
         self.args = (
             vp(ctypes.addressof(self.c.ws_buf)),
@@ -489,6 +500,13 @@ class QPRow:
     #: the largest horizon the row runs at (a skipped row beyond: the cold dense solvers
     #: take 0.1-2 s a QP at N = 100, which the bench's time budget has no room for)
     max_N: int | None = None
+    #: also runs on the state-row problem (its adapter takes the configuration's
+    #: ``[[qp.state_bounds]]``); else a skipped row there (STATE_ROWS_SKIP)
+    state_rows: bool = False
+
+
+#: Why a condensed box-QP row is skipped on the state-row problem.
+STATE_ROWS_SKIP = "state-row problem: the adapter takes the condensed box QP only (no rows)"
 
 
 def _generated(ctx: SolverContext, q: QPSet) -> GeneratedQP:
@@ -523,5 +541,5 @@ QP_ROWS: tuple[QPRow, ...] = (
     QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n), max_N=SLOW_MAX_N),
     QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n), max_N=SLOW_MAX_N),
     QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work), max_N=SLOW_MAX_N),
-    QPRow("ocp_riccati", OcpRiccatiQP),
+    QPRow("ocp_riccati", OcpRiccatiQP, state_rows=True),
 )

@@ -84,6 +84,7 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
                 f"({b['active_bounds']['best_of']}, median)"
             )
             add(what, ba / qa, 3.0, ba >= 3.0 * qa)
+    _state_row_targets(get, add, results)
     rt = doc.get("realtime") or {}
     if "realtime_factor" in rt:
         f = rt["realtime_factor"]
@@ -97,6 +98,42 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
             what = f"{r['name']} {r['config']} N={r['N']} max_err <= 1e-6"
             add(what, r["max_err"], ERR_TOL, not r["wrong"])
     return out
+
+
+def _state_row_targets(get, add, results: list[dict]) -> None:
+    """The targets of the state-row problem (configs ``NAME+tube``): ``generated_c`` and
+    ``ocp_riccati`` >= 3x faster than that problem's ``acados_best`` at every N, on all
+    its steps and on those with an active state row; ``generated_c`` N = 50 <= 60 us
+    with no active constraint (the ``mpc`` run's circle) and <= 200 us with active
+    state rows (median of the steps with one)."""
+    c50 = get("generated_c", 50)
+    if c50:
+        m = c50["median_us"]
+        add("generated_c N=50 median <= 60 us (no active constraint)", m, 60.0, m <= 60.0)
+    for config in sorted({r["config"] for r in results if str(r.get("config")).endswith("+tube")}):
+        for N in sorted({r["N"] for r in results if r.get("config") == config}):
+            b = get("acados_best", N, config)
+            ba = (b or {}).get("active_bounds") or {}
+            for name in ("generated_c", "ocp_riccati"):
+                c = get(name, N, config)
+                if not (c and b):
+                    continue
+                cm, bm = c["median_us"], b["median_us"]
+                what = f"{name} {config} N={N} >= 3x faster than acados_best ({b['best_of']}"
+                what += ", median)"
+                add(what, bm / cm, 3.0, bm >= 3.0 * cm)
+                ca = (c.get("active_bounds") or {}).get("median_us")
+                if ca and ba.get("median_us"):
+                    what = (
+                        f"{name} {config} N={N} with active state rows >= 3x faster than "
+                        f"acados_best ({ba['best_of']}, median)"
+                    )
+                    add(what, ba["median_us"] / ca, 3.0, ba["median_us"] >= 3.0 * ca)
+            t50 = (get("generated_c", 50, config) or {}).get("active_bounds") or {}
+            if N == 50 and t50.get("median_us"):
+                m = t50["median_us"]
+                what = f"generated_c {config} N=50 median <= 200 us with active state rows"
+                add(what, m, 200.0, m <= 200.0)
 
 
 def growth(results: list[dict]) -> dict:
@@ -170,6 +207,10 @@ def settings(opts) -> dict:
         "scenario": "paper",
         "trajectory": "circle",
         "seed": opts.seed,
+        "state_steps": opts.state_steps,
+        "state_steps_per_horizon": {
+            str(N): steps_at(opts.state_steps, N) if opts.state_steps else 0 for N in opts.horizons
+        },
     }
 
 
@@ -196,7 +237,8 @@ def _fmt(x, spec: str) -> str:
 
 
 def verdict(r: dict) -> str:
-    """A row's verdict column (see the module docstring)."""
+    """A row's verdict column (see the module docstring; on the state-row problem
+    "with active bounds" reads "with active state rows")."""
     if r.get("skipped"):
         v = f"skipped: {r['skipped']}"
         return v if len(v) < 100 else v[:97] + "..."
@@ -205,7 +247,8 @@ def verdict(r: dict) -> str:
         parts.append(f"WRONG on the run ({r['wrong_steps']}/{r['steps']})")
     a = r.get("active_bounds")
     if a and a["wrong"]:
-        parts.append(f"WRONG with active bounds ({a['wrong_steps']}/{a['qps']})")
+        what = "state rows" if a.get("subset") else "bounds"
+        parts.append(f"WRONG with active {what} ({a['wrong_steps']}/{a['qps']})")
     return "; ".join(parts) or "ok"
 
 
@@ -246,7 +289,9 @@ def _print_results(results: list[dict], f) -> None:
         "max_err: max |U - U*| / (ub - lb) on the run's QPs (du_0 for generated_c/_ctypes); "
         "med/p99/err@active: the same rows timed and scored on the active-bound sequence; "
         "xAcBest: acados_best's median / the row's; growth: t(N) / t(previous N) of the "
-        "medians (at the largest N); cN: the qp_solver_cond_N the sweep kept",
+        "medians (at the largest N); cN: the qp_solver_cond_N the sweep kept; config "
+        "NAME+tube: the problem with state rows (a soft position-error tube), its @active "
+        "columns the steps where a state row is active",
         file=f,
     )
 
@@ -274,8 +319,30 @@ def _print_realtime_and_peers(doc: dict, f) -> None:
             print(f"peer {name}: skipped: {p.get('reason')}", file=f)
 
 
+def _print_state_rows_run(run_: dict, f) -> None:
+    ref, sr = run_["reference"], run_["state_rows"]
+    tube = ", ".join(
+        f"{b['lower']:g} <= {b['state']} <= {b['upper']:g}" for b in sr["state_bounds"]
+    )
+    print(
+        f"reference {run_['config']} N={run_['N']}: {ref['tight_steps']} tight, "
+        f"{ref['certified_polish_steps']} certified-polish steps (max difference where both "
+        f"ran {ref['max_polish_vs_tight']:.1e}, {ref['tight_not_kkt_certified']} not "
+        f"certified); code: {run_['library']}\n"
+        f"  state rows ({tube}, soft, stages 1..N; {sr['trajectory']}, {sr['scenario']}): "
+        f"{ref['qps_with_active_rows']} of {run_['steps_recorded']} QPs with an active row "
+        f"(the @active columns); active rows per QP of {ref['rows_per_qp']}: median "
+        f"{ref['active_rows_median']:g}, mean {ref['active_rows_mean']:.2f}, max "
+        f"{ref['active_rows_max']}, median {ref['active_rows_median_where_any']:g} where any",
+        file=f,
+    )
+
+
 def _print_references(runs: list[dict], f) -> None:
     for run_ in runs:
+        if run_.get("state_rows"):
+            _print_state_rows_run(run_, f)
+            continue
         ref = run_["reference"]
         print(
             f"reference {run_['config']} N={run_['N']}: {ref['tight_steps']} tight, "

@@ -23,6 +23,7 @@ BENCH = ConfigDefaults(
         "row_budget": "row_budget_s",
         "reference_budget": "reference_budget_s",
         "active_qps": "active_qps",
+        "state_steps": "state_steps",
         "peer_install_timeout": "peer_install_timeout_s",
         "realtime_duration": "realtime_duration_s",
         "sim_duration": "sim_duration_s",
@@ -91,6 +92,13 @@ def _add_bench(sub) -> None:
         "--active-qps",
         type=int,
         help="recorded QPs re-solved and timed with active bounds (default %(default)s)",
+    )
+    BENCH.add(
+        sp,
+        "--state-steps",
+        type=int,
+        help="closed-loop steps of the problem with active state rows (default %(default)s; "
+        "0 = skip it)",
     )
     BENCH.add(
         sp,

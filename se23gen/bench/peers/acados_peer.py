@@ -38,6 +38,10 @@ of solving, at least 100 steps; 0 = never), and the layout:
   [0, 0], [0, 0]];
 * ``mode = "dense"``: p_k = A_k (nx*nx) then B_k (nx*4), row-major.
 
+With ``sbx_idx`` (the bench's state-row problem) the input also holds state
+rows ``sbx_lo <= x_k[sbx_idx] <= sbx_hi`` at stages 1..N, soft where
+``sbx_soft`` with the slack cost ``sbx_z s + 1/2 sbx_Z s^2`` (:func:`_state_bounds`).
+
 Cost: LINEAR_LS, W = 2 blkdiag(Q, R), W_e = 2 P (acados halves it) and unit
 time steps (acados scales each stage cost by its time step; the dynamics are
 discrete, so the step length is otherwise unused), so the minimiser is the
@@ -179,6 +183,8 @@ def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str, qp_solver: str, con
     ocp.constraints.idxbu = np.arange(4)
     ocp.constraints.lbu = np.asarray(data["lb"][0, :4], float)
     ocp.constraints.ubu = np.asarray(data["ub"][0, :4], float)
+    if "sbx_idx" in data.files:
+        _state_bounds(np, ocp, data)
     so = ocp.solver_options
     # acados weights every stage cost by its time step (the terminal cost
     # not); the dynamics are discrete, so unit time steps leave them alone and
@@ -193,6 +199,26 @@ def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str, qp_solver: str, con
     so.print_level = 0
     ocp.code_export_directory = os.path.join(workdir, f"c_generated_code_{model.name}")
     return ocp
+
+
+def _state_bounds(np, ocp, data) -> None:
+    """The state rows (``sbx_*`` of the input): bounds on x at stages 1..N-1 (idxbx) and
+    at the terminal stage (idxbx_e), the soft ones with slacks (idxsbx, idxsbx_e) of
+    cost zl' sl + zu' su + 1/2 (sl' Zl sl + su' Zu su) -- the OCP's z s + 1/2 Z s^2
+    (one slack per row there: a row cannot be past both sides at once)."""
+    idx = np.asarray(data["sbx_idx"], np.int64).reshape(-1)
+    lo = np.asarray(data["sbx_lo"], float).reshape(-1)
+    hi = np.asarray(data["sbx_hi"], float).reshape(-1)
+    soft = np.flatnonzero(np.asarray(data["sbx_soft"]).reshape(-1))
+    z = np.asarray(data["sbx_z"], float).reshape(-1)[soft]
+    Z = np.asarray(data["sbx_Z"], float).reshape(-1)[soft]
+    c, cost = ocp.constraints, ocp.cost
+    c.idxbx, c.lbx, c.ubx = idx, lo, hi
+    c.idxbx_e, c.lbx_e, c.ubx_e = idx, lo.copy(), hi.copy()
+    if soft.size:
+        c.idxsbx, c.idxsbx_e = soft, soft.copy()
+        cost.zl, cost.zu, cost.Zl, cost.Zu = z, z.copy(), Z, Z.copy()
+        cost.zl_e, cost.zu_e, cost.Zl_e, cost.Zu_e = z.copy(), z.copy(), Z.copy(), Z.copy()
 
 
 def _set_problem(solver, N: int, x0, p, lb, ub) -> None:

@@ -9,7 +9,8 @@ table order; :func:`peer_rows` runs those whose environment was asked for.
 
 Every peer is given, per recorded step, ``N``, the weights ``Q`` and ``R``
 (diagonals), ``xi0``, ``lb`` / ``ub`` (K, 4N), ``budget_s`` (the row budget),
-and with active-bound QPs ``active_xi0``, ``active_lb``, ``active_ub``; it
+and with active-bound QPs ``active_xi0``, ``active_lb``, ``active_ub`` (the acados
+peer also the state rows of the configuration: :func:`state_bound_inputs`); it
 writes ``U``, ``time_us``, ``meta`` (JSON text), ``U_active`` and
 ``time_us_active`` back (:func:`run_peer`).
 """
@@ -170,6 +171,7 @@ class AcadosPeer(Peer):
             "p": p,
             "consts": json.dumps(consts),
         }
+        inputs.update(state_bound_inputs(cfg))
         if self.partial:
             inputs["cond_n"] = np.asarray(cond_n_candidates(cfg.mpc.horizon), np.int64)
             inputs["sweep_steps"] = self.sweep_steps
@@ -191,6 +193,30 @@ class AcadosPeer(Peer):
         return out
 
 
+#: What stands for a missing side of a state bound in acados (its ACADOS_INFTY).
+ACADOS_INFTY = 1e10
+
+
+def state_bound_inputs(cfg) -> dict:
+    """The acados peer's inputs of ``cfg``'s ``[[qp.state_bounds]]`` ({} without): the
+    components ``sbx_idx`` (idxbx at stages 1..N-1 and idxbx_e), their bounds
+    ``sbx_lo`` / ``sbx_hi`` (a missing side: -/+ACADOS_INFTY), ``sbx_soft`` and the
+    slack weights ``sbx_z`` (l1, acados' zl = zu) and ``sbx_Z`` (l2, Zl = Zu): acados'
+    slack cost zl' sl + 1/2 sl' diag(Zl) sl is the OCP's z s + 1/2 Z s^2 (the stage
+    costs are not rescaled: unit time steps, see acados_peer.py)."""
+    rows = cfg.qp.state_bounds
+    if not rows:
+        return {}
+    return {
+        "sbx_idx": np.array([r.index for r in rows], np.int64),
+        "sbx_lo": np.array([-ACADOS_INFTY if r.lower is None else r.lower for r in rows]),
+        "sbx_hi": np.array([ACADOS_INFTY if r.upper is None else r.upper for r in rows]),
+        "sbx_soft": np.array([r.soft for r in rows], np.int64),
+        "sbx_z": np.array([r.l1 for r in rows], float),
+        "sbx_Z": np.array([r.l2 for r in rows], float),
+    }
+
+
 class TinympcPeer(Peer):
     """TinyMPC: ADMM on the LTI hover-stage model, the per-step xi_0 and input box."""
 
@@ -205,6 +231,11 @@ class TinympcPeer(Peer):
         from se23gen.controllers.lqr import hover_stage, stage_models
 
         cfg = problem.cfg
+        if cfg.qp.state_bounds:
+            raise PeerSkip(
+                "the state-row problem: TinyMPC's state bounds are hard boxes of its ADMM "
+                "(no L1 / L2 slack penalty), and its model is the LTI hover stage"
+            )
         mc = cfg.mpc
         As, Bs = stage_models(
             hover_stage(cfg.params),
