@@ -1,9 +1,10 @@
 """The bench problem with active state constraints: a soft position-error tube.
 
 The problem of one horizon N is the bench's configuration at N (``mpc``) with
-the state-bound set :data:`TUBE` added (``[[qp.state_bounds]]``: a soft row
-``-TUBE_M <= xi_p,i <= TUBE_M`` on each position-error component, the exact-penalty
-default weights l1 = 1e6, l2 = 1e2, at stages 1..N-1 and the terminal stage; the
+the state-bound set of :func:`tube_bounds` added (``[[qp.state_bounds]]``: a soft
+row ``-TUBE_M <= xi_p,i <= TUBE_M`` on each position-error component, slack weights
+l1 = TUBE_L1 = 1e3, l2 = 1e2 (why not the default 1e6: :data:`TUBE_L1`), at stages
+1..N-1 and the terminal stage; the
 generation is cached as ``.bench/gen/NAME-tube``: :func:`tube_config`), flown in
 closed loop by that generated C step on ``circle-fast`` under the ``aggressive``
 scenario (:data:`SCENARIO`, :data:`TRAJECTORY`), whose 0.2-0.3 m tracking error
@@ -42,6 +43,13 @@ from se23gen.bench.recording import QPSet
 
 #: The tube's half-width on each position-error component, m.
 TUBE_M = 0.25
+#: The slack weights of the tube's rows, l1 s + 1/2 l2 s^2.  l1 is 1e3, not the
+#: exact-penalty default 1e6: at 1e6 acados' HPIPM fails 52 of 600 QPs at N = 10
+#: (status 4, QP failure, with 200 iterations allowed), so the peer could not be
+#: shown to solve the same problem; 1e3 is 10x the ``mpc`` config's largest state
+#: weight (the rows may give a little where their multiplier exceeds it).
+TUBE_L1 = 1e3
+TUBE_L2 = 1e2
 #: The scenario and trajectory the state-row problem is recorded on.
 SCENARIO = "aggressive"
 TRAJECTORY = "circle-fast"
@@ -52,10 +60,14 @@ STATE_STEPS = 2000
 ACTIVE_TOL = 1e-7
 
 
-def tube_bounds(half_width: float = TUBE_M) -> tuple[dict, ...]:
-    """The ``[[qp.state_bounds]]`` of the tube: soft |xi_p,i| <= half_width, default weights."""
+def tube_bounds(half_width: float = TUBE_M, l1: float = TUBE_L1, l2: float = TUBE_L2):
+    """The ``[[qp.state_bounds]]`` of the tube: soft |xi_p,i| <= half_width, slack cost
+    l1 s + 1/2 l2 s^2."""
     w = float(half_width)
-    return tuple({"state": f"p_{a}", "lower": -w, "upper": w} for a in "xyz")
+    return tuple(
+        {"state": f"p_{a}", "lower": -w, "upper": w, "soft": True, "l1": l1, "l2": l2}
+        for a in "xyz"
+    )
 
 
 def tube_config(cfg, bounds=None):

@@ -40,7 +40,8 @@ of solving, at least 100 steps; 0 = never), and the layout:
 
 With ``sbx_idx`` (the bench's state-row problem) the input also holds state
 rows ``sbx_lo <= x_k[sbx_idx] <= sbx_hi`` at stages 1..N, soft where
-``sbx_soft`` with the slack cost ``sbx_z s + 1/2 sbx_Z s^2`` (:func:`_state_bounds`).
+``sbx_soft`` with the slack cost ``sbx_z s + 1/2 sbx_Z s^2`` (:func:`_state_bounds`),
+and ``qp_iter_max``, the QP solver's iteration cap (else acados' default).
 
 Cost: LINEAR_LS, W = 2 blkdiag(Q, R), W_e = 2 P (acados halves it) and unit
 time steps (acados scales each stage cost by its time step; the dynamics are
@@ -196,6 +197,8 @@ def _ocp(np, ca, AcadosModel, AcadosOcp, data, workdir: str, qp_solver: str, con
     if qp_solver.startswith("PARTIAL_CONDENSING"):
         so.qp_solver_cond_N = int(cond_n)
     so.hessian_approx = "GAUSS_NEWTON"
+    if "qp_iter_max" in data.files:
+        so.qp_solver_iter_max = int(data["qp_iter_max"])
     so.print_level = 0
     ocp.code_export_directory = os.path.join(workdir, f"c_generated_code_{model.name}")
     return ocp

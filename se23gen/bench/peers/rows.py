@@ -195,6 +195,9 @@ class AcadosPeer(Peer):
 
 #: What stands for a missing side of a state bound in acados (its ACADOS_INFTY).
 ACADOS_INFTY = 1e10
+#: acados' QP iteration cap on the state-row problem (its default 50 leaves 19 of 600
+#: QPs of the tube at N = 10 at the cap, up to 0.15 of the range off, status 0).
+STATE_ROWS_QP_ITER_MAX = 200
 
 
 def state_bound_inputs(cfg) -> dict:
@@ -203,11 +206,13 @@ def state_bound_inputs(cfg) -> dict:
     ``sbx_lo`` / ``sbx_hi`` (a missing side: -/+ACADOS_INFTY), ``sbx_soft`` and the
     slack weights ``sbx_z`` (l1, acados' zl = zu) and ``sbx_Z`` (l2, Zl = Zu): acados'
     slack cost zl' sl + 1/2 sl' diag(Zl) sl is the OCP's z s + 1/2 Z s^2 (the stage
-    costs are not rescaled: unit time steps, see acados_peer.py)."""
+    costs are not rescaled: unit time steps, see acados_peer.py); and ``qp_iter_max``
+    (STATE_ROWS_QP_ITER_MAX)."""
     rows = cfg.qp.state_bounds
     if not rows:
         return {}
     return {
+        "qp_iter_max": STATE_ROWS_QP_ITER_MAX,
         "sbx_idx": np.array([r.index for r in rows], np.int64),
         "sbx_lo": np.array([-ACADOS_INFTY if r.lower is None else r.lower for r in rows]),
         "sbx_hi": np.array([ACADOS_INFTY if r.upper is None else r.upper for r in rows]),
