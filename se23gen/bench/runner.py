@@ -15,6 +15,7 @@ measurements (:mod:`~se23gen.bench.realtime`) and assembles the JSON document
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -248,13 +249,19 @@ def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
     build.ensure_built(lib_dir)
     steps = steps_at(opts.state_steps, N)
     log(f"{tag}: {origin}; recording {steps} steps of {sr.TRAJECTORY} ({sr.SCENARIO})")
-    rec = record_closed_loop(lib_dir, steps, opts.seed, sr.SCENARIO, sr.TRAJECTORY)
+    flown = record_closed_loop(
+        lib_dir, steps + sr.EXTRA_STEPS, opts.seed, sr.SCENARIO, sr.TRAJECTORY
+    )
+    window = sr.binding_window(flown, steps)
+    rec = sr.trimmed(flown, window)
     rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
     none = active_bound_set(qps, 0)[0]
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
-    rows += _qp_rows(ctx, qps, none, opts.row_budget_s, N, label, tag, state_rows=True)
+    budget = min(opts.row_budget_s, sr.STATE_ROW_BUDGET_S)
+    rows += _qp_rows(ctx, qps, none, budget, N, label, tag, state_rows=True)
     if envs:
-        rows += peer_rows(cfg, label, rec, qps, opts, envs, tag)
+        popts = dataclasses.replace(opts, row_budget_s=budget)
+        rows += peer_rows(cfg, label, rec, qps, popts, envs, tag)
     seed_row = next((r for r in rows if isinstance(r, RowData) and r.name == "ocp_riccati"), None)
     seeds = None
     if seed_row is not None:
@@ -274,7 +281,11 @@ def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
         "steps_recorded": len(rec),
         "reference": ref_info,
         "active_bound_qps": None,
-        "state_rows": sr.describe(cfg),
+        "state_rows": {
+            **sr.describe(cfg),
+            "recorded_steps": [window.start, window.stop],
+            "row_budget_s": budget,
+        },
         "wall_s": time.perf_counter() - t_start,
     }
     return out, info

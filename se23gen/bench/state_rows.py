@@ -9,9 +9,11 @@ generation is cached as ``.bench/gen/NAME-tube``: :func:`tube_config`), flown in
 closed loop by that generated C step on ``circle-fast`` under the ``aggressive``
 scenario (:data:`SCENARIO`, :data:`TRAJECTORY`), whose 0.2-0.3 m tracking error
 (the velocity estimate's lag) reaches the tube: the rows bind on part of the
-QPs, mostly at the first stages of the horizon (the JSON's ``state_rows`` of the
-run counts them).  Its rows in the JSON and the table have ``config`` =
-``mpc+tube`` (:func:`problem_label`).
+QPs, in bursts where the error peaks, then along most of the horizon on one
+component (the run's ``reference`` counts them per QP and per stage).  The
+problem's steps start just before the first burst (:func:`binding_window`).
+Its rows in the JSON and the table have ``config`` = ``mpc+tube``
+(:func:`problem_label`).
 
 The rows' QP is the step's condensed QP (H, g, the input box) plus the
 tube's rows on the predicted error, x_k = F_k U + f_k (F, f from the stage
@@ -53,8 +55,14 @@ TUBE_L2 = 1e2
 #: The scenario and trajectory the state-row problem is recorded on.
 SCENARIO = "aggressive"
 TRAJECTORY = "circle-fast"
-#: Closed-loop steps recorded for the state-row problem (BenchOptions.state_steps).
-STATE_STEPS = 2000
+#: The row budget of the state-row problem's rows, s (at most BenchOptions.row_budget_s).
+STATE_ROW_BUDGET_S = 5.0
+#: The closed loop is flown this many steps longer than the problem's steps, and the
+#: problem starts BINDING_MARGIN steps before the first one whose position error
+#: reaches 0.9 TUBE_M (:func:`binding_window`): the spin-up before it binds no row,
+#: and rows that stop at their budget see the tube bind early on.
+EXTRA_STEPS = 1000
+BINDING_MARGIN = 50
 #: A row is counted active when the reference's C x_k is within this fraction of the
 #: row's width (uc - lc) of a bound, or past it.
 ACTIVE_TOL = 1e-7
@@ -74,6 +82,24 @@ def tube_config(cfg, bounds=None):
     """``cfg`` with the tube's state bounds (its name ends in ``-tube``: the cache key)."""
     qp = dataclasses.replace(cfg.qp, state_bounds=tube_bounds() if bounds is None else bounds)
     return dataclasses.replace(cfg, name=f"{cfg.name}-tube", qp=qp)
+
+
+def binding_window(rec, steps: int, half_width: float = TUBE_M) -> slice:
+    """The ``steps`` recorded steps of the problem: from BINDING_MARGIN steps before the
+    first whose position error |p - p_ref| reaches 0.9 half_width (the start when none
+    does; at most ``len(rec) - steps``)."""
+    err = np.linalg.norm(rec.state[:, :3] - rec.window[:, 0, :3], axis=1)
+    hit = np.flatnonzero(err >= 0.9 * half_width)
+    a = max(int(hit[0]) - BINDING_MARGIN, 0) if hit.size else 0
+    a = min(a, max(len(rec) - int(steps), 0))
+    return slice(a, a + int(steps))
+
+
+def trimmed(rec, sl: slice):
+    """The recording's steps ``sl`` (a Recording; the replays start cold there)."""
+    from se23gen.bench.recording import Recording
+
+    return Recording(t=rec.t[sl], state=rec.state[sl], window=rec.window[sl], dt=rec.dt[sl])
 
 
 def problem_label(config: str) -> str:
