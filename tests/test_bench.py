@@ -1,7 +1,8 @@
 """``se23gen bench``: a tiny run's JSON schema and the accuracy check (no timing assertions).
 
-The tiny run (200 closed-loop steps, N = 10, no peers, short real-time runs)
-goes through the CLI into a temporary work directory; the generated rows must
+The tiny run (200 closed-loop steps, N = 10, no peers, short real-time runs; 200
+steps of the state-row problem) goes through the CLI into a temporary work
+directory; the generated rows must
 agree with the tight reference, and a deliberately wrong answer must be
 marked wrong by the same scoring the rows use.
 """
@@ -33,6 +34,7 @@ def tiny(tmp_path_factory):
     argv = [
         "bench", "--json", str(out), "--steps", "200", "--horizons", "10", "--skip-peers",
         "--realtime-duration", "1", "--sim-duration", "0.5", "--work", str(d / "work"),
+        "--state-steps", "200",
     ]  # fmt: skip
     assert main(argv) == 0
     return json.loads(out.read_text()), d / "work"
@@ -47,7 +49,8 @@ def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
     doc, _ = tiny
     assert set(doc) >= {"results", "realtime_factor"}
     assert _finite(doc["realtime_factor"]) and doc["realtime_factor"] > 0
-    rows = doc["results"]
+    assert {r["config"] for r in doc["results"]} == {"mpc", "mpc+tube"}
+    rows = [r for r in doc["results"] if r["config"] == "mpc"]
     names = [r["name"] for r in rows]
     assert set(names) <= set(bench.ROW_NAMES)
     assert len(names) == len(set(names))  # one row per name at N = 10
@@ -86,7 +89,7 @@ def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
 def test_generated_rows_agree_with_the_tight_reference(tiny):
     doc, _ = tiny
     for r in doc["results"]:
-        if r["name"].startswith("generated_"):
+        if r["name"].startswith("generated_") and r["config"] == "mpc":
             assert r["steps"] == 200
             assert r["max_err"] <= bench.ERR_TOL, r
             assert r["bound_violation"] <= bench.BOUND_TOL, r
@@ -102,6 +105,31 @@ def test_generated_rows_agree_with_the_tight_reference(tiny):
     q = next(r for r in doc["results"] if r["name"] == "generated_qp_only")
     assert q["active_bounds"]["max_err"] <= bench.ERR_TOL and not q["active_bounds"]["wrong"]
     assert doc["runs"][0]["reference"]["unresolved_steps"] == 0
+
+
+@pytest.mark.slow
+def test_the_state_row_problem_has_its_rows_right_and_says_what_it_skipped(tiny):
+    from se23gen.bench.solvers import STATE_ROWS_SKIP
+
+    doc, _ = tiny
+    rows = {r["name"]: r for r in doc["results"] if r["config"] == "mpc+tube"}
+    assert list(rows) == list(bench.ROW_NAMES)  # every row, once, in table order
+    run = doc["runs"][1]
+    ref, info = run["reference"], run["state_rows"]
+    assert run["config"] == "mpc+tube" and run["steps_recorded"] == 200
+    assert ref["unresolved_steps"] == 0 and ref["tight_not_kkt_certified"] == 0
+    assert [b["state"] for b in info["state_bounds"]] == ["p_x", "p_y", "p_z"]
+    assert ref["qps_with_active_rows"] > 0 and ref["rows_per_qp"] == 30
+    for name in ("generated_c", "generated_ctypes", "ocp_riccati"):
+        r = rows[name]
+        assert r["steps"] == 200 and not r["wrong"] and r["max_err"] <= bench.ERR_TOL, r
+        a = r["active_bounds"]  # the steps with an active state row
+        assert a["qps"] == a["steps"] == ref["qps_with_active_rows"] and not a["wrong"], a
+    for name in ("generated_qp_only", "python_reference", "clarabel", "osqp", "daqp"):
+        assert rows[name]["skipped"] == STATE_ROWS_SKIP
+    assert rows["acados"]["skipped"] == "--skip-peers"
+    t = {x["target"] for x in doc["targets"]}
+    assert "ocp_riccati mpc+tube N=10 max_err <= 1e-6" in t
 
 
 @pytest.mark.slow

@@ -59,7 +59,7 @@ TRAJECTORY = "circle-fast"
 STATE_ROW_BUDGET_S = 5.0
 #: The closed loop is flown this many steps longer than the problem's steps, and the
 #: problem starts BINDING_MARGIN steps before the first one whose position error
-#: reaches 0.9 TUBE_M (:func:`binding_window`): the spin-up before it binds no row,
+#: reaches TUBE_M (:func:`binding_window`): the spin-up before it binds no row,
 #: and rows that stop at their budget see the tube bind early on.
 EXTRA_STEPS = 1000
 BINDING_MARGIN = 50
@@ -86,10 +86,10 @@ def tube_config(cfg, bounds=None):
 
 def binding_window(rec, steps: int, half_width: float = TUBE_M) -> slice:
     """The ``steps`` recorded steps of the problem: from BINDING_MARGIN steps before the
-    first whose position error |p - p_ref| reaches 0.9 half_width (the start when none
+    first whose position error |p - p_ref| reaches half_width (the start when none
     does; at most ``len(rec) - steps``)."""
     err = np.linalg.norm(rec.state[:, :3] - rec.window[:, 0, :3], axis=1)
-    hit = np.flatnonzero(err >= 0.9 * half_width)
+    hit = np.flatnonzero(err >= half_width)
     a = max(int(hit[0]) - BINDING_MARGIN, 0) if hit.size else 0
     a = min(a, max(len(rec) - int(steps), 0))
     return slice(a, a + int(steps))

@@ -58,6 +58,15 @@ class AcadosOcpSolver:
             "A0": np.asarray(A0).tolist(),
             "B0": np.asarray(B0).tolist(),
         }
+        # the state rows and their slack costs, where the script set them
+        for part, names in (
+            (ocp.constraints, ("idxbx", "lbx", "ubx", "idxbx_e", "lbx_e", "ubx_e", "idxsbx",
+                               "idxsbx_e")),
+            (ocp.cost, ("zl", "zu", "Zl", "Zu", "zl_e", "zu_e", "Zl_e", "Zu_e")),
+        ):  # fmt: skip
+            for name in names:
+                if hasattr(part, name):
+                    doc[name] = np.asarray(getattr(part, name)).tolist()
         with open(json_file, "w") as fh:
             json.dump(doc, fh)
         self.p, self.lbu, self.ubu = [None] * self.N, [None] * self.N, [None] * self.N
