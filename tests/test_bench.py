@@ -120,12 +120,12 @@ def test_the_state_row_problem_has_its_rows_right_and_says_what_it_skipped(tiny)
     assert ref["unresolved_steps"] == 0 and ref["tight_not_kkt_certified"] == 0
     assert [b["state"] for b in info["state_bounds"]] == ["p_x", "p_y", "p_z"]
     assert ref["qps_with_active_rows"] > 0 and ref["rows_per_qp"] == 30
-    for name in ("generated_c", "generated_ctypes", "ocp_riccati"):
+    for name in ("generated_c", "generated_ctypes", "ocp_riccati", "daqp"):
         r = rows[name]
         assert r["steps"] == 200 and not r["wrong"] and r["max_err"] <= bench.ERR_TOL, r
         a = r["active_bounds"]  # the steps with an active state row
         assert a["qps"] == a["steps"] == ref["qps_with_active_rows"] and not a["wrong"], a
-    for name in ("generated_qp_only", "python_reference", "clarabel", "osqp", "daqp"):
+    for name in ("generated_qp_only", "python_reference", "clarabel", "osqp", "qrqp_codegen"):
         assert rows[name]["skipped"] == STATE_ROWS_SKIP
     assert rows["acados"]["skipped"] == "--skip-peers"
     t = {x["target"] for x in doc["targets"]}

@@ -141,6 +141,19 @@ def test_the_ocp_riccati_row_has_the_rows_and_matches_the_reference(tube):
     assert entry["subset"] == "steps with an active state row"
 
 
+def test_daqp_with_the_rows_and_their_slacks_solves_the_same_problem(tube):
+    from se23gen.bench.solvers import QP_ROWS, DaqpRowsQP, SolverContext
+    from se23gen.bench.timing import run_qp_solver
+
+    cfg, rec, qps, _, _, Ustar, _, act, work = tube
+    assert {r.name for r in QP_ROWS if r.make_rows} == {"daqp", "ocp_riccati"}
+    ctx = SolverContext(cfg=cfg, lib_dir=work, sizes={}, rec=rec, work=work)
+    rd = run_qp_solver(DaqpRowsQP(ctx, qps), qps, np.arange(len(qps)), 0.0)
+    sc = bench.score(rd.U, Ustar[rd.idx], qps.lb[rd.idx], qps.ub[rd.idx])
+    assert not sc["wrong"] and rd.solver_ok.all(), sc
+    assert not sr.active_rows_entry(Ustar, qps, act)(rd)["wrong"]
+
+
 def test_acados_is_given_the_same_rows_and_slack_weights(tube, tmp_path):
     from se23gen.bench.peers import rows as pr
 

@@ -29,6 +29,18 @@ initial error scaled until input bounds bind on each
 Each row at the largest horizon carries its growth ratio t(N) / t(previous N)
 (t(100) / t(50) by default: :func:`~.table.growth`).
 
+**The problem with active state rows** (:mod:`~.state_rows`, ``--state-steps``,
+0 = skip): at every N, the same configuration plus a soft position-error tube
+(``[[qp.state_bounds]]``), flown by its own generated C step on ``circle-fast``
+under ``aggressive`` where the tube binds; its rows have ``config`` =
+``mpc+tube``: ``generated_c``, ``generated_ctypes``, ``ocp_riccati`` (with the
+same rows), ``daqp`` (the condensed QP with the rows and their slacks as
+variables) and the acados configurations (the same rows as ``idxbx`` /
+``idxsbx`` with matched slack weights), scored against a tight reference with
+the rows; their ``active_bounds`` are their times and scores on the steps with an
+active state row.  The other condensed box-QP rows and TinyMPC are skipped there,
+saying why (``QPRow.make_rows``: the factory of a row on that problem).
+
 Where things live (one job a module):
 
 ==============================  ===========================================================
@@ -49,11 +61,14 @@ module                          holds
                                 polish), :func:`score`, the JSON row of a RowData
 :mod:`~.peers`                  acados / TinyMPC: environments, stage data, the peer
                                 registry ``PEER_ROWS``, and the scripts they run
+:mod:`~.state_rows`             the problem with state rows: the tube, its recording
+                                window, the condensed rows, the tight reference with rows
 :mod:`~.realtime`               the real-time factor and the ``se23gen sim`` subprocess
 :mod:`~.table`                  targets, verdicts, machine and settings, the printed
                                 table, the JSON file
-:mod:`~.runner`                 :func:`bench_one` (one (config, N)), :func:`run`,
-                                :func:`main`
+:mod:`~.runner`                 :func:`bench_one` (one (config, N)),
+                                :func:`~.runner.bench_state_rows` (its state-row
+                                problem), :func:`run`, :func:`main`
 ==============================  ===========================================================
 
 Each module's docstring says what it measures and how (budgets and orders in

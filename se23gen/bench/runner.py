@@ -96,14 +96,15 @@ def _qp_rows(
 ) -> list[RowData | dict]:
     """Every row of QP_ROWS on the run's QPs and on the active-bound sequence, each
     timed with the same budget (warm rows in order, cold ones in spread order);
-    ``state_rows``: the state-row problem's (rows without ``QPRow.state_rows`` skipped)."""
+    ``state_rows``: the state-row problem's (``QPRow.make_rows``; rows without skipped)."""
 
     def order(solver, K):
         return np.arange(K) if solver.warm else spread_order(K)
 
     out: list[RowData | dict] = []
     for row in QP_ROWS:
-        if state_rows and not row.state_rows:
+        make = row.make_rows if state_rows else row.make
+        if make is None:
             out.append(skipped_row(row.name, N, config, STATE_ROWS_SKIP))
             continue
         if row.max_N is not None and N > row.max_N:
@@ -112,7 +113,7 @@ def _qp_rows(
             continue
         try:
             with quiet_stdout():
-                solver = row.make(ctx, qps)
+                solver = make(ctx, qps)
         except Exception as exc:  # noqa: BLE001 - a solver that cannot be set up is a skip
             if row.required:
                 raise

@@ -135,6 +135,65 @@ class DaqpQP:
         return np.asarray(x, float), flag > 0, int(info.get("iterations", 0))
 
 
+class DaqpRowsQP:
+    """DAQP on the state-row problem: the condensed QP with the rows and one slack per soft
+    row as variables (:mod:`se23gen.bench.state_rows`): min 1/2 y' blkdiag(H, diag Z) y
+    + (g, z)'y, the box and s >= 0 as simple bounds, each row twice (C x - s <= uc,
+    C x + s >= lc) as a general row; warm from its last working set."""
+
+    name = "daqp"
+    warm = True
+    note = "state rows: the condensed QP with the rows and their slacks as variables"
+    timing = "daqp.Model.update(H, f, A, bupper, blower) + solve() (rows condensed outside)"
+    INF = 1e30
+
+    def __init__(self, ctx: SolverContext, qps: QPSet) -> None:
+        import daqp
+
+        from se23gen.bench import state_rows as sr
+        from se23gen.controllers.mpc import _state_rows
+
+        cfg = ctx.cfg
+        p, consts = ctx.stage_blocks()
+        self.sr, self.stage = sr, (p, "euler", consts)
+        self.rows = _state_rows(cfg.qp.state_bounds, cfg.mpc.horizon, cfg.nx)
+        self.n = qps.n
+        self.m = daqp.Model()
+        a = self.prepare(qps, 0)
+        flag = self.m.setup(*a)
+        if isinstance(flag, tuple):
+            flag = flag[0]
+        if flag is not None and flag < 0:
+            raise Se23genError(f"daqp setup failed (exitflag {flag})")
+        self.out = None
+
+    def prepare(self, qps: QPSet, i: int):
+        rs = self.sr.qp_rows(qps, i, self.rows, self.stage)
+        n, si = self.n, np.flatnonzero(rs.soft)
+        ns, m = si.size, rs.c.size
+        H = np.zeros((n + ns, n + ns))
+        H[:n, :n] = qps.H[i]
+        H[n + np.arange(ns), n + np.arange(ns)] = rs.Z[si]
+        f = np.concatenate([qps.g[i], rs.z[si]])
+        S = np.zeros((m, ns))
+        S[si, np.arange(ns)] = 1.0
+        A = np.vstack([np.hstack([rs.G, -S]), np.hstack([rs.G, S])])
+        inf = self.INF
+        up = np.concatenate([np.minimum(rs.uc - rs.c, inf), np.full(m, inf)])
+        lo = np.concatenate([np.full(m, -inf), np.maximum(rs.lc - rs.c, -inf)])
+        bu = np.concatenate([qps.ub[i], np.full(ns, inf), up])
+        bl = np.concatenate([qps.lb[i], np.zeros(ns), lo])
+        return H, f, A, bu, bl
+
+    def solve(self, a) -> None:
+        self.m.update(H=a[0], f=a[1], A=a[2], bupper=a[3], blower=a[4])
+        self.out = self.m.solve()
+
+    def result(self):
+        x, _fval, flag, info = self.out
+        return np.asarray(x, float)[: self.n], flag > 0, int(info.get("iterations", 0))
+
+
 def _upper_triangle_csc(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(rows, cols, indptr) of the dense upper triangle of an n x n matrix in CSC order:
     ``H[rows, cols]`` are then the values of the sparse P that OSQP and Clarabel take."""
@@ -500,9 +559,9 @@ class QPRow:
     #: the largest horizon the row runs at (a skipped row beyond: the cold dense solvers
     #: take 0.1-2 s a QP at N = 100, which the bench's time budget has no room for)
     max_N: int | None = None
-    #: also runs on the state-row problem (its adapter takes the configuration's
-    #: ``[[qp.state_bounds]]``); else a skipped row there (STATE_ROWS_SKIP)
-    state_rows: bool = False
+    #: the factory on the state-row problem (the adapter takes the configuration's
+    #: ``[[qp.state_bounds]]``); None: a skipped row there (STATE_ROWS_SKIP)
+    make_rows: Callable[[SolverContext, QPSet], object] | None = None
 
 
 #: Why a condensed box-QP row is skipped on the state-row problem.
@@ -537,9 +596,9 @@ QP_ROWS: tuple[QPRow, ...] = (
     ),
     QPRow("clarabel", lambda ctx, q: ClarabelQP(q), max_N=SLOW_MAX_N),
     QPRow("osqp", lambda ctx, q: OsqpQP(q), required=True),
-    QPRow("daqp", lambda ctx, q: DaqpQP(q), required=True),
+    QPRow("daqp", lambda ctx, q: DaqpQP(q), required=True, make_rows=DaqpRowsQP),
     QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n), max_N=SLOW_MAX_N),
     QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n), max_N=SLOW_MAX_N),
     QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work), max_N=SLOW_MAX_N),
-    QPRow("ocp_riccati", OcpRiccatiQP, state_rows=True),
+    QPRow("ocp_riccati", OcpRiccatiQP, make_rows=OcpRiccatiQP),
 )
