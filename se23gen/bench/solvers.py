@@ -103,6 +103,19 @@ class GeneratedQP:
         return self.U, self.status == 0, self.it.value
 
 
+def _daqp_model(H, f, A, bupper, blower):
+    """A daqp.Model set up on its first QP (Se23genError when DAQP refuses it)."""
+    import daqp
+
+    m = daqp.Model()
+    flag = m.setup(H, f, A, bupper, blower)
+    if isinstance(flag, tuple):
+        flag = flag[0]
+    if flag is not None and flag < 0:
+        raise Se23genError(f"daqp setup failed (exitflag {flag})")
+    return m
+
+
 class DaqpQP:
     """daqp.Model: update(H, f, bounds) + solve, warm from its previous working set."""
 
@@ -111,16 +124,8 @@ class DaqpQP:
     timing = "daqp.Model.update(H, f, bupper, blower) + solve()"
 
     def __init__(self, qps: QPSet) -> None:
-        import daqp
-
-        n = qps.n
-        self.m = daqp.Model()
-        self.A = np.zeros((0, n))
-        flag = self.m.setup(qps.H[0], qps.g[0], self.A, qps.ub[0], qps.lb[0])
-        if isinstance(flag, tuple):
-            flag = flag[0]
-        if flag is not None and flag < 0:
-            raise Se23genError(f"daqp setup failed (exitflag {flag})")
+        self.A = np.zeros((0, qps.n))
+        self.m = _daqp_model(qps.H[0], qps.g[0], self.A, qps.ub[0], qps.lb[0])
         self.out = None
 
     def prepare(self, qps: QPSet, i: int):
@@ -148,8 +153,6 @@ class DaqpRowsQP:
     INF = 1e30
 
     def __init__(self, ctx: SolverContext, qps: QPSet) -> None:
-        import daqp
-
         from se23gen.bench import state_rows as sr
         from se23gen.controllers.mpc import _state_rows
 
@@ -158,13 +161,7 @@ class DaqpRowsQP:
         self.sr, self.stage = sr, (p, "euler", consts)
         self.rows = _state_rows(cfg.qp.state_bounds, cfg.mpc.horizon, cfg.nx)
         self.n = qps.n
-        self.m = daqp.Model()
-        a = self.prepare(qps, 0)
-        flag = self.m.setup(*a)
-        if isinstance(flag, tuple):
-            flag = flag[0]
-        if flag is not None and flag < 0:
-            raise Se23genError(f"daqp setup failed (exitflag {flag})")
+        self.m = _daqp_model(*self.prepare(qps, 0))
         self.out = None
 
     def prepare(self, qps: QPSet, i: int):
