@@ -58,7 +58,7 @@ class BenchOptions:
     reference_budget_s: float = 30.0
     active_qps: int = 2000
     #: closed-loop steps of the state-row problem (se23gen.bench.state_rows; 0 = skip it)
-    state_steps: int = 2000
+    state_steps: int = 1000
     peer_install_timeout_s: float = 600.0
     peer_run_timeout_s: float = 900.0
     realtime_duration_s: float = 30.0
