@@ -85,6 +85,8 @@ place in the table.  Its factory gets a :class:`~.solvers.SolverContext`
 A_k, B_k: ``ctx.stage_blocks()``) of an OCP solver.  The row is timed, scored,
 timed and checked on the active-bound sequence and printed with no other
 change.
+On the state-row problem the row runs only with a ``make_rows``
+factory (given the configuration with its ``[[qp.state_bounds]]``).
 
 **Adding a peer configuration** (as ``acados_pcond`` and ``acados_qpoases``
 are): add a :class:`~.peers.Peer` (subclass, or an instance with other

@@ -4,8 +4,10 @@
   10 us, the generated QP no slower than DAQP's, >= 4x faster than acados at
   N = 10, >= 3x faster than ``acados_best`` -- the fastest right acados
   configuration -- at every N, with and without active bounds, >= 20x real
-  time, ``se23gen sim`` under 3.5 s, the generated rows right), each
-  ``{target, value, limit, met}``;
+  time, ``se23gen sim`` under 3.5 s, the generated rows right; on the
+  state-row problem ``NAME+tube``: >= 3x faster than its ``acados_best`` with
+  and without active state rows, ``generated_c`` N = 50 <= 200 us with them and
+  <= 60 us with no active constraint), each ``{target, value, limit, met}``;
 * :func:`growth` -- each row's growth ratio t(N_max) / t(N_prev) of the two
   largest horizons of the run (t(100) / t(50) by default), median and p99,
   also with active bounds;
