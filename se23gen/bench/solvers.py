@@ -103,6 +103,19 @@ class GeneratedQP:
         return self.U, self.status == 0, self.it.value
 
 
+def _daqp_model(H, f, A, bupper, blower):
+    """A daqp.Model set up on its first QP (Se23genError when DAQP refuses it)."""
+    import daqp
+
+    m = daqp.Model()
+    flag = m.setup(H, f, A, bupper, blower)
+    if isinstance(flag, tuple):
+        flag = flag[0]
+    if flag is not None and flag < 0:
+        raise Se23genError(f"daqp setup failed (exitflag {flag})")
+    return m
+
+
 class DaqpQP:
     """daqp.Model: update(H, f, bounds) + solve, warm from its previous working set."""
 
@@ -111,16 +124,8 @@ class DaqpQP:
     timing = "daqp.Model.update(H, f, bupper, blower) + solve()"
 
     def __init__(self, qps: QPSet) -> None:
-        import daqp
-
-        n = qps.n
-        self.m = daqp.Model()
-        self.A = np.zeros((0, n))
-        flag = self.m.setup(qps.H[0], qps.g[0], self.A, qps.ub[0], qps.lb[0])
-        if isinstance(flag, tuple):
-            flag = flag[0]
-        if flag is not None and flag < 0:
-            raise Se23genError(f"daqp setup failed (exitflag {flag})")
+        self.A = np.zeros((0, qps.n))
+        self.m = _daqp_model(qps.H[0], qps.g[0], self.A, qps.ub[0], qps.lb[0])
         self.out = None
 
     def prepare(self, qps: QPSet, i: int):
@@ -133,6 +138,57 @@ class DaqpQP:
     def result(self):
         x, _fval, flag, info = self.out
         return np.asarray(x, float), flag > 0, int(info.get("iterations", 0))
+
+
+class DaqpRowsQP:
+    """DAQP on the state-row problem: the condensed QP with the rows and one slack per soft
+    row as variables (:mod:`se23gen.bench.state_rows`): min 1/2 y' blkdiag(H, diag Z) y
+    + (g, z)'y, the box and s >= 0 as simple bounds, each row twice (C x - s <= uc,
+    C x + s >= lc) as a general row; warm from its last working set."""
+
+    name = "daqp"
+    warm = True
+    note = "state rows: the condensed QP with the rows and their slacks as variables"
+    timing = "daqp.Model.update(H, f, A, bupper, blower) + solve() (rows condensed outside)"
+    INF = 1e30
+
+    def __init__(self, ctx: SolverContext, qps: QPSet) -> None:
+        from se23gen.bench import state_rows as sr
+        from se23gen.controllers.mpc import _state_rows
+
+        cfg = ctx.cfg
+        p, consts = ctx.stage_blocks()
+        self.sr, self.stage = sr, (p, "euler", consts)
+        self.rows = _state_rows(cfg.qp.state_bounds, cfg.mpc.horizon, cfg.nx)
+        self.n = qps.n
+        self.m = _daqp_model(*self.prepare(qps, 0))
+        self.out = None
+
+    def prepare(self, qps: QPSet, i: int):
+        rs = self.sr.qp_rows(qps, i, self.rows, self.stage)
+        n, si = self.n, np.flatnonzero(rs.soft)
+        ns, m = si.size, rs.c.size
+        H = np.zeros((n + ns, n + ns))
+        H[:n, :n] = qps.H[i]
+        H[n + np.arange(ns), n + np.arange(ns)] = rs.Z[si]
+        f = np.concatenate([qps.g[i], rs.z[si]])
+        S = np.zeros((m, ns))
+        S[si, np.arange(ns)] = 1.0
+        A = np.vstack([np.hstack([rs.G, -S]), np.hstack([rs.G, S])])
+        inf = self.INF
+        up = np.concatenate([np.minimum(rs.uc - rs.c, inf), np.full(m, inf)])
+        lo = np.concatenate([np.full(m, -inf), np.maximum(rs.lc - rs.c, -inf)])
+        bu = np.concatenate([qps.ub[i], np.full(ns, inf), up])
+        bl = np.concatenate([qps.lb[i], np.zeros(ns), lo])
+        return H, f, A, bu, bl
+
+    def solve(self, a) -> None:
+        self.m.update(H=a[0], f=a[1], A=a[2], bupper=a[3], blower=a[4])
+        self.out = self.m.solve()
+
+    def result(self):
+        x, _fval, flag, info = self.out
+        return np.asarray(x, float)[: self.n], flag > 0, int(info.get("iterations", 0))
 
 
 def _upper_triangle_csc(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -350,15 +406,16 @@ class QrqpCodegenQP:
         return self.x, self.flag == 0, 0
 
 
-def _ocp_library(cfg, st, work: Path) -> Path:
-    """The compiled OCP solver of ``cfg``'s horizon and Euler structure ``st`` in
-    ``work/gen/ocp-NAME/`` (rendered and compiled again only when its sources change)."""
+def _ocp_library(cfg, st, work: Path, nc: int = 0, method: str = "eliminate") -> Path:
+    """The compiled OCP solver of ``cfg``'s horizon and Euler structure ``st`` (``nc`` rows
+    a stage and at the terminal stage, E held by ``method``) in ``work/gen/ocp-NAME/``
+    (rendered and compiled again only when its sources change)."""
     from se23gen import build, ocp_runtime
 
     N = cfg.mpc.horizon
     d = Path(work) / "gen" / f"ocp-{cfg.name}"
     probe = d / "render"
-    ocp_runtime.render(probe, st, N, 0, 0, tv_cost=False, method="eliminate")
+    ocp_runtime.render(probe, st, N, nc, nc, tv_cost=False, method=method)
     key = {n: build.sha256_file(probe / n) for n in sorted(os.listdir(probe))}
     key["cc"] = build.compiler()
     stamp = d / "build.json"
@@ -371,7 +428,12 @@ def _ocp_library(cfg, st, work: Path) -> Path:
 
 class OcpRiccatiQP:
     """The generated stage-wise OCP QP solver (Riccati recursion, dual active set),
-    warm through ``se23_ocp_shift``, on the recorded QPs in the stage-wise form."""
+    warm through ``se23_ocp_shift``, on the recorded QPs in the stage-wise form.
+
+    With ``[[qp.state_bounds]]`` in the configuration (the state-row problem,
+    :mod:`se23gen.bench.state_rows`) the solver is rendered with those rows
+    (:func:`se23gen.controllers.mpc._state_rows`, constant along the run) and the
+    Schur method the generated step embeds; without, the elimination."""
 
     name = "ocp_riccati"
     warm = True
@@ -381,6 +443,7 @@ class OcpRiccatiQP:
     def __init__(self, ctx: SolverContext, qps: QPSet) -> None:
         from se23gen import ocp_codegen, ocp_qp, ocp_runtime
         from se23gen.bench.peers.stage_data import terminal_cost
+        from se23gen.controllers.mpc import _state_rows
 
         cfg = ctx.cfg
         mc = cfg.mpc
@@ -390,9 +453,12 @@ class OcpRiccatiQP:
         st = ocp_codegen.euler_structure(cfg.nx, consts)
         self.flops = ocp_codegen.flops_per_stage(st)
         self.N = N = mc.horizon
-        self.c = ocp_runtime.COCP(
-            _ocp_library(cfg, st, ctx.work), st, N, 0, 0, tv_cost=False, method="eliminate"
-        )
+        nc = len(cfg.qp.state_bounds)
+        method = "schur" if nc else "eliminate"
+        so = _ocp_library(cfg, st, ctx.work, nc, method)
+        self.c = ocp_runtime.COCP(so, st, N, nc, nc, tv_cost=False, method=method)
+        if nc:
+            self.note += f"; {N * nc + nc} state rows (Schur method, as in the generated step)"
         self.p = p
         A = np.array([st.matrices(p[0, k], np.zeros(0))[0] for k in range(N)])
         B = np.array([st.matrices(p[0, k], np.zeros(0))[1] for k in range(N)])
@@ -405,8 +471,9 @@ class OcpRiccatiQP:
             P=2.0 * terminal_cost(cfg),
             lbu=qps.lb[0].reshape(N, 4),
             ubu=qps.ub[0].reshape(N, 4),
+            **_state_rows(cfg.qp.state_bounds, N, cfg.nx),
         )
-        self.c.load(first)  # Q, R, P and the zero terms once; per step: Av, x0, box
+        self.c.load(first)  # Q, R, P, the rows, the zero terms once; per step: Av, x0, box
         self.Av = self.c.qp_field("Av", N * st.nav)
         self.x0 = self.c.qp_field("x0", cfg.nx)
         self.lbu = self.c.qp_field("lbu", N * 4)
@@ -414,7 +481,7 @@ class OcpRiccatiQP:
         self.u = np.zeros(N * 4)
         self.it = ctypes.c_int(0)
         self.p_it = ctypes.pointer(self.it)
-        self.max_iter = ocp_qp.default_max_iter(N, 4, 0, 0)
+        self.max_iter = ocp_qp.default_max_iter(N, 4, nc, nc)
         vp = ctypes.c_void_p
         self.args = (
             vp(ctypes.addressof(self.c.ws_buf)),
@@ -489,6 +556,13 @@ class QPRow:
     #: the largest horizon the row runs at (a skipped row beyond: the cold dense solvers
     #: take 0.1-2 s a QP at N = 100, which the bench's time budget has no room for)
     max_N: int | None = None
+    #: the factory on the state-row problem (the adapter takes the configuration's
+    #: ``[[qp.state_bounds]]``); None: a skipped row there (STATE_ROWS_SKIP)
+    make_rows: Callable[[SolverContext, QPSet], object] | None = None
+
+
+#: Why a condensed box-QP row is skipped on the state-row problem.
+STATE_ROWS_SKIP = "state-row problem: the adapter takes the condensed box QP only (no rows)"
 
 
 def _generated(ctx: SolverContext, q: QPSet) -> GeneratedQP:
@@ -519,9 +593,9 @@ QP_ROWS: tuple[QPRow, ...] = (
     ),
     QPRow("clarabel", lambda ctx, q: ClarabelQP(q), max_N=SLOW_MAX_N),
     QPRow("osqp", lambda ctx, q: OsqpQP(q), required=True),
-    QPRow("daqp", lambda ctx, q: DaqpQP(q), required=True),
+    QPRow("daqp", lambda ctx, q: DaqpQP(q), required=True, make_rows=DaqpRowsQP),
     QPRow("qpoases", lambda ctx, q: ConicQP("qpoases", q.n), max_N=SLOW_MAX_N),
     QPRow("qrqp", lambda ctx, q: ConicQP("qrqp", q.n), max_N=SLOW_MAX_N),
     QPRow("qrqp_codegen", lambda ctx, q: QrqpCodegenQP(q.n, ctx.work), max_N=SLOW_MAX_N),
-    QPRow("ocp_riccati", OcpRiccatiQP),
+    QPRow("ocp_riccati", OcpRiccatiQP, make_rows=OcpRiccatiQP),
 )
