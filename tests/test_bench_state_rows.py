@@ -38,7 +38,7 @@ def tube(tmp_path_factory):
     _, base, _ = bench.library_dir("mpc", 10, work)
     cfg = sr.tube_config(base)
     lib_dir, _ = generated_dir(cfg, work)
-    flown = bench.record_closed_loop(lib_dir, 300 + sr.EXTRA_STEPS, 0, sr.SCENARIO, sr.TRAJECTORY)
+    flown = bench.record_closed_loop(lib_dir, 300 + sr.EXTRA_STEPS, 0, sr.scenario(), sr.TRAJECTORY)
     rec = sr.trimmed(flown, sr.binding_window(flown, 300))
     qps, _ = bench.extract_qps(lib_dir, rec)
     rows = _state_rows(cfg.qp.state_bounds, 10, cfg.nx)

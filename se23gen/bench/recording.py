@@ -70,16 +70,16 @@ def record_closed_loop(
     lib_dir: Path,
     steps: int,
     seed: int = 0,
-    scenario: str = "paper",
+    scenario="paper",
     trajectory: str = "circle",
 ) -> Recording:
-    """Fly ``trajectory`` (default the circle) of ``scenario`` (default ``paper``) with
-    the C controller of ``lib_dir``."""
+    """Fly ``trajectory`` (default the circle) of ``scenario`` (a name, default ``paper``,
+    or a :class:`~se23gen.sim.scenarios.Scenario`) with the C controller of ``lib_dir``."""
     from se23gen import reference
     from se23gen.runtime import CMPC
     from se23gen.sim import scenarios, simulate
 
-    sc = scenarios.make(scenario)
+    sc = scenarios.make(scenario) if isinstance(scenario, str) else scenario
     params = sc.controller_params
     duration = steps * sc.dt
     ref = reference.named(trajectory, params, duration)

@@ -7,8 +7,11 @@ l1 = TUBE_L1 = 1e3, l2 = 1e2 (why not the default 1e6: :data:`TUBE_L1`), at stag
 1..N-1 and the terminal stage; the
 generation is cached as ``.bench/gen/NAME-tube``: :func:`tube_config`), flown in
 closed loop by that generated C step on ``circle-fast`` under the ``aggressive``
-scenario (:data:`SCENARIO`, :data:`TRAJECTORY`), whose 0.2-0.3 m tracking error
-(the velocity estimate's lag) reaches the tube: the rows bind on part of the
+scenario with its velocity estimate the finite-difference low-pass filter
+(:func:`scenario`: :data:`SCENARIO`, :data:`ESTIMATOR`, :data:`TRAJECTORY`; the
+scenario's own model-aided filter tracks to ~20 mm, inside any tube worth
+benchmarking), whose 0.2-0.3 m tracking error (the estimate's 50 ms lag) reaches
+the tube: the rows bind on part of the
 QPs, in bursts where the error peaks, then along most of the horizon on one
 component (the run's ``reference`` counts them per QP and per stage).  The
 problem's steps start just before the first burst (:func:`binding_window`).
@@ -52,8 +55,11 @@ TUBE_M = 0.25
 #: weight (the rows may give a little where their multiplier exceeds it).
 TUBE_L1 = 1e3
 TUBE_L2 = 1e2
-#: The scenario and trajectory the state-row problem is recorded on.
+#: The scenario, its velocity estimator and the trajectory the state-row problem is
+#: recorded on ("none": the sensor's fd_lowpass estimate alone, whose lag makes the
+#: error reach the tube; :func:`scenario`).
 SCENARIO = "aggressive"
+ESTIMATOR = "none"
 TRAJECTORY = "circle-fast"
 #: The row budget of the state-row problem's rows, s (at most BenchOptions.row_budget_s).
 STATE_ROW_BUDGET_S = 5.0
@@ -66,6 +72,14 @@ BINDING_MARGIN = 50
 #: A row is counted active when the reference's C x_k is within this fraction of the
 #: row's width (uc - lc) of a bound, or past it.
 ACTIVE_TOL = 1e-7
+
+
+def scenario():
+    """The scenario the state-row problem is flown on: :data:`SCENARIO` with
+    :data:`ESTIMATOR` in place of its own estimator."""
+    from se23gen.sim import scenarios
+
+    return scenarios.make(SCENARIO).replace(estimator=ESTIMATOR)
 
 
 def tube_bounds(half_width: float = TUBE_M, l1: float = TUBE_L1, l2: float = TUBE_L2):
@@ -424,6 +438,7 @@ def describe(cfg) -> dict:
         "state_bounds": [r.to_dict() for r in cfg.qp.state_bounds],
         "stages": "1..N-1 and the terminal stage N (stage 0 is measured)",
         "scenario": SCENARIO,
+        "estimator": ESTIMATOR,
         "trajectory": TRAJECTORY,
         "active_bounds_means": "the steps where the reference holds a state row at a bound "
         "(or past it, slack > 0)",
