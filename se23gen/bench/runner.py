@@ -249,7 +249,8 @@ def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
     lib_dir, origin = generated_dir(cfg, opts.work)
     build.ensure_built(lib_dir)
     steps = steps_at(opts.state_steps, N)
-    log(f"{tag}: {origin}; recording {steps} steps of {sr.TRAJECTORY} ({sr.SCENARIO}, estimator {sr.ESTIMATOR})")
+    where = f"{sr.TRAJECTORY} ({sr.SCENARIO}, estimator {sr.ESTIMATOR})"
+    log(f"{tag}: {origin}; recording {steps} steps of {where}")
     flown = record_closed_loop(
         lib_dir, steps + sr.EXTRA_STEPS, opts.seed, sr.scenario(), sr.TRAJECTORY
     )
