@@ -170,10 +170,12 @@ class Companion:
         self.pose = PoseInput(
             cfg.pose_source, cfg.target_ids, self.validator, self.est, self.clock.now
         )
-        tilt_max, self.fence_margin_m, limits_note = flight_limits(cfg, self.ref, self.period)
+        self.tilt_max_deg, self.fence_margin_m, limits_note = flight_limits(
+            cfg, self.ref, self.period
+        )
         if limits_note:
             self._say(limits_note)
-        self.limiter = sf.SetpointLimiter(self.params, tilt_max)
+        self.limiter = sf.SetpointLimiter(self.params, self.tilt_max_deg)
         self.failsafes = sf.FailsafeCounter()
         shift = max(3 * self.period, (self.ctrl.n_stages - 1) * self.ctrl.window_step)
         self.ladder = sf.FallbackLadder(shift_s=shift, hover_s=1.0)
@@ -261,7 +263,7 @@ class Companion:
         (``ctrl`` as it is then: tests wrap it before the flight)."""
         return plan_flight(
             self.cfg, self.params, self.ref, self.ctrl, self.est.p.copy(), self.period,
-            self.backend, self.fence_margin_m,
+            self.backend, self.fence_margin_m, self.tilt_max_deg,
         )  # fmt: skip
 
     # ---- the flight as seen from outside -------------------------------------------------

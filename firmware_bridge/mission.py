@@ -38,6 +38,7 @@ __all__ = [
     "freeze_integral",
     "make_flight_controller",
     "flight_limits",
+    "hand_limits",
     "plan_flight",
     "track_reference",
 ]
@@ -251,10 +252,13 @@ class Mission:
 
 def plan_flight(
     cfg: FlyConfig, params, ref, ctrl, p, period: float, backend: str,
-    fence_margin_m: float = DEFAULT_FENCE_MARGIN_M,
+    fence_margin_m: float = DEFAULT_FENCE_MARGIN_M, tilt_max_deg: float | None = None,
 ):  # fmt: skip
     """(mission, geofence) for a vehicle at ``p``, or FlyError saying why not (module docstring).
 
+    A controller that takes stage constraints (``accepts_constraints``: ``mpc-preview``)
+    is given the geofence and ``tilt_max_deg`` (the limiter's) as its own limits
+    (:func:`hand_limits`), so it plans inside what the bridge enforces last.
     Also times the controller under test (which warms it up) and warms up the PIV.
     """
     s0 = ref.sample(0.0)
@@ -279,6 +283,7 @@ def plan_flight(
         fence = sf.Geofence.around(mission.points, margin_xy=margin, margin_up=margin)
     if not all(fence.contains(q) for q in mission.points):
         raise FlyError("the planned flight leaves the geofence")
+    hand_limits(ctrl, fence, tilt_max_deg)
     x = np.zeros(18)  # at rest on the reference's start
     st = ref.sample(0.0).stage()
     x[0:6] = st[0:6]
@@ -295,6 +300,29 @@ def plan_flight(
     mission.pid.step(0.0, x, mission.phases[1].sampler(0.0))
     mission.pid.reset()
     return mission, fence
+
+
+def hand_limits(ctrl, fence, tilt_max_deg: float | None) -> bool:
+    """Give a controller that takes stage constraints (``accepts_constraints``) the
+    bridge's geofence box (its bottom face the floor) and tilt limit, the protocol the
+    simulator follows (:meth:`se23gen.sim.Constraints.stage_limits`); the bridge's own
+    checks stay the last line of defence.  Returns whether the controller took them;
+    FlyError when it refuses them (a limit outside its config's range)."""
+    if not getattr(ctrl, "accepts_constraints", False):
+        return False
+    limits = {
+        "fence_lower": tuple(float(v) for v in fence.lo),
+        "fence_upper": tuple(float(v) for v in fence.hi),
+        "floor": float(fence.lo[2]),
+    }
+    if tilt_max_deg is not None:
+        limits["tilt_max_deg"] = float(tilt_max_deg)
+    try:
+        ctrl.set_constraints(limits)
+    except Exception as exc:  # noqa: BLE001
+        name = type(ctrl).__name__
+        raise FlyError(f"controller {name} refused the flight's limits: {exc}") from exc
+    return True
 
 
 def _step_time_p90(ctrl, ref, x, period: float) -> float:

@@ -433,3 +433,45 @@ def test_the_bridge_flies_the_aggressive_circle_inside_its_limits_in_lockstep():
     assert s["failsafe_events"] == 0 and s["tilt_limited"] == 0
     assert comp.est.kf is not None  # the scenario's estimator
     assert s["pos_err_rms_m"] < 0.05  # (fd_lowpass: 0.17 m on the same flight)
+
+
+def test_the_bridge_hands_its_fence_and_tilt_limit_to_an_mpc_that_takes_constraints():
+    """mission.hand_limits: mpc-preview (C) takes the bridge's geofence box, its bottom as
+    the floor, and the limiter's tilt limit (read back from the C workspace); mpc has no
+    stage constraints and is left alone; a limit the controller refuses is a FlyError
+    naming it, not a flight without it."""
+    from firmware_bridge.mission import FlyError, hand_limits
+    from firmware_bridge.safety import Geofence
+    from se23gen.runtime import CMPC
+
+    fence = Geofence(lo=np.array([-2.0, -1.5, -0.5]), hi=np.array([2.5, 1.0, 2.0]))
+    preview = CMPC("mpc-preview", dt=DT)
+    assert hand_limits(preview, fence, 61.5)
+    got = preview.get_constraints()
+    np.testing.assert_allclose(got[0:3], fence.lo)
+    np.testing.assert_allclose(got[3:6], fence.hi)
+    assert got[6] == pytest.approx(-0.5) and got[8] == pytest.approx(61.5)
+    assert not hand_limits(CMPC("mpc", dt=DT), fence, 61.5)
+    with pytest.raises(FlyError, match="tilt_max_deg"):
+        hand_limits(preview, fence, 120.0)
+    np.testing.assert_allclose(preview.get_constraints()[8], 61.5)  # unchanged
+
+
+@pytest.mark.slow
+def test_the_bridge_flies_mpc_preview_on_the_aggressive_circle_inside_the_limits_it_gave_it():
+    """``se23gen fly --lockstep --scenario aggressive --trajectory circle-fast --controller
+    mpc-preview``: the C step flies the drag-aware reference with the bridge's fence and
+    tilt limit as its stage constraints; the flight completes with no failsafe."""
+    from firmware_bridge.harness import lockstep_flight
+
+    fly = {"scenario": "aggressive", "trajectory": "circle-fast", "duration": 10.0,
+           "controller": "mpc-preview", "backend": "c"}  # fmt: skip
+    sitl_cfg = {"scenario": "aggressive", "trajectory": "circle-fast"}
+    comp, sitl, _, _ = lockstep_flight(fly=fly, sitl=sitl_cfg, seconds=400.0)
+    s = comp.summary()
+    assert (s["state"], s["exit_reason"]) == ("done", "flight complete")
+    assert s["failsafe_events"] == 0 and s["tilt_limited"] == 0
+    lim = comp.ctrl.get_constraints()
+    assert lim[8] == pytest.approx(comp.tilt_max_deg)
+    assert all(lo < 0.0 for lo in lim[0:2]) and lim[6] <= 0.0
+    assert s["pos_err_rms_m"] < 0.05
