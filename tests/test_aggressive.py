@@ -418,21 +418,28 @@ def test_montecarlo_on_aggressive_reports_the_constraint_summary(tmp_path, capsy
 
 
 @pytest.mark.slow
-def test_the_bridge_flies_the_aggressive_circle_inside_its_limits_in_lockstep():
+@pytest.mark.parametrize("controller", ["mpc", "mpc-preview"])
+def test_the_bridge_flies_the_aggressive_circle_inside_its_limits_in_lockstep(controller):
     """``se23gen fly --lockstep --scenario aggressive --trajectory circle-fast``: the track is
     entered from rest, the bridge's tilt limit and fence are the scenario's, the estimate
-    is the model-aided filter's; the flight completes with no failsafe and no tilt clip."""
+    is the model-aided filter's; the flight completes with no failsafe and no tilt clip.
+    mpc-preview (C) flies the drag-aware reference with the bridge's fence and tilt limit
+    as its stage constraints."""
     from firmware_bridge.harness import lockstep_flight
 
     fly = {"scenario": "aggressive", "trajectory": "circle-fast", "duration": 10.0,
-           "controller": "mpc", "backend": "auto"}  # fmt: skip
+           "controller": controller, "backend": "c"}  # fmt: skip
     sitl_cfg = {"scenario": "aggressive", "trajectory": "circle-fast"}
     comp, sitl, _, _ = lockstep_flight(fly=fly, sitl=sitl_cfg, seconds=400.0)
     s = comp.summary()
     assert (s["state"], s["exit_reason"]) == ("done", "flight complete")
     assert s["failsafe_events"] == 0 and s["tilt_limited"] == 0
     assert comp.est.kf is not None  # the scenario's estimator
-    assert s["pos_err_rms_m"] < 0.05  # (fd_lowpass: 0.17 m on the same flight)
+    assert s["pos_err_rms_m"] < 0.05  # (mpc with fd_lowpass: 0.17 m on the same flight)
+    if controller == "mpc-preview":
+        lim = comp.ctrl.get_constraints()
+        assert lim[8] == pytest.approx(comp.tilt_max_deg)
+        assert all(lo < 0.0 for lo in lim[0:2]) and lim[6] <= 0.0
 
 
 def test_the_bridge_hands_its_fence_and_tilt_limit_to_an_mpc_that_takes_constraints():
@@ -455,23 +462,3 @@ def test_the_bridge_hands_its_fence_and_tilt_limit_to_an_mpc_that_takes_constrai
     with pytest.raises(FlyError, match="tilt_max_deg"):
         hand_limits(preview, fence, 120.0)
     np.testing.assert_allclose(preview.get_constraints()[8], 61.5)  # unchanged
-
-
-@pytest.mark.slow
-def test_the_bridge_flies_mpc_preview_on_the_aggressive_circle_inside_the_limits_it_gave_it():
-    """``se23gen fly --lockstep --scenario aggressive --trajectory circle-fast --controller
-    mpc-preview``: the C step flies the drag-aware reference with the bridge's fence and
-    tilt limit as its stage constraints; the flight completes with no failsafe."""
-    from firmware_bridge.harness import lockstep_flight
-
-    fly = {"scenario": "aggressive", "trajectory": "circle-fast", "duration": 10.0,
-           "controller": "mpc-preview", "backend": "c"}  # fmt: skip
-    sitl_cfg = {"scenario": "aggressive", "trajectory": "circle-fast"}
-    comp, sitl, _, _ = lockstep_flight(fly=fly, sitl=sitl_cfg, seconds=400.0)
-    s = comp.summary()
-    assert (s["state"], s["exit_reason"]) == ("done", "flight complete")
-    assert s["failsafe_events"] == 0 and s["tilt_limited"] == 0
-    lim = comp.ctrl.get_constraints()
-    assert lim[8] == pytest.approx(comp.tilt_max_deg)
-    assert all(lo < 0.0 for lo in lim[0:2]) and lim[6] <= 0.0
-    assert s["pos_err_rms_m"] < 0.05
