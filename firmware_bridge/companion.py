@@ -21,10 +21,16 @@ cycle, on an injectable monotonic clock:
    -- from the loop itself, never from a thread.
 5. **Log** one row (:mod:`firmware_bridge.flight_log`); kick the watchdog.
 
-Timing: the loop sleeps to each deadline (``MonotonicClock.sleep_until``; with
-``spin`` / ``--spin`` it busy-waits instead, at nice -10); a cycle's compute is
-timed from wake to send, and its thread's CPU time recorded
-(``compute_cpu_us``; missed deadlines and solves: :mod:`firmware_bridge.flight_log`).
+Timing: the loop waits for each deadline receiving (:meth:`Companion.wait_receiving`):
+it blocks on the link (select) until 250 us before the deadline and decodes each
+message as it arrives, then polls the link while it spins to the deadline, so
+step 1 of a cycle finds only what came in its last ``RX_LAST_S``; decoding a pose
+in Python (0.2-0.5 ms) no longer lies between the wake and the send, whose
+interval it made uneven (with ``spin`` / ``--spin`` it polls the whole wait,
+at nice -10).  On a manual clock (lockstep) the loop sleeps to the deadline
+and the cycle receives everything.  A cycle's compute is timed from wake to
+send, and its thread's CPU time recorded (``compute_cpu_us``; missed deadlines
+and solves: :mod:`firmware_bridge.flight_log`).
 The garbage collector is frozen and disabled during the flight (a
 young-generation collection runs once a second).  A
 :class:`~firmware_bridge.safety.Watchdog` thread blocks the link's sends when
@@ -94,6 +100,7 @@ from firmware_bridge.mission import (
     track_reference,
 )
 from firmware_bridge.pose_input import PoseInput
+from firmware_bridge.wire.clock import yield_cpu
 
 __all__ = [
     "ABORTED",
@@ -133,6 +140,9 @@ __all__ = [
 LIVE_GAP_CAP_PERIODS = 4
 #: The companion's HEARTBEAT period (s), as MAVLink asks of every component.
 HEARTBEAT_PERIOD_S = 1.0
+#: What arrives in the last RX_LAST_S before a deadline is left to the cycle's receive
+#: (the wait stops polling then, so the cycle starts on time).
+RX_LAST_S = 5e-5
 
 
 class Companion:
@@ -229,6 +239,7 @@ class Companion:
         self._usage = getattr(self.clock, "usage", None) or (lambda: (0, 0, 0, 0))
         self._usage0 = (0, 0, 0, 0)
         self._rx_count = 0
+        self._rx_ahead = 0  # messages decoded while waiting for the cycle (wait_receiving)
 
     def _load_params(self):
         """``--params FILE`` (QuadrotorParams as JSON), else the scenario's controller params."""
@@ -263,7 +274,7 @@ class Companion:
         (``ctrl`` as it is then: tests wrap it before the flight)."""
         return plan_flight(
             self.cfg, self.params, self.ref, self.ctrl, self.est.p.copy(), self.period,
-            self.backend, self.fence_margin_m, self.tilt_max_deg,
+            self.backend, self.fence_margin_m, self.tilt_max_deg, self._perf,
         )  # fmt: skip
 
     # ---- the flight as seen from outside -------------------------------------------------
@@ -338,13 +349,13 @@ class Companion:
 
     # ---- receive and send ---------------------------------------------------------------
 
-    def _receive(self) -> None:
+    def _receive(self) -> int:
+        """Decode and dispatch what has arrived; returns how many messages."""
         # on datagram links nothing but HEARTBEAT counts until the autopilot's address is
         # known (then the link accepts that address only)
         tr = self.link.transport
         unlocked = getattr(tr, "datagram", False) and tr.locked_peer is None
         got = self.link.poll()
-        self._rx_count = len(got)
         for rx in got:
             name = rx.msg.get_type()
             if unlocked and name != "HEARTBEAT":
@@ -358,6 +369,32 @@ class Companion:
                 h(rx.msg, rx)
             except Exception:  # noqa: BLE001 - a malformed message is dropped, never raised
                 self.validator.reject("handler_error")
+        return len(got)
+
+    def wait_receiving(self, deadline: float) -> None:
+        """Wait for ``deadline`` and decode what arrives meanwhile (module docstring,
+        "Timing"): block on the link until the clock's spin window, then poll it while
+        spinning until ``RX_LAST_S`` before the deadline, then spin to it.  Messages are
+        stamped on receipt either way; the cycle counts them (``rx_messages``).  A manual
+        clock just sleeps to the deadline."""
+        clock = self.clock
+        if getattr(clock, "kind", "") != "monotonic":
+            clock.sleep_until(deadline)
+            return
+        try:
+            spin_s = float(getattr(clock, "spin_s", 0.0))
+            block_until = deadline - spin_s
+            while (rest := block_until - clock.now()) > 0:
+                if self.link.wait(rest):
+                    self._rx_ahead += self._receive()
+            poll_until = deadline - RX_LAST_S
+            while clock.now() < poll_until:
+                self._rx_ahead += self._receive()
+                yield_cpu()
+        except Exception as exc:  # noqa: BLE001 - as in cycle(): stop commanding, safely
+            self.link.block_sends()
+            self.engagement.halt(clock.now(), f"internal error: {type(exc).__name__}: {exc}", 3)
+        clock.sleep_until(deadline)
 
     def _heartbeat(self, now: float) -> None:
         if now < self.t_next_hb:
@@ -438,7 +475,8 @@ class Companion:
         self._watch(now)
         perf = self._perf
         p0 = perf()
-        self._receive()
+        self._rx_count = self._rx_ahead + self._receive()
+        self._rx_ahead = 0
         self.est.predict(now)
         p1 = perf()
         age = now - self.est.t_sample if self.est.valid else math.inf
@@ -525,7 +563,7 @@ class Companion:
         try:
             t_next = clock.now()
             while self.state not in TERMINAL:
-                clock.sleep_until(t_next)
+                self.wait_receiving(t_next)
                 self.cycle()
                 t_next += period
                 now = clock.now()

@@ -253,13 +253,17 @@ class Mission:
 def plan_flight(
     cfg: FlyConfig, params, ref, ctrl, p, period: float, backend: str,
     fence_margin_m: float = DEFAULT_FENCE_MARGIN_M, tilt_max_deg: float | None = None,
+    perf=None,
 ):  # fmt: skip
     """(mission, geofence) for a vehicle at ``p``, or FlyError saying why not (module docstring).
 
     A controller that takes stage constraints (``accepts_constraints``: ``mpc-preview``)
     is given the geofence and ``tilt_max_deg`` (the limiter's) as its own limits
     (:func:`hand_limits`), so it plans inside what the bridge enforces last.
-    Also times the controller under test (which warms it up) and warms up the PIV.
+    Also times the controller under test (which warms it up) on ``perf`` (the
+    companion's compute timer: ``time.perf_counter`` in a real flight, the manual
+    clock's in lockstep, where the check cannot depend on the machine's load) and
+    warms up the PIV.
     """
     s0 = ref.sample(0.0)
     off = float(np.hypot(p[0] - s0.p[0], p[1] - s0.p[1]))
@@ -288,7 +292,7 @@ def plan_flight(
     st = ref.sample(0.0).stage()
     x[0:6] = st[0:6]
     x[6:15] = st[6:15]
-    p90 = _step_time_p90(ctrl, ref, x, period)
+    p90 = _step_time_p90(ctrl, ref, x, period, perf or time.perf_counter)
     budget = PREFLIGHT_STEP_FRAC * period  # the rest of the cycle needs the other half
     if cfg.overrun_check and p90 > budget:
         raise FlyError(
@@ -325,17 +329,17 @@ def hand_limits(ctrl, fence, tilt_max_deg: float | None) -> bool:
     return True
 
 
-def _step_time_p90(ctrl, ref, x, period: float) -> float:
-    """p90 of the controller's step time over 50 steps on the wall clock (after 10 to
-    warm up); the controller is reset afterwards."""
+def _step_time_p90(ctrl, ref, x, period: float, perf) -> float:
+    """p90 of the controller's step time over 50 steps on ``perf`` (after 10 to warm
+    up); the controller is reset afterwards."""
     from se23gen.sim.runner import WindowSampler
 
     smp = WindowSampler.of(ref, ctrl)
     times = []
     for k in range(60):
         w = smp(k * period)
-        t0 = time.perf_counter()
+        t0 = perf()
         ctrl.step(k * period, x, w)
-        times.append(time.perf_counter() - t0)
+        times.append(perf() - t0)
     ctrl.reset()
     return float(np.percentile(times[10:], 90))

@@ -419,6 +419,27 @@ def test_an_overrun_needs_the_step_to_use_the_time_not_only_to_wait(cpu, ladder,
     assert s["solve_us_max"] == pytest.approx(0.9 * T * 1e6)
 
 
+@pytest.mark.parametrize("per_reading_ms, refused", [(1.5, True), (0.0, False)])
+def test_the_preflight_step_timing_runs_on_the_companions_timer(per_reading_ms, refused):
+    """The pre-flight check (a step's p90 past half the period refuses the flight) times
+    the controller on the companion's compute timer: injected here, 1.5 ms a reading
+    refuses the flight naming the p90; in lockstep the manual clock's timer does not
+    move, so a loaded machine cannot make a lockstep flight fail it."""
+    comp, sitl, ls, _ = lockstep_flight(run=False, fly={"overrun_check": True})
+    t = [0.0]
+
+    def fake_perf():
+        t[0] += per_reading_ms * 1e-3
+        return t[0]
+
+    comp._perf = fake_perf
+    ls.run(8.0, until=lambda: comp.state in (fc.DONE, fc.ABORTED) or comp.mission is not None)
+    if refused:
+        assert comp.state == fc.ABORTED and "per step (p90)" in comp.exit_reason
+    else:
+        assert comp.mission is not None and comp.state != fc.ABORTED
+
+
 def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     import subprocess
     import sys
@@ -431,9 +452,9 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
         assert comp.clock.spin_s == math.inf
         monkeypatch.setattr(time, "sleep", lambda s: pytest.fail("slept in --spin mode"))
         yields = []
-        # the spin hands over the GIL with _yield, in the module MonotonicClock lives in
+        # the spin hands over the GIL with yield_cpu, in the module MonotonicClock lives in
         clock_module = sys.modules[mio.MonotonicClock.__module__]
-        monkeypatch.setattr(clock_module, "_yield", lambda: yields.append(1))
+        monkeypatch.setattr(clock_module, "yield_cpu", lambda: yields.append(1))
         t = [1000.0]  # an injected clock: 0.1 ms per reading, so the count is exact
 
         def fake_monotonic():
@@ -453,6 +474,60 @@ def test_spin_mode_busy_waits_and_stays_out_of_sched_fifo(monkeypatch):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "SCHED_FIFO" not in out.stdout and out.stdout.strip()
+
+
+def _heartbeat_frame():
+    return mio.frame(mio.packer(1, 1), mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+
+
+@pytest.mark.parametrize("spin", [False, True])
+def test_the_wait_for_a_deadline_decodes_what_arrives_so_the_cycle_does_not(spin, monkeypatch):
+    """Companion.wait_receiving on a real UDP link and an injected clock (0.1 ms a
+    reading): a HEARTBEAT that arrives before the deadline is decoded while waiting
+    (blocking on the socket, then polling in the spin window; --spin: polling only),
+    so the cycle's own receive finds nothing, and its log row still counts it."""
+    import socket
+
+    comp = fc.Companion(
+        fc.FlyConfig(spin=spin, connect="udpin:127.0.0.1:0", backend="python", log_path=None,
+                     quiet=True, realtime=False)
+    )  # fmt: skip
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        t = [1000.0]
+
+        def fake_now():
+            t[0] += 1e-4
+            return t[0]
+
+        monkeypatch.setattr(comp.clock, "now", fake_now)
+        tx.sendto(_heartbeat_frame(), comp.link.transport.sock.getsockname())
+        deadline = t[0] + 0.002
+        comp.wait_receiving(deadline)
+        assert t[0] >= deadline - fc.RX_LAST_S
+        assert comp._rx_ahead == 1  # decoded while waiting
+        comp.cycle()
+        assert comp._rx_count == 1 and comp._rx_ahead == 0
+        rec = comp.recorder
+        assert rec.log[rec.n_log - 1, fc.LOG_COLUMNS.index("rx_messages")] == 1
+    finally:
+        tx.close()
+        comp.link.close()
+
+
+def test_on_a_manual_clock_the_wait_only_sleeps_and_the_cycle_receives():
+    clock = mio.ManualClock(5.0)
+    _, link = mio.memory_link_pair((1, 1), (1, 191), clock=clock)
+    comp = fc.Companion(
+        fc.FlyConfig(controller="pid", backend="python", log_path=None, quiet=True),
+        link=link,
+        clock=clock,
+    )
+    link.transport.inject(_heartbeat_frame())
+    comp.wait_receiving(5.002)
+    assert clock.now() == 5.002 and comp._rx_ahead == 0
+    comp.cycle()
+    assert comp._rx_count == 1
 
 
 @pytest.mark.slow

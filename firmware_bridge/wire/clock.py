@@ -13,7 +13,8 @@ import os
 import resource
 import time
 
-_yield = getattr(os, "sched_yield", lambda: None)
+#: sched_yield: gives the CPU to a runnable thread of the same priority and releases the GIL.
+yield_cpu = getattr(os, "sched_yield", lambda: None)
 
 # per-thread resource usage is Linux's; elsewhere the process's (the loop is its main load)
 _RUSAGE_THREAD = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
@@ -57,7 +58,7 @@ class MonotonicClock:
             # runs now rather than after the interpreter's 5 ms switch interval, in
             # the middle of the next cycle; it returns in about a microsecond without
             # letting the CPU idle (time.sleep(0) would sleep the timer slack, ~80 us)
-            _yield()
+            yield_cpu()
 
 
 class ManualClock:
