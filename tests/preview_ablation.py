@@ -11,7 +11,8 @@ that take one ingredient of ``mpc-preview`` away or give one to ``mpc``:
 * ``mpc-preview, model_drag = false``: the packaged config with the drag model off,
   generated into a temporary folder (C; drag-free reference);
 * ``mpc, model_drag``: the 20 ms ``mpc`` with the drag model (Python twin, drag-aware
-  reference);
+  reference), and each half alone: the drag-aware reference with the drag-free model,
+  the drag model with the drag-free reference;
 * ``mpc, rate_lag (tau = 30 ms)`` and ``lqr, rate_lag (tau = 30 ms)``: the body-rate
   loop in the model with the plant's 30 ms time constant (the controller's params get
   ``rate_time_constant = 0.030``; Python; the measured rates fed in; the rate errors
@@ -76,6 +77,13 @@ def variants(scenario: str, trajectory: str, duration: float, nodrag_dir: Path):
     )
     yield "mpc (C)", lambda: runtime.CMPC("mpc", params=P, dt=dt), False
     yield "mpc, model_drag (Python)", lambda: py("mpc", P, True, model_drag=True), True
+    # the two halves of "model_drag + drag-aware reference", each alone
+    yield "mpc, drag-aware reference only (Python)", lambda: py("mpc", P, True), True
+    yield (
+        "mpc, model_drag, drag-free ref (Python)",
+        (lambda: py("mpc", P, False, model_drag=True)),
+        False,
+    )
     q_lag = DEFAULT_MPC_Q + RATE_LAG_Q  # the rate errors weighted as the LQR weighs them
     yield (
         "mpc, rate_lag tau 30 ms (Python)",
