@@ -1,10 +1,10 @@
 """What the preview MPC's edge is made of (README, "Preview MPC": where it wins and why).
 
     .venv/bin/python tests/preview_ablation.py [--duration 30] [--seed 0]
-                                               [--only aggressive|realistic]
+                                               [--only aggressive|realistic|paper]
 
 Not a test (no ``test_`` prefix).  Flies, 30 s each, seed 0, on ``aggressive``
-(``circle-fast``, ``lemniscate-fast``) and ``realistic`` (``circle``), the variants
+(``circle-fast``, ``lemniscate-fast``), ``realistic`` and ``paper`` (``circle``), the variants
 that take one ingredient of ``mpc-preview`` away or give one to ``mpc``:
 
 * ``mpc-preview`` (generated/mpc-preview, C) and ``mpc`` (generated/mpc, C): as packaged;
@@ -35,7 +35,11 @@ from se23gen.controllers.lqr import RATE_LAG_Q
 from se23gen.controllers.mpc_config import DEFAULT_MPC_Q
 from se23gen.sim import runner, scenarios
 
-TRAJECTORIES = {"aggressive": ("circle-fast", "lemniscate-fast"), "realistic": ("circle",)}
+TRAJECTORIES = {
+    "aggressive": ("circle-fast", "lemniscate-fast"),
+    "realistic": ("circle",),
+    "paper": ("circle",),
+}
 RATE_LOOP_S = 0.030  # the realistic / aggressive plant's rate_time_constant
 
 
