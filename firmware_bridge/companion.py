@@ -392,8 +392,7 @@ class Companion:
                 self._rx_ahead += self._receive()
                 yield_cpu()
         except Exception as exc:  # noqa: BLE001 - as in cycle(): stop commanding, safely
-            self.link.block_sends()
-            self.engagement.halt(clock.now(), f"internal error: {type(exc).__name__}: {exc}", 3)
+            self._halt_on_internal_error(clock.now(), exc)
         clock.sleep_until(deadline)
 
     def _heartbeat(self, now: float) -> None:
@@ -459,10 +458,13 @@ class Companion:
         try:
             return self._cycle(now)
         except Exception as exc:  # noqa: BLE001 - last resort: stop commanding, safely
-            why = f"internal error: {type(exc).__name__}: {exc}"
-            self.link.block_sends()
-            self.engagement.halt(now, why, 3)
+            self._halt_on_internal_error(now, exc)
             return self.state
+
+    def _halt_on_internal_error(self, now: float, exc: Exception) -> None:
+        """The last resort of the loop's own code: block the stream, halt (exit code 3)."""
+        self.link.block_sends()
+        self.engagement.halt(now, f"internal error: {type(exc).__name__}: {exc}", 3)
 
     def tick(self) -> None:  # lockstep actor interface
         self.cycle()
