@@ -362,6 +362,35 @@ def test_closed_loop_with_active_state_rows(closed_loop, key, comps, soft):
         assert n_cmp >= len(probs) - 1
 
 
+@pytest.mark.parametrize("key", [("default", 10), ("default", 20)])
+def test_the_penalty_predictor_penalises_a_bound_soft_tube_at_once(closed_loop, key, monkeypatch):
+    """Soft position rows with a small L1 weight, violated with a positive slack along
+    the horizon: the dual method alone walks each row 0 -> +-1 -> +-2 (two iterations
+    a row); with the penalty predictor the same solution (KKT-certified, equal to the
+    predictor-less solve) takes a few rounds, cold and warm."""
+    rng = np.random.default_rng(SEED + 11)
+    probs = closed_loop[key][::3]
+    it = {True: 0, False: 0}
+    n_pen = 0
+    for use in (True, False):
+        monkeypatch.setattr(oq.solver, "PREDICT_ROUNDS", 6 if use else 0)
+        ws = None
+        for qp, _ in probs:
+            q2 = hz.with_rows(qp, np.random.default_rng(rng.integers(1 << 30)), comps=(6, 7, 8),
+                              frac=0.9, soft=True, z=1e-3, Z=1.0)  # fmt: skip
+            cold = oq.solve(q2)
+            warm = oq.solve(q2, ws)
+            assert cold.status == warm.status == oq.OK
+            _assert_kkt(q2, cold)
+            _assert_kkt(q2, warm)
+            assert _rel_err(q2, warm.u, cold.u) <= 1e-9
+            ws = oq.shift(warm.ws, q2.nc)
+            it[use] += cold.iterations + warm.iterations
+            n_pen += int(np.sum(np.abs(cold.ws.cstate) == 2)) if use else 0
+    assert n_pen >= 3 * len(probs)  # rows do bind with a slack
+    assert it[True] <= 0.5 * it[False], it
+
+
 # --------------------------------------------------------------------------------------
 # The method's properties
 # --------------------------------------------------------------------------------------

@@ -1428,6 +1428,13 @@ static void mpc_preview_ocp_E_append(mpc_preview_ocp_workspace* ws, int g, int h
     ws->fresh &= ~FRESH_SCHUR;
 }
 
+/* A soft row outside E to the penalty state cs (0 inactive, +-2 penalised). */
+static void mpc_preview_ocp_penalise(mpc_preview_ocp_workspace* ws, int g, int cs)
+{
+    ws->cstate[g] = (signed char)cs;
+    mpc_preview_ocp_touch(ws, mpc_preview_ocp_gk(g));
+}
+
 static void mpc_preview_ocp_drop(mpc_preview_ocp_workspace* ws, int kind, int a, int b)
 {
     if (kind == K_BOX) {
@@ -1679,6 +1686,96 @@ static mpc_preview_ocp_pend mpc_preview_ocp_most_violated(const mpc_preview_ocp_
         }
     }
     return best;
+}
+
+/* ------------------------------------------------------------------------------------ */
+/* The penalty predictor                                                                 */
+/* ------------------------------------------------------------------------------------ */
+
+/* Rounds of EQP(W) before the dual method that set the penalty state of every soft row
+ * outside E at once from the iterate (the twin's _Solver.predict and
+ * predicted_penalties): an inactive row with a side violated beyond the scan's
+ * tolerance is penalised on it, a penalised row whose side is met with room becomes
+ * inactive; a row changes at most PREDICT_FLIPS times (counted in ws->mark, which the
+ * warm start clears before its own use).  Stops when a round changes nothing, after
+ * PREDICT_ROUNDS rounds or at the cap; each round that changes states is an iteration.
+ * The dual method then starts from that working set, so the solution and statuses
+ * stay the method's.  EQP_FAIL when a factorisation fails, else EQP_OK. */
+/* Row g at the iterate: a side violated beyond the scan's tolerance (out_l / out_u) or
+ * met with room beyond it (room_l / room_u); an absent side is neither. */
+static void mpc_preview_ocp_sides(const mpc_preview_ocp_workspace* ws, const mpc_preview_ocp_qp* qp, int g, int* out_l,
+                         int* out_u, int* room_l, int* room_u)
+{
+    const se23_real cval = mpc_preview_ocp_gval(qp, g, ws->xf, ws->uf);
+    const se23_real sc = mpc_preview_ocp_gscale(qp, g, ws->xf, ws->uf);
+    *out_l = *out_u = *room_l = *room_u = 0;
+    if (mpc_preview_ocp_finite(qp->lc[g])) {
+        const se23_real vl = qp->lc[g] - cval, tl = TOLF * (sc + mpc_preview_ocp_abs(qp->lc[g]));
+        *out_l = vl > tl;
+        *room_l = -vl > tl;
+    }
+    if (mpc_preview_ocp_finite(qp->uc[g])) {
+        const se23_real vu = cval - qp->uc[g], tu = TOLF * (sc + mpc_preview_ocp_abs(qp->uc[g]));
+        *out_u = vu > tu;
+        *room_u = -vu > tu;
+    }
+}
+
+static int mpc_preview_ocp_predict(mpc_preview_ocp_workspace* ws, const mpc_preview_ocp_qp* qp, const mpc_preview_ocp_pend* none,
+                          int max_iter, int* it)
+{
+    int round, g, any = 0;
+    for (g = 0; g < NG; ++g) {
+        any |= qp->soft[g] != 0;
+    }
+    if (!any) {
+        return EQP_OK;
+    }
+    memset(ws->mark, 0, sizeof(ws->mark));
+    for (round = 0; round < MPC_PREVIEW_OCP_PREDICT_ROUNDS; ++round) {
+        mpc_preview_ocp_eqp_out eo;
+        int changed = 0, code;
+        int out_l, out_u, room_l, room_u;
+        if (*it >= max_iter) {
+            return EQP_OK;
+        }
+        code = mpc_preview_ocp_eqp(ws, qp, none, 0, &eo);
+        if (code != EQP_OK) {
+            return code == EQP_FAIL ? EQP_FAIL : EQP_OK;
+        }
+        /* a violated hard row is left to the dual method, from the working set as it is:
+         * its way to an infeasibility certificate is short only without the penalties */
+        for (g = 0; g < NG; ++g) {
+            if (!qp->soft[g] && ws->cstate[g] == 0) {
+                mpc_preview_ocp_sides(ws, qp, g, &out_l, &out_u, &room_l, &room_u);
+                if (out_l || out_u) {
+                    return EQP_OK;
+                }
+            }
+        }
+        for (g = 0; g < NG; ++g) {
+            const int cs = ws->cstate[g];
+            int want;
+            if (!qp->soft[g] || (cs != 0 && cs != 2 && cs != -2) || ws->mark[NN * NU + g] >= MPC_PREVIEW_OCP_PREDICT_FLIPS) {
+                continue;
+            }
+            mpc_preview_ocp_sides(ws, qp, g, &out_l, &out_u, &room_l, &room_u);
+            want = out_u ? 2 : (out_l ? -2 : 0);
+            if ((cs == 2 && !room_u) || (cs == -2 && !room_l)) {
+                want = cs; /* a penalised row stays while its side is not met with room */
+            }
+            if (want != cs) {
+                mpc_preview_ocp_penalise(ws, g, want);
+                ws->mark[NN * NU + g] += 1;
+                changed = 1;
+            }
+        }
+        if (!changed) {
+            return EQP_OK;
+        }
+        *it += 1;
+    }
+    return EQP_OK;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -1976,6 +2073,9 @@ int mpc_preview_ocp_solve(mpc_preview_ocp_workspace* ws, const mpc_preview_ocp_q
     }
     ws->nL = 0;
 
+    if (mpc_preview_ocp_predict(ws, qp, &none, max_iter, &it) == EQP_FAIL) {
+        return mpc_preview_ocp_finish(ws, qp, SE23_SOLVER_FAILED, it, u, x, iterations);
+    }
     /* warm start: dual feasibility by rounds of drops */
     for (;;) {
         mpc_preview_ocp_scan sc;

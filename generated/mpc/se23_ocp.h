@@ -81,6 +81,11 @@ extern "C" {
 #define MPC_OCP_TOL_FACTOR 1024
 #define MPC_OCP_DEP_FACTOR 1024
 #define MPC_OCP_PIVOT_FACTOR 64
+/* The penalty predictor before the dual method: at most PREDICT_ROUNDS rounds that
+ * set every soft row's penalty state from the iterate; a row changes at most
+ * PREDICT_FLIPS times in one solve's predictor. */
+#define MPC_OCP_PREDICT_ROUNDS 6
+#define MPC_OCP_PREDICT_FLIPS 2
 
 /* The problem, filled by the caller (row-major; the weights' upper triangles are
  * not read).  General rows are flat: stage k's rows at k NC .. k NC + NC - 1,

@@ -463,6 +463,10 @@ class _EliminatingSolver(_Solver):
             and list(trial[6]) == list(self.ws.E)
         )
 
+    def penalise(self, g: int, cs: int) -> None:
+        super().penalise(g, cs)
+        self._trial = None
+
     def drop(self, kind, idx) -> None:
         super().drop(kind, idx)
         if kind != "box":

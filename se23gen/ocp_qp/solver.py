@@ -24,6 +24,11 @@ from se23gen.ocp_qp.problem import (
 )
 from se23gen.ocp_qp.working_set import OCPResult, WorkingSet, init_state
 
+#: rounds of the penalty predictor at most (C: ..._OCP_PREDICT_ROUNDS; see _Solver.predict)
+PREDICT_ROUNDS = 6
+#: changes of one row's penalty state within a solve's predictor before it is frozen
+PREDICT_FLIPS = 2
+
 # --------------------------------------------------------------------------------------
 # Small kernels (the C's, in numpy)
 # --------------------------------------------------------------------------------------
@@ -563,6 +568,73 @@ class _Solver:
             f += abs(float(sol.dlamE[j])) * float(self.gnorm[g])
         return f
 
+    def penalise(self, g: int, cs: int) -> None:
+        """A soft row outside E to the penalty state cs (0 inactive, +-2 penalised)."""
+        self.ws.cstate[g] = cs
+        self._touch(g)
+
+    # -- the penalty predictor -------------------------------------------------------------
+    def predicted_penalties(self, sol: _Sol, flips: np.ndarray) -> list:
+        """[(g, new state)] of the predictor's round at the iterate ``sol``: every soft
+        row outside E (state 0 or +-2, fewer than PREDICT_FLIPS changes so far) whose
+        penalty state disagrees with the iterate -- a side violated (beyond the scan's
+        tolerance) where the row is inactive, or the penalised side met with room
+        (again beyond it) -- takes the state the iterate asks for, in row order; none
+        when a hard row outside W is violated at the iterate."""
+        tolf = TOL_FACTOR * EPS
+        x, u = sol.x, sol.u
+        cs = self.ws.cstate.astype(int)
+        xg, ug = x[self.gk], u[self._ku]
+        cval = np.einsum("ij,ij->i", self.gC, xg) + np.einsum("ij,ij->i", self.gD, ug)
+        sc = np.einsum("ij,ij->i", self._aC, np.abs(xg))
+        sc += np.einsum("ij,ij->i", self._aD, np.abs(ug))
+        vl = np.where(self._flc, self._lc0 - cval, -np.inf)
+        vu = np.where(self._fuc, cval - self._uc0, -np.inf)
+        out_l = vl > tolf * (sc + self._alc)
+        out_u = vu > tolf * (sc + self._auc)
+        want = np.where(out_u, 2, np.where(out_l, -2, 0))
+        # a penalised row stays while its side is not met with room
+        keep_u = (cs == 2) & ~(-vu > tolf * (sc + self._auc))
+        keep_l = (cs == -2) & ~(-vl > tolf * (sc + self._alc))
+        want = np.where(keep_u, 2, np.where(keep_l, -2, want))
+        if np.any(~self.gsoft & (cs == 0) & (out_l | out_u)):
+            return []  # a violated hard row is left to the dual method (see predict)
+        cand = self.gsoft & ((cs == 0) | (np.abs(cs) == 2)) & (flips < PREDICT_FLIPS)
+        idx = np.flatnonzero(cand & (want != cs))
+        return [(int(g), int(want[g])) for g in idx]
+
+    def predict(self) -> None:
+        """The penalty predictor: before the dual method, rounds of EQP(W) that set the
+        penalty state of every soft row outside E at once from the iterate (an inactive
+        row with a violated side is penalised on it, a penalised row whose side is met
+        with room becomes inactive; :meth:`predicted_penalties`).  It stops when a round
+        changes nothing, after PREDICT_ROUNDS rounds, at the cap, or at a round whose
+        iterate violates a hard row outside W: that row is left to the dual method from
+        the working set as it is (on the infeasible hard row of
+        tests/test_mpc_riccati.py the dual method proved infeasibility in 74 iterations
+        without the penalties and ran into the cap, 666, from them).  Each round that
+        changes states is an iteration.  The dual method then starts from that working
+        set (its warm start makes it dual feasible), so the solution and the statuses
+        are the method's; the predictor only saves the two iterations a row that binds
+        with a positive slack costs the dual method (0 -> +-1 -> +-2), which, for a
+        tube bound along the horizon, were most of the step (tests/tube_profile.py)."""
+        if not self.gsoft.any():
+            return
+        flips = np.zeros(self.ng, int)
+        for _ in range(PREDICT_ROUNDS):
+            if self.it >= self.max_iter:
+                return
+            sol = self.eqp()
+            if sol.dependent >= 0:
+                return
+            changes = self.predicted_penalties(sol, flips)
+            if not changes:
+                return
+            for g, cs in changes:
+                self.penalise(g, cs)
+                flips[g] += 1
+            self.it += 1
+
     # -- the most violated row -------------------------------------------------------------
     def most_violated(self, sol: _Sol):
         """The pending row: the largest violation / ||(C_j, D_j)|| (box rows: the
@@ -673,6 +745,7 @@ class _Solver:
         tolf = TOL_FACTOR * EPS
         sol = None
         try:
+            self.predict()
             # warm start: dual feasibility by rounds of drops
             while True:
                 sol = self.eqp()
