@@ -41,6 +41,19 @@ the working set W (residual form, no accumulated updates):
   Riccati pass; if it meets every row it is optimal, KKT-exact**) or from the
   shifted working set of the previous solve (warm), made dual feasible by
   dropping rows with a multiplier of the wrong sign (rounds of drops);
+* before that, when the problem has soft rows, the **penalty predictor**
+  (``_Solver.predict``, C ``..._ocp_predict``): rounds of EQP(W) that set the
+  penalty state of every soft row outside E from the iterate at once (an
+  inactive row with a violated side becomes penalised, a penalised row whose
+  side is met with room inactive; a row changes at most PREDICT_FLIPS = 2
+  times, PREDICT_ROUNDS = 6 rounds at most, each round that changes states an
+  iteration; it stops at a violated hard row, which is the dual method's).
+  The dual method alone takes a row that binds with a positive slack through
+  two iterations (0 -> +-1 -> +-2), one row at a time: on the bench's tube
+  (``tests/tube_profile.py --N 50``) that was 36 iterations a step (median
+  of the steps with rows), 1 with the predictor (1143 -> ~200 us a step, a
+  noisy ctypes measurement; the bench has the figures).  The solution and the
+  statuses stay the dual method's (it starts from the predictor's working set);
 * a pass: if every row outside W is met (within tau), the point is optimal.
   Otherwise the most violated row p (largest violation / ||(C_j, D_j)||, box
   rows by 1; first in stage order on ties) becomes *pending*: its multiplier
