@@ -11,7 +11,8 @@ that take one ingredient of ``mpc-preview`` away or give one to ``mpc``:
 * ``mpc-preview, model_drag = false``: the packaged config with the drag model off,
   generated into a temporary folder (C; drag-free reference);
 * ``mpc, model_drag``: the 20 ms ``mpc`` with the drag model (Python twin, drag-aware
-  reference), and each half alone: the drag-aware reference with the drag-free model,
+  reference), also with ``mpc-preview``'s faster integral (c1 = PREVIEW_C1: all it has
+  but the horizon), and each half of the drag model alone: the drag-aware reference with the drag-free model,
   the drag model with the drag-free reference;
 * ``mpc, rate_lag (tau = 30 ms)`` and ``lqr, rate_lag (tau = 30 ms)``: the body-rate
   loop in the model with the plant's 30 ms time constant (the controller's params get
@@ -32,7 +33,7 @@ from pathlib import Path
 from se23gen import codegen, reference, runtime
 from se23gen.controllers import make_controller
 from se23gen.controllers.lqr import RATE_LAG_Q
-from se23gen.controllers.mpc_config import DEFAULT_MPC_Q
+from se23gen.controllers.mpc_config import DEFAULT_MPC_Q, PREVIEW_C1
 from se23gen.sim import runner, scenarios
 
 TRAJECTORIES = {
@@ -81,6 +82,11 @@ def variants(scenario: str, trajectory: str, duration: float, nodrag_dir: Path):
     )
     yield "mpc (C)", lambda: runtime.CMPC("mpc", params=P, dt=dt), False
     yield "mpc, model_drag (Python)", lambda: py("mpc", P, True, model_drag=True), True
+    yield (  # everything mpc-preview has but the horizon
+        f"mpc, model_drag, c1 = {PREVIEW_C1:g} (Python)",
+        (lambda: py("mpc", P, True, model_drag=True, c1=PREVIEW_C1)),
+        True,
+    )
     # the two halves of "model_drag + drag-aware reference", each alone
     yield "mpc, drag-aware reference only (Python)", lambda: py("mpc", P, True), True
     yield (

@@ -11,14 +11,18 @@ attitude error.  Tracking errors only: runs may share the machine.
 
 Measured 2026-12-24: c1 = 1 / 3 / 5 flew circle-fast 8.8 / 7.6 / 6.4 mm,
 lemniscate-fast 19.0 / 11.6 / 8.9 mm and realistic's circle 17.9 / 12.5 / 10.3 mm
-(the 1 N gust's second is 74 % of the squared error at c1 = 1), yet the packaged
-config keeps c1 = 1: with c1 = 5 the bridge's lockstep entry into circle-fast hit its
-tilt limit, and with c1 = 3 the real-time flight against the SITL (``python -m
+(the 1 N gust's second is 74 % of the squared error at c1 = 1); the packaged config
+has c1 = 3.  Not 5: the bridge's lockstep entry into circle-fast hit its tilt limit.
+c1 = 3 first failed in real time: the flight against the SITL (``python -m
 firmware_bridge.loaded_flight --busy 0 --duration 12 --controller mpc-preview
 --scenario aggressive --trajectory circle-fast``, twice) missed 0.8-1.0 % of its
-deadlines and 33-36 solves, had 16-20 failsafe events (a geofence one among them)
-and tracked to 124 mm, where c1 = 1 flies it with 1 missed deadline, no failsafe,
-9.8 mm.  A simulator that flies the bridge's loop is what would have caught it.
+deadlines and 33-36 solves (solve p99 1759 us), had 16-20 failsafe events (a
+geofence one among them) and tracked to 124 mm, where c1 = 1 flew it with 1 missed
+deadline, no failsafe, 9.8 mm.  The cause was the OCP solver's handling of the soft
+rows (the dual method takes a row that binds with a positive slack through two
+iterations, one row at a time): with its penalty predictor (se23gen.ocp_qp), which
+changes only that, the same flight: 12 667 cycles, 4 missed deadlines, no missed solve, no failsafe, solve
+p50 / p99 / max 117 / 184 / 430 us, 6.4 mm.
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ __all__ = [
     "DEFAULT_MPC_C1",
     "DEFAULT_MPC_INTEGRAL_BAND",
     "DEFAULT_MPC_Q",
+    "PREVIEW_C1",
     "PREVIEW_STEPS",
     "TERMINALS",
     "MPCConfig",
@@ -242,6 +243,9 @@ def default_config() -> MPCConfig:
 #: The ``mpc-preview`` grid: h_0 = 2 ms (the control period), each stage 1.25 x the last,
 #: 22 stages, 1.08 s of preview (the last stage 0.22 s).
 PREVIEW_STEPS = tuple(0.002 * 1.25**k for k in range(22))
+#: The ``mpc-preview`` integral-state constant (``mpc``'s is DEFAULT_MPC_C1 = 1; why 3:
+#: :func:`preview_config`).
+PREVIEW_C1 = 3.0
 
 
 def preview_config() -> MPCConfig:
@@ -258,9 +262,18 @@ def preview_config() -> MPCConfig:
     Its model carries the rotor drag of the vehicle's params (``model_drag``; the named
     runs and the bridge give it the drag-aware reference): over a second of preview at
     5-8 m/s the drag is 1.2-2 N, which a drag-free plan would leave to the integral.
+    Its integral is 3x faster than ``mpc``'s (c1 = :data:`PREVIEW_C1`, Q_int = 100
+    unchanged), by measurement (``python tests/preview_integral.py``: 30 s, seed 0,
+    C step; the 1 N gust's second dominated the RMS, 74 % of it on circle-fast at
+    c1 = 1): c1 = 1 / 3 / 5 flew circle-fast 8.8 / 7.6 / 6.4 mm, lemniscate-fast 19.0
+    / 11.6 / 8.9 mm and realistic's circle 17.9 / 12.5 / 10.3 mm RMS, 2.9 / 1.97 /
+    1.79 mm steady (Q_int = 300 or 1000 at c1 = 3: realistic's steady error 1.90 /
+    2.12 mm).  Not 5: on the bridge's entry into circle-fast from hover (the ramped
+    reference, lockstep, ``tests/test_aggressive.py``) c1 = 5 drove the tilt into the
+    bridge's limit for 6 cycles, c1 = 3 stays inside.
     """
     return default_config().replace(
-        horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True
+        horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1
     )
 
 

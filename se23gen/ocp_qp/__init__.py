@@ -157,6 +157,16 @@ after the sweeps' checkpoints (below); the other columns are the earlier run's,
 their code unchanged.  The Schur C cold, N = 10 / 20 / 50 / 100: box 2 295 k /
 8 904 k / 36 021 k / 102 364 k, rows 4 257 k / 20 726 k / 137 240 k / 601 770 k.)
 
+With the penalty predictor (this table is from before it; ``python tests/ocp_callgrind.py
+--N 50 100 --steps 40 --method schur --runs quiet box rows rows-fixed --no-condensed``):
+quiet and box unchanged to the instruction (452 k / 614 k at N = 50, 947 k / 1 525 k at
+100: no soft rows, the predictor returns at once); the exact-penalty rows, which end at
+their bound (in E), Schur warm N = 50 moving 5 521 k -> 3 716 k, fixed 2 561 k -> 2 604 k,
+N = 100 moving 51 682 k -> 51 265 k, fixed 45 265 k -> 47 127 k; cold N = 50 / 100
+137 M / 602 M -> 95 M / 576 M.  The predictor is for rows that bind with a positive
+slack (the bench's tube, ``tests/tube_profile.py``); rows held in E at N = 100 still cost
+the Schur complement's O(m^2 N) per refactorisation.
+
 Where the Schur method's warm step with rows goes (``--profile``, N = 50 moving:
 7 iterations, 25 EQP solves, about 4 refactorisations a step -- the shift's, then a
 stage whose box or penalty changes, typically a penalised row going inactive (-c,
