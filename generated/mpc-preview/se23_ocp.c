@@ -1692,15 +1692,6 @@ static mpc_preview_ocp_pend mpc_preview_ocp_most_violated(const mpc_preview_ocp_
 /* The penalty predictor                                                                 */
 /* ------------------------------------------------------------------------------------ */
 
-/* Rounds of EQP(W) before the dual method that set the penalty state of every soft row
- * outside E at once from the iterate (the twin's _Solver.predict and
- * predicted_penalties): an inactive row with a side violated beyond the scan's
- * tolerance is penalised on it, a penalised row whose side is met with room becomes
- * inactive; a row changes at most PREDICT_FLIPS times (counted in ws->mark, which the
- * warm start clears before its own use).  Stops when a round changes nothing, after
- * PREDICT_ROUNDS rounds or at the cap; each round that changes states is an iteration.
- * The dual method then starts from that working set, so the solution and statuses
- * stay the method's.  EQP_FAIL when a factorisation fails, else EQP_OK. */
 /* Row g at the iterate: a side violated beyond the scan's tolerance (out_l / out_u) or
  * met with room beyond it (room_l / room_u); an absent side is neither. */
 static void mpc_preview_ocp_sides(const mpc_preview_ocp_workspace* ws, const mpc_preview_ocp_qp* qp, int g, int* out_l,
@@ -1721,6 +1712,16 @@ static void mpc_preview_ocp_sides(const mpc_preview_ocp_workspace* ws, const mpc
     }
 }
 
+/* Rounds of EQP(W) before the dual method that set the penalty state of every soft row
+ * outside E at once from the iterate (the twin's _Solver.predict and
+ * predicted_penalties): an inactive row with a side violated beyond the scan's
+ * tolerance is penalised on it, a penalised row whose side is met with room becomes
+ * inactive; a row changes at most PREDICT_FLIPS times (counted in ws->mark, which the
+ * warm start clears before its own use).  Stops when a round changes nothing, after
+ * PREDICT_ROUNDS rounds, at the cap, or at a round whose iterate violates a hard row
+ * outside W (left to the dual method); each round that changes states is an iteration.
+ * The dual method then starts from that working set, so the solution and statuses
+ * stay the method's.  EQP_FAIL when a factorisation fails, else EQP_OK. */
 static int mpc_preview_ocp_predict(mpc_preview_ocp_workspace* ws, const mpc_preview_ocp_qp* qp, const mpc_preview_ocp_pend* none,
                           int max_iter, int* it)
 {

@@ -1593,15 +1593,6 @@ static mpc_ocp_pend mpc_ocp_most_violated(const mpc_ocp_workspace* ws, const mpc
 /* The penalty predictor                                                                 */
 /* ------------------------------------------------------------------------------------ */
 
-/* Rounds of EQP(W) before the dual method that set the penalty state of every soft row
- * outside E at once from the iterate (the twin's _Solver.predict and
- * predicted_penalties): an inactive row with a side violated beyond the scan's
- * tolerance is penalised on it, a penalised row whose side is met with room becomes
- * inactive; a row changes at most PREDICT_FLIPS times (counted in ws->mark, which the
- * warm start clears before its own use).  Stops when a round changes nothing, after
- * PREDICT_ROUNDS rounds or at the cap; each round that changes states is an iteration.
- * The dual method then starts from that working set, so the solution and statuses
- * stay the method's.  EQP_FAIL when a factorisation fails, else EQP_OK. */
 /* Row g at the iterate: a side violated beyond the scan's tolerance (out_l / out_u) or
  * met with room beyond it (room_l / room_u); an absent side is neither. */
 static void mpc_ocp_sides(const mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int g, int* out_l,
@@ -1622,6 +1613,16 @@ static void mpc_ocp_sides(const mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int
     }
 }
 
+/* Rounds of EQP(W) before the dual method that set the penalty state of every soft row
+ * outside E at once from the iterate (the twin's _Solver.predict and
+ * predicted_penalties): an inactive row with a side violated beyond the scan's
+ * tolerance is penalised on it, a penalised row whose side is met with room becomes
+ * inactive; a row changes at most PREDICT_FLIPS times (counted in ws->mark, which the
+ * warm start clears before its own use).  Stops when a round changes nothing, after
+ * PREDICT_ROUNDS rounds, at the cap, or at a round whose iterate violates a hard row
+ * outside W (left to the dual method); each round that changes states is an iteration.
+ * The dual method then starts from that working set, so the solution and statuses
+ * stay the method's.  EQP_FAIL when a factorisation fails, else EQP_OK. */
 static int mpc_ocp_predict(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, const mpc_ocp_pend* none,
                           int max_iter, int* it)
 {

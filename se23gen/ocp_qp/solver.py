@@ -335,6 +335,15 @@ class _Solver:
         k = int(self.gk[g])
         return float(self.gC[g] @ x[k] + (self.gD[g] @ u[k] if k < self.N else 0.0))
 
+    def row_values(self, x, u) -> tuple[np.ndarray, np.ndarray]:
+        """(c, scale) of every general row at (x, u): C_g x_k + D_g u_k and |C_g| |x_k| +
+        |D_g| |u_k| (the C's gval and gscale; terminal rows have D = 0)."""
+        xg, ug = x[self.gk], u[self._ku]
+        cval = np.einsum("ij,ij->i", self.gC, xg) + np.einsum("ij,ij->i", self.gD, ug)
+        sc = np.einsum("ij,ij->i", self._aC, np.abs(xg))
+        sc += np.einsum("ij,ij->i", self._aD, np.abs(ug))
+        return cval, sc
+
     def gscale(self, g: int, x, u) -> float:
         k = int(self.gk[g])
         s = float(np.abs(self.gC[g]) @ np.abs(x[k]))
@@ -582,12 +591,8 @@ class _Solver:
         (again beyond it) -- takes the state the iterate asks for, in row order; none
         when a hard row outside W is violated at the iterate."""
         tolf = TOL_FACTOR * EPS
-        x, u = sol.x, sol.u
         cs = self.ws.cstate.astype(int)
-        xg, ug = x[self.gk], u[self._ku]
-        cval = np.einsum("ij,ij->i", self.gC, xg) + np.einsum("ij,ij->i", self.gD, ug)
-        sc = np.einsum("ij,ij->i", self._aC, np.abs(xg))
-        sc += np.einsum("ij,ij->i", self._aD, np.abs(ug))
+        cval, sc = self.row_values(sol.x, sol.u)
         vl = np.where(self._flc, self._lc0 - cval, -np.inf)
         vu = np.where(self._fuc, cval - self._uc0, -np.inf)
         out_l = vl > tolf * (sc + self._alc)
@@ -654,10 +659,7 @@ class _Solver:
         bhi = vhi > tolf * (np.abs(hi) + np.abs(u))
         vbox = np.where(blo, vlo, np.where(bhi, vhi, 0.0))
         # general rows
-        xg, ug = x[self.gk], u[self._ku]
-        cval = np.einsum("ij,ij->i", self.gC, xg) + np.einsum("ij,ij->i", self.gD, ug)
-        sc = np.einsum("ij,ij->i", self._aC, np.abs(xg))
-        sc += np.einsum("ij,ij->i", self._aD, np.abs(ug))
+        cval, sc = self.row_values(x, u)
         cs = ws.cstate
         nrm = self.gnorm
         pen = (cs == 2) | (cs == -2)
