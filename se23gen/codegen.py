@@ -304,8 +304,10 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     # second input, the entries that depend on it (the Euler constants too) vary per
     # stage, and the OCP structure is read off the symbolic model (ZERO / CONST / VAR),
     # Av and Bv its outputs; the baked-constant kernels of the condensed step do not apply
-    generic = not mc.uniform or mc.rate_lag
-    derived: dict = {"generic": generic, "rate_lag": mc.rate_lag}
+    # "rollout" (MPCConfig.linearize) is generic too: every entry of A_k, B_k varies
+    rollout = mc.linearize == "rollout"
+    generic = not mc.uniform or mc.rate_lag or rollout
+    derived: dict = {"generic": generic, "rate_lag": mc.rate_lag, "rollout": rollout}
     # the window check's force balance carries the drag the model carries (common.
     # window_mass_plausible); row-major, None without
     derived["drag"] = [float(x) for x in np.asarray(D).reshape(-1)] if np.any(D) else None
@@ -313,13 +315,30 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
         from se23gen import ocp_codegen
 
         h = ca.SX.sym("h")
-        tau = float(params.rate_time_constant) if mc.rate_lag else None
-        Ad, Bd = common.stage_model_expr(
-            s, params.mass, ca.DM(D), mc.integral, mc.c1, h, mc.discretization, tau
-        )
-        st = ocp_codegen.structure_of(f"grid-{mc.discretization}", Ad, Bd, [s, h])
-        Av, Bv = ocp_codegen.varying_entries(st, Ad, Bd)
-        f_stage = ca.Function(f"{pfx}_stage_model", [s, h], [Av, Bv], ["stage", "h"], ["Av", "Bv"])
+        if rollout:
+            # (stage, h, xi, du) -> (Av, Bv, b (the 9 error rows), xi_next): the stage
+            # linearised at the rollout's point (common.rollout_stage_expr)
+            xi_s = ca.SX.sym("xi", 9)
+            du_s = ca.SX.sym("du", _NU)
+            Ad, Bd, b, xi_next = common.rollout_stage_expr(
+                s, xi_s, du_s, params.mass, ca.DM(D), params.g, mc.integral, mc.c1, h
+            )
+            st = ocp_codegen.structure_of("rollout-euler", Ad, Bd, [s, h, xi_s, du_s])
+            Av, Bv = ocp_codegen.varying_entries(st, Ad, Bd)
+            f_stage = ca.Function(
+                f"{pfx}_stage_model", [s, h, xi_s, du_s], [Av, Bv, b[0:9], xi_next],
+                ["stage", "h", "xi", "du"], ["Av", "Bv", "b", "xi_next"], {"cse": True},
+            )  # fmt: skip
+        else:
+            tau = float(params.rate_time_constant) if mc.rate_lag else None
+            Ad, Bd = common.stage_model_expr(
+                s, params.mass, ca.DM(D), mc.integral, mc.c1, h, mc.discretization, tau
+            )
+            st = ocp_codegen.structure_of(f"grid-{mc.discretization}", Ad, Bd, [s, h])
+            Av, Bv = ocp_codegen.varying_entries(st, Ad, Bd)
+            f_stage = ca.Function(
+                f"{pfx}_stage_model", [s, h], [Av, Bv], ["stage", "h"], ["Av", "Bv"]
+            )
         derived["structure"] = st
         derived["n_model"] = st.nav + st.nbv
         derived["steps"] = [float(x) for x in mc.grid]

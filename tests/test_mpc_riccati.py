@@ -396,3 +396,164 @@ def test_the_rate_lag_c_step_equals_the_python_mpc(tmp_path, key, mpc):
     assert saturated >= 6
     u, info = c.step(t, x[:15], sc(t))
     assert info.status == Status.INVALID_INPUT and np.all(np.isfinite(u))
+
+
+# --------------------------------------------------------------------------------------
+# Linearised along a rollout of the exact error dynamics (mpc.linearize = "rollout")
+# --------------------------------------------------------------------------------------
+
+
+def _rollout_stage():
+    ref = reference.circle_fast(params=PARAMS)
+    return ref.stages(np.array([0.37]))[0]
+
+
+@pytest.mark.parametrize("integral", [True, False])
+def test_the_rollout_stage_is_the_reference_model_at_zero(integral):
+    """At xi = 0, du = 0 the rollout's stage is the reference's Euler model, b = 0, and
+    its next point stays 0."""
+    from se23gen.controllers import common
+
+    s, h, D = _rollout_stage(), 0.013, PARAMS.D
+    Ad, Bd, b, nxt = common.rollout_stage_function(integral, 3.0)(
+        s, h, np.zeros(9), np.zeros(4), PARAMS.mass, D, PARAMS.g
+    )
+    A0, B0 = common.stage_model_function(integral, 3.0, h, "euler")(s, PARAMS.mass, D)
+    np.testing.assert_allclose(np.asarray(Ad), np.asarray(A0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(Bd), np.asarray(B0), rtol=0, atol=1e-12)
+    assert np.max(np.abs(np.asarray(b))) <= 1e-12
+    assert np.max(np.abs(np.asarray(nxt))) <= 1e-12
+
+
+def test_the_rollout_stage_is_the_exact_dynamics_at_its_point():
+    """At a large error (80 deg, 0.5 m, 2 m/s) and input error: A_d xi + B_d du + b is the
+    exact Euler step xi + h F(xi, du), and A_d, B_d are I + h dF/dxi, h dF/ddu by central
+    differences of the exact F."""
+    from se23gen import error
+    from se23gen.controllers import common
+
+    rng = np.random.default_rng(7)
+    s, h, D = _rollout_stage(), 0.02, PARAMS.D
+    ax = rng.normal(size=3)
+    xi = np.concatenate([np.radians(80) * ax / np.linalg.norm(ax), rng.normal(0, 2, 3),
+                         rng.normal(0, 0.5, 3)])  # fmt: skip
+    du = np.array([3.0, 1.0, -2.0, 0.5])
+    Ad, Bd, b, nxt = (np.asarray(z) for z in common.rollout_stage_function(False, 3.0)(
+        s, h, xi, du, PARAMS.mass, D, PARAMS.g))  # fmt: skip
+    R_r = s[6:15].reshape(3, 3)
+    v_r, f_r, w_r = s[3:6], s[15], s[16:19]
+    a_r = -PARAMS.g * error.E3 + (f_r * R_r @ error.E3 - R_r @ D @ R_r.T @ v_r) / PARAMS.mass
+
+    def F(x, u):
+        return error.error_dynamics(x, u, R_r, v_r, a_r, f_r, w_r, PARAMS.mass, D, PARAMS.g)
+
+    exact = xi + h * F(xi, du)
+    np.testing.assert_allclose(Ad @ xi + Bd @ du + b.ravel(), exact, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(nxt.ravel(), exact, rtol=0, atol=1e-12)
+    eps = 1e-6
+    JA = np.column_stack(
+        [(F(xi + eps * e, du) - F(xi - eps * e, du)) / (2 * eps) for e in np.eye(9)]
+    )
+    JB = np.column_stack(
+        [(F(xi, du + eps * e) - F(xi, du - eps * e)) / (2 * eps) for e in np.eye(4)]
+    )
+    np.testing.assert_allclose(Ad, np.eye(9) + h * JA, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(Bd, h * JB, rtol=0, atol=1e-7)
+    assert np.max(np.abs(b)) > 1e-3  # far from the reference the affine term is not small
+
+
+def test_rollout_is_validated():
+    """'rollout' needs Euler stages of the base model and the stage-wise solver; the hash of
+    a 'reference' config is unchanged (the field is left out of its dict)."""
+    from se23gen.controllers.mpc_config import MPCConfig
+
+    with pytest.raises(ConfigError, match="MPCConfig.linearize"):
+        MPCConfig(linearize="rollout", discretization="zoh")
+    with pytest.raises(ConfigError, match="MPCConfig.linearize"):
+        MPCConfig(linearize="rollout", rate_lag=True, Q=tuple([1.0] * 15))
+    with pytest.raises(ConfigError, match="MPCConfig.linearize"):
+        MPCConfig(linearize="taylor")
+    with pytest.raises(ConfigError, match="SE23MPC.solver"):
+        SE23MPC(MPCConfig(linearize="rollout"), PARAMS, 0.002)
+    assert "linearize" not in MPCConfig().to_dict()
+    assert MPCConfig(linearize="rollout").to_dict()["linearize"] == "rollout"
+
+
+def _large_error(rng, stage, deg):
+    x = np.zeros(18)
+    ax = rng.normal(size=3)
+    x[0:3] = stage[0:3] + rng.normal(0, 0.3, 3)
+    x[3:6] = stage[3:6] + rng.normal(0, 0.5, 3)
+    x[6:15] = (
+        stage[6:15].reshape(3, 3) @ so3_exp(np.radians(deg) * ax / np.linalg.norm(ax))
+    ).reshape(9)
+    x[15:18] = stage[16:19]
+    return x
+
+
+def test_the_rollout_c_step_equals_the_python_mpc():
+    """The packaged mpc-preview (rollout) in C against its Python twin from 40-80 deg
+    starts on circle-fast, five steps each (so the previous solution's shifted inputs
+    are the rollout's): the same statuses and iterations, inputs to 1e-9 of the range."""
+    from se23gen.controllers.mpc_config import preview_constraints
+    from se23gen.sim.runner import WindowSampler
+
+    cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc-preview.toml")
+    assert cfg.mpc.linearize == "rollout"
+    P = cfg.params
+    c = runtime.CMPC("mpc-preview", params=P, dt=0.002)
+    py = SE23MPC(cfg.mpc.replace(tight=True), P, 0.002, solver="riccati",
+                 constraints=preview_constraints())  # fmt: skip
+    ref = reference.circle_fast(params=P, drag_aware=True)
+    sc, sp = WindowSampler.of(ref, c), WindowSampler.of(ref, py)
+    rng = np.random.default_rng(3)
+    worst, iterations = 0.0, 0
+    for deg in (40, 60, 80, 80):
+        t = float(rng.uniform(0, 5))
+        x = _large_error(rng, sc(t)[0], deg)
+        c.reset()
+        py.reset()
+        for k in range(5):
+            tk = t + 0.002 * k
+            uc, ic = c.step(tk, x, sc(tk))
+            up, ip = py.step(tk, x, sp(tk))
+            assert ic.status == ip.status == Status.OK
+            assert ic.iterations == ip.iterations
+            worst = max(worst, float(np.max(np.abs(uc - up) / SPAN)))
+            iterations += ic.iterations
+    assert worst <= 1e-9, worst
+    assert iterations > 40  # the bounds bind from these starts
+
+
+@pytest.mark.slow
+def test_rollout_recovers_a_start_the_reference_linearisation_loses(tmp_path, monkeypatch):
+    """Monte-Carlo draw 155 of the aggressive campaign (78 deg, 0.86 m behind a reference
+    at 4.7 m/s; a recovery inside the fence with at most 1.24 m of error exists,
+    ``python tests/mc_oracle.py --seeds 155``): the packaged mpc-preview recovers it inside
+    the fence; the same controller linearised at the reference pulls the thrust against
+    the motion and loses the reference by 2 m (diverged) within 0.5 s."""
+    from se23gen.montecarlo import RunSpec, _draw
+    from se23gen.runs import run_named
+
+    cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc-preview.toml")
+    ref_cfg = dataclasses.replace(
+        cfg, name="t-preview-reference", mpc=cfg.mpc.replace(linearize="reference")
+    )
+    codegen.generate(ref_cfg, tmp_path / ref_cfg.name)
+    spec = RunSpec("mpc-preview", 155, 15.0, "circle-fast", "c", "aggressive")
+    sc = _draw(spec, np.random.default_rng(155))
+    rollout = run_named("mpc-preview", "circle-fast", sc, 1.5, 155, "c")
+    assert not rollout.diverged
+    assert float(np.max(rollout.pos_err)) < 1.6
+    m = rollout.metrics()
+    assert m["fence_violation_worst_m"] <= 0.05
+
+    import se23gen.runtime as rt
+
+    orig = rt.make_c_controller
+    folder = tmp_path / ref_cfg.name
+    monkeypatch.setattr(
+        rt, "make_c_controller", lambda n, *a, **k: orig(n, *a, directory=folder, **k)
+    )
+    lost = run_named("mpc-preview", "circle-fast", sc, 1.5, 155, "c")
+    assert lost.diverged and lost.t[-1] < 0.5

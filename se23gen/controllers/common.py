@@ -24,7 +24,7 @@
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, lru_cache
 
 import casadi as ca
 import numpy as np
@@ -346,6 +346,58 @@ def stage_model_expr(s, mass, D, integral: bool, c1: float, h, method: str,
     if rate_lag_tau is not None:
         A, B = error.with_rate_lag(A, B, s[16:19], rate_lag_tau)
     return error.discretize(A, B, h, method)
+
+
+def rollout_stage_expr(s, xi, du, mass, D, g, integral: bool, c1: float, h):
+    """(A_d, B_d, b, xi_next): one Euler stage of the exact error dynamics linearised at
+    (xi, du) instead of at the reference (``MPCConfig.linearize = "rollout"``).
+
+    With F the exact xi' = F(xi, du; ref) (:func:`se23gen.error.error_dynamics_expr`,
+    the paper's eq. error-se23 before linearisation) about the stage s's reference,
+    whose acceleration is the model's own, a_r = -g e3 + (f_r R_r e3 - R_r D R_r^T v_r) / m
+    (so F(0, 0) = 0), J_A = dF/dxi and J_B = dF/ddu at (xi, du):
+
+        xi_{k+1} ~ xi_k + h F(xi, du) + h J_A (xi_k - xi) + h J_B (du_k - du)
+                 = A_d xi_k + B_d du_k + b,    A_d = I + h J_A,  B_d = h J_B,
+        b = h (F(xi, du) - J_A xi - J_B du),   xi_next = xi + h F(xi, du)
+
+    (the integral rows, linear, augmented as eq. error-state-aug with b = 0 there);
+    ``xi_next`` is the rollout's next linearisation point.  At xi = 0, du = 0 this is
+    :func:`stage_model_expr`'s Euler model with b = 0 (tested).  One expression behind
+    the twin (:func:`rollout_stage_function`) and the generated ``se23_stage_model``.
+    """
+    R_r = ca.reshape(s[6:15], 3, 3).T
+    v_r, f_r, w_r = s[3:6], s[15], s[16:19]
+    e3 = ca.DM(error.E3)
+    a_r = -g * e3 + (f_r * (R_r @ e3) - R_r @ (D @ (R_r.T @ v_r))) / mass
+    F = error.error_dynamics_expr(xi, du, R_r, v_r, a_r, f_r, w_r, mass, D, g)
+    JA = ca.jacobian(F, xi)
+    JB = ca.jacobian(F, du)
+    A, B = error.augment(JA, JB, c1) if integral else (JA, JB)
+    Ad, Bd = error.discretize(A, B, h, "euler")
+    b = h * (F - JA @ xi - JB @ du)
+    if integral:
+        b = ca.vertcat(b, ca.SX.zeros(3))
+    return Ad, Bd, b, xi + h * F
+
+
+@lru_cache(maxsize=16)
+def rollout_stage_function(integral: bool, c1: float) -> ca.Function:
+    """CasADi ``(stage[19], h, xi[9], du[4], mass, D, g) -> (A_d, B_d, b, xi_next)`` of
+    :func:`rollout_stage_expr`."""
+    s = ca.SX.sym("stage", STAGE_SIZE)
+    h = ca.SX.sym("h")
+    xi = ca.SX.sym("xi", error.NXI)
+    du = ca.SX.sym("du", error.NU)
+    mass = ca.SX.sym("mass")
+    D = ca.SX.sym("D", 3, 3)
+    g = ca.SX.sym("g")
+    out = rollout_stage_expr(s, xi, du, mass, D, g, integral, c1, h)
+    return ca.Function(
+        "se23_rollout_stage", [s, h, xi, du, mass, D, g], list(out),
+        ["stage", "h", "xi", "du", "mass", "D", "g"], ["A_d", "B_d", "b", "xi_next"],
+        {"cse": True},
+    )  # fmt: skip
 
 
 _MAPS: dict = {}

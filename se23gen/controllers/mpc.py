@@ -52,6 +52,7 @@ from se23gen.controllers.common import (
     hover_stage,
     input_limits,
     model_drag_matrix,
+    rollout_stage_function,
     saturate,
     stage_models,
     weight_matrix,
@@ -293,7 +294,9 @@ def _state_rows(rows, N: int, nx: int, constraints=None, window=None) -> dict:
     bounds (row j of stage k is xi_k[index_j]), then with ``constraints`` (a
     :class:`~se23gen.codegen_config.StageConstraints`) its linearised rows at the
     window's stage k reference (:func:`~se23gen.controllers.stage_constraints.window_rows`)
-    on the first 9 components of xi_k."""
+    on the first 9 components of xi_k (at the reference also with ``linearize =
+    "rollout"``: linearised at the rollout's points, the rows left runs of the
+    aggressive Monte-Carlo settled 1.3 m off, 35 deg tilted)."""
     nb = len(rows)
     nl = 0 if constraints is None else stage_constraints.NCONS
     nc = nb + nl
@@ -404,6 +407,11 @@ class SE23MPC:
         self.solver = validate.one_of("SE23MPC.solver", solver, QP_SOLVERS)
         if not isinstance(self.config, MPCConfig):
             raise ConfigError("SE23MPC.config", "an MPCConfig", config)
+        if self.config.linearize == "rollout" and self.solver != "riccati":
+            raise ConfigError(
+                "SE23MPC.solver", "'riccati' with config.linearize='rollout' (the affine "
+                "terms of the rollout's linearisation are the stage-wise QP's)", solver,
+            )  # fmt: skip
         self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
         self.constraints = _constraints(constraints, self.solver)
         self.accepts_constraints = self.constraints is not None and validate.boolean(
@@ -462,6 +470,30 @@ class SE23MPC:
             method=c.discretization,
             rate_lag=c.rate_lag,
         )
+
+    def rollout_models(self, window: np.ndarray, xi: np.ndarray) -> tuple:
+        """(A_k, B_k, b_k, xi_k) of stages 0..N-1 linearised along the rollout
+        (``config.linearize = "rollout"``, :func:`~se23gen.controllers.common.
+        rollout_stage_expr`): from the measured error xi_0 = ``xi``, stage k at
+        (xi_k, du_k) with du_k the previous usable solution shifted one stage (its
+        stage min(k + 1, N - 1); zero without one) and xi_{k+1} the rollout's next
+        point (xi_k (N + 1, 9): the points); the generated step runs the same loop on
+        the same expression."""
+        c, N = self.config, self.N
+        fn = rollout_stage_function(bool(c.integral), float(c.c1))
+        prev = None if self._prev_U is None else np.asarray(self._prev_U).reshape(N, 4)
+        As = np.empty((N, self.nx, self.nx))
+        Bs = np.empty((N, self.nx, 4))
+        b = np.empty((N, self.nx))
+        points = np.empty((N + 1, 9))
+        points[0] = np.asarray(xi, dtype=float).reshape(9)
+        p = self.params
+        for k in range(N):
+            du = np.zeros(4) if prev is None else prev[min(k + 1, N - 1)]
+            Ad, Bd, bk, x = fn(window[k], c.grid[k], points[k], du, p.mass, self.model_drag, p.g)
+            As[k], Bs[k], b[k] = np.asarray(Ad), np.asarray(Bd), np.asarray(bk).reshape(-1)
+            points[k + 1] = np.asarray(x).reshape(9)
+        return As, Bs, b, points
 
     def terminal_cost(self, A_N=None, B_N=None) -> np.ndarray | None:
         """Q_N: the DARE P of the stage-N model (cached on the model) for "dare",
@@ -538,6 +570,9 @@ class SE23MPC:
         w_ref = self._rate_references(W)  # w_r, or the rate commands w_cmd_r with the lag
         try:
             As, Bs = self.models(W)
+            b = None
+            if self.config.linearize == "rollout":
+                As[: self.N], Bs[: self.N], b, _ = self.rollout_models(W, xi)
             if self.config.terminal == "dare":
                 P = self.terminal_cost(As[self.N], Bs[self.N])
             else:
@@ -554,10 +589,11 @@ class SE23MPC:
             u = self._fallback(t, stage, dR)
             self._failed()
             return u, StepInfo(Status.SOLVER_FAILED, time.perf_counter() - t_start, 0)
-        self.last_qp = {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0, "dR": dR}
+        # with "rollout" H, g leave out the affine terms b (the stage-wise QP has them)
+        self.last_qp = {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0, "dR": dR, "b": b}
         c = self.config
         if self.solver == "riccati":
-            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub, W)
+            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub, W, b)
         else:
             res = solve_box_qp(
                 H, g, lb, ub, tight=c.tight, polish=c.polish, tol=c.tol, max_iter=c.max_iter
@@ -584,17 +620,18 @@ class SE23MPC:
             self._failed()  # a failed step never advances the integral
         return u, StepInfo(status, time.perf_counter() - t_start, res.iterations)
 
-    def _solve_stagewise(self, As, Bs, P, x0, lb, ub, W) -> tuple[BoxQPResult, Status]:
-        """The same QP in its stage-wise form (x_{k+1} = A_k x_k + B_k du_k, stage costs
-        2 Q (k >= 1), 2 R, terminal 2 P: the condensed H, g are its Hessian and
-        gradient), solved by the OCP twin, warm-started from the shifted working set."""
+    def _solve_stagewise(self, As, Bs, P, x0, lb, ub, W, b=None) -> tuple[BoxQPResult, Status]:
+        """The same QP in its stage-wise form (x_{k+1} = A_k x_k + B_k du_k (+ b_k with
+        "rollout"), stage costs 2 Q (k >= 1), 2 R, terminal 2 P: the condensed H, g are
+        its Hessian and gradient), solved by the OCP twin, warm-started from the shifted
+        working set."""
         from se23gen import ocp_qp
 
         t0 = time.perf_counter()
         N = self.N
         sc = np.ones(N) if self._cost_scale is None else self._cost_scale
         qp = ocp_qp.OCPQP(
-            A=As[:N], B=Bs[:N], x0=x0,
+            A=As[:N], B=Bs[:N], x0=x0, b=b,
             Q=2.0 * self.Q if self._cost_scale is None else 2.0 * sc[:, None, None] * self.Q,
             R=2.0 * self.R if self._cost_scale is None else 2.0 * sc[:, None, None] * self.R,
             P=2.0 * (self.Q if P is None else P),

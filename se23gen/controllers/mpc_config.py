@@ -41,6 +41,8 @@ __all__ = [
 
 #: Terminal costs of :class:`MPCConfig` (``terminal``).
 TERMINALS = ("none", "dare", "dare-hover")
+#: Linearisation points of :class:`MPCConfig` (``linearize``).
+LINEARIZATIONS = ("reference", "rollout")
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,17 @@ class MPCConfig:
             three more states, the rate errors xi_w = dR w_r - w of the measured
             rates (last, so Q has 15 values with ``integral``, 12 without), and the
             inputs become rate commands about w_cmd_r = w_r + tau w_r'.
+        linearize: where the stage models are linearised.  "reference" (default, the
+            paper's): at the reference, xi = 0, du = 0 (:func:`se23gen.error.
+            linearize`).  "rollout": each step, along a rollout of the exact error
+            dynamics from the measured error under the previous solution's inputs
+            shifted one stage (as acados's SQP-RTI linearises at its shifted
+            iterate), with the affine term b_k of that linearisation
+            (:func:`se23gen.controllers.common.rollout_stage_expr`); it matters when
+            the error is large (a 90 deg attitude error is far outside the region
+            the reference's linearisation describes) and equals "reference" at
+            xi = 0, du = 0.  Needs the stage-wise solver (``solver="riccati"``),
+            Euler stages and no ``rate_lag``.
     """
 
     horizon: int = 10
@@ -103,6 +116,7 @@ class MPCConfig:
     max_iter: int = 200
     steps: tuple | None = None
     rate_lag: bool = False
+    linearize: str = "reference"
 
     def __post_init__(self) -> None:
         cls = "MPCConfig"
@@ -113,6 +127,14 @@ class MPCConfig:
         s(self, "step", validate.positive(f"{cls}.step", self.step, 1.0, unit="s"))
         validate.choice(f"{cls}.terminal", self.terminal, TERMINALS)
         validate.choice(f"{cls}.discretization", self.discretization, ("euler", "zoh"))
+        validate.choice(f"{cls}.linearize", self.linearize, LINEARIZATIONS)
+        if self.linearize == "rollout" and (self.discretization != "euler" or self.rate_lag):
+            raise ConfigError(
+                f"{cls}.linearize",
+                "'reference' with discretization='zoh' or rate_lag=True ('rollout' "
+                "linearises Euler stages of the base model)",
+                self.linearize,
+            )
         nq = self.nx
         what = ("(theta, v, p, int" if self.integral else "(theta, v, p") + (
             ", w)" if self.rate_lag else ")"
@@ -183,6 +205,8 @@ class MPCConfig:
             del d["steps"]
         if not d["rate_lag"]:  # likewise
             del d["rate_lag"]
+        if d["linearize"] == "reference":  # likewise
+            del d["linearize"]
         return d
 
     def to_json(self) -> str:
@@ -273,8 +297,9 @@ def preview_config() -> MPCConfig:
     bridge's limit for 6 cycles, c1 = 3 stays inside.
     """
     return default_config().replace(
-        horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1
-    )
+        horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1,
+        linearize="rollout",
+    )  # fmt: skip
 
 
 def preview_constraints():
