@@ -491,10 +491,13 @@ def _large_error(rng, stage, deg):
     return x
 
 
-def test_the_rollout_c_step_equals_the_python_mpc():
+@pytest.mark.parametrize("fenced", [False, True])
+def test_the_rollout_c_step_equals_the_python_mpc(fenced):
     """The packaged mpc-preview (rollout) in C against its Python twin from 40-80 deg
     starts on circle-fast, five steps each (so the previous solution's shifted inputs
-    are the rollout's): the same statuses and iterations, inputs to 1e-9 of the range."""
+    are the rollout's): the same statuses and iterations, inputs to 1e-9 of the range;
+    ``fenced``: with the aggressive scenario's geofence and tilt limit (the rows bind;
+    cold starts reach the [qp] cap: MAX_ITER in both, the twin given the same cap)."""
     from se23gen.controllers.mpc_config import preview_constraints
     from se23gen.sim.runner import WindowSampler
 
@@ -503,11 +506,16 @@ def test_the_rollout_c_step_equals_the_python_mpc():
     P = cfg.params
     c = runtime.CMPC("mpc-preview", params=P, dt=0.002)
     py = SE23MPC(cfg.mpc.replace(tight=True), P, 0.002, solver="riccati",
-                 constraints=preview_constraints())  # fmt: skip
+                 constraints=preview_constraints(), qp_max_iter=cfg.qp.max_iter)  # fmt: skip
+    if fenced:
+        lim = {"fence_lower": (-1.8, -1.8, 0.7), "fence_upper": (1.8, 1.8, 1.3),
+               "tilt_max_deg": 61.47}  # fmt: skip
+        c.set_constraints(lim)
+        py.set_constraints(lim)
     ref = reference.circle_fast(params=P, drag_aware=True)
     sc, sp = WindowSampler.of(ref, c), WindowSampler.of(ref, py)
     rng = np.random.default_rng(3)
-    worst, iterations = 0.0, 0
+    worst, iterations, capped = 0.0, 0, 0
     for deg in (40, 60, 80, 80):
         t = float(rng.uniform(0, 5))
         x = _large_error(rng, sc(t)[0], deg)
@@ -517,12 +525,15 @@ def test_the_rollout_c_step_equals_the_python_mpc():
             tk = t + 0.002 * k
             uc, ic = c.step(tk, x, sc(tk))
             up, ip = py.step(tk, x, sp(tk))
-            assert ic.status == ip.status == Status.OK
+            assert ic.status == ip.status
+            assert ic.status in ((Status.OK, Status.MAX_ITER) if fenced else (Status.OK,))
             assert ic.iterations == ip.iterations
             worst = max(worst, float(np.max(np.abs(uc - up) / SPAN)))
             iterations += ic.iterations
+            capped += ic.status == Status.MAX_ITER
     assert worst <= 1e-9, worst
     assert iterations > 40  # the bounds bind from these starts
+    assert capped > 0 if fenced else capped == 0
 
 
 @pytest.mark.slow

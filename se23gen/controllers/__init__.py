@@ -12,8 +12,9 @@
 * ``mpc-preview`` -- ``mpc`` on a 1.08 s non-uniform prediction grid
   (:func:`~se23gen.controllers.mpc_config.preview_config`) on the stage-wise solver,
   its stages linearised along a rollout of the exact error dynamics each step
-  (``MPCConfig.linearize = "rollout"``), with linearised stage constraints (:func:`~se23gen.controllers.mpc_config.preview_constraints`:
-  the simulator hands it a run's geofence and tilt limit);
+  (``MPCConfig.linearize = "rollout"``), with linearised stage constraints
+  (:func:`~se23gen.controllers.mpc_config.preview_constraints`: the simulator hands
+  it a run's geofence and tilt limit);
 * ``mpc-preview-free`` -- the same controller, not handed the run's constraints (its
   rows keep no limits: the unconstrained preview MPC, for comparison);
 * ``pid`` -- :class:`~se23gen.controllers.piv.PIVController`, the cascaded PIV

@@ -295,8 +295,9 @@ def _state_rows(rows, N: int, nx: int, constraints=None, window=None) -> dict:
     :class:`~se23gen.codegen_config.StageConstraints`) its linearised rows at the
     window's stage k reference (:func:`~se23gen.controllers.stage_constraints.window_rows`)
     on the first 9 components of xi_k (at the reference also with ``linearize =
-    "rollout"``: linearised at the rollout's points, the rows left runs of the
-    aggressive Monte-Carlo settled 1.3 m off, 35 deg tilted)."""
+    "rollout"``: the position rows linearised at the rollout's points fly the
+    aggressive Monte-Carlo better, 166 exits past 5 cm against 186, but breached the
+    geofence of the real-time SITL flight on circle-fast, 12 s, twice)."""
     nb = len(rows)
     nl = 0 if constraints is None else stage_constraints.NCONS
     nc = nb + nl
@@ -383,7 +384,9 @@ class SE23MPC:
     window (:mod:`se23gen.controllers.stage_constraints`); its limits change at run
     time by :meth:`set_constraints` (kept across :meth:`reset`).
     ``accepts_constraints`` says whether the simulator hands a run's geofence and
-    tilt limit over (:func:`se23gen.sim.simulate`).
+    tilt limit over (:func:`se23gen.sim.simulate`).  ``qp_max_iter`` ("riccati"): the
+    stage-wise solver's iteration cap (default :func:`se23gen.ocp_qp.default_max_iter`;
+    a generated folder's ``[qp] max_iter`` makes the twin stop where the C stops).
 
     Attributes after a step: ``saturated`` (a bound on du_0 is active, i.e.
     the applied input sits at a vehicle limit), ``last_qp`` (H, g, lb, ub, xi0,
@@ -402,6 +405,7 @@ class SE23MPC:
         state_bounds=(),
         constraints=None,
         accepts_constraints: bool = True,
+        qp_max_iter: int | None = None,
     ) -> None:
         self.config = default_config() if config is None else config
         self.solver = validate.one_of("SE23MPC.solver", solver, QP_SOLVERS)
@@ -412,6 +416,12 @@ class SE23MPC:
                 "SE23MPC.solver", "'riccati' with config.linearize='rollout' (the affine "
                 "terms of the rollout's linearisation are the stage-wise QP's)", solver,
             )  # fmt: skip
+        #: the stage-wise solver's iteration cap (a generated folder's [qp] max_iter;
+        #: None: ocp_qp.default_max_iter)
+        self.qp_max_iter = (
+            None if qp_max_iter is None
+            else validate.integer("SE23MPC.qp_max_iter", qp_max_iter, 1, 100000)
+        )  # fmt: skip
         self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
         self.constraints = _constraints(constraints, self.solver)
         self.accepts_constraints = self.constraints is not None and validate.boolean(
@@ -640,7 +650,7 @@ class SE23MPC:
         )  # fmt: skip
         nc = len(self.state_bounds) + (0 if self.constraints is None else stage_constraints.NCONS)
         ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, nc)  # as the C shifts
-        r = ocp_qp.solve(qp, ws)
+        r = ocp_qp.solve(qp, ws, max_iter=self.qp_max_iter)
         self._ocp_ws = r.ws if r.status in (ocp_qp.OK, ocp_qp.MAX_ITER) else None
         status = _OCP_STATUS.get(r.status, Status.SOLVER_FAILED)
         usable = status in (Status.OK, Status.MAX_ITER) and bool(np.all(np.isfinite(r.u)))

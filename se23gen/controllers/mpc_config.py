@@ -92,7 +92,8 @@ class MPCConfig:
             dynamics from the measured error under the previous solution's inputs
             shifted one stage (as acados's SQP-RTI linearises at its shifted
             iterate), with the affine term b_k of that linearisation
-            (:func:`se23gen.controllers.common.rollout_stage_expr`); it matters when
+            (:func:`se23gen.controllers.common.rollout_stage_expr`; the stage
+            constraints stay linearised at the reference); it matters when
             the error is large (a 90 deg attitude error is far outside the region
             the reference's linearisation describes) and equals "reference" at
             xi = 0, du = 0.  Needs the stage-wise solver (``solver="riccati"``),
