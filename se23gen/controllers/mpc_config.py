@@ -296,6 +296,11 @@ def preview_config() -> MPCConfig:
     2.12 mm).  Not 5: on the bridge's entry into circle-fast from hover (the ramped
     reference, lockstep, ``tests/test_aggressive.py``) c1 = 5 drove the tilt into the
     bridge's limit for 6 cycles, c1 = 3 stays inside.
+    Its stages are linearised along a rollout of the exact error dynamics
+    (``linearize = "rollout"``), by measurement (``se23gen montecarlo --scenario
+    aggressive --controller mpc-preview --runs 500 --backend c``): 455 converged, 18
+    diverged, 186 exits past 5 cm against 437 / 37 / 171 linearised at the reference;
+    the nominal runs move by 0.1 mm, the step costs about 2.7x.
     """
     return default_config().replace(
         horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1,
