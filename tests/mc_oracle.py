@@ -49,6 +49,9 @@ from se23gen.sim.runner import _initial_state  # noqa: E402
 #: The optimised window: 40 intervals of 10 ms, then 40 of 20 ms (1.2 s).
 INTERVALS = [0.01] * 40 + [0.02] * 40
 TRAJECTORY = "circle-fast"
+#: IPOPT's CPU time per solve (s): a draw that needs more is reported "not converged"
+#: and left out of the count (one took over 7 min without converging).
+MAX_CPU_S = 120.0
 
 
 def solve(seed: int) -> dict:
@@ -97,7 +100,8 @@ def solve(seed: int) -> dict:
     opti.set_initial(s, 1.0)
     opti.set_initial(e, 9.0)
     opti.solver("ipopt", {"print_time": False},
-                {"print_level": 0, "max_iter": 2000, "tol": 1e-7, "sb": "yes"})  # fmt: skip
+                {"print_level": 0, "max_iter": 2000, "tol": 1e-7, "sb": "yes",
+                 "max_cpu_time": MAX_CPU_S})  # fmt: skip
     opti.set_value(s_cap, 10.0)
     opti.set_value(w_s, 1.0)
     opti.set_value(w_e, 1e-4)
@@ -136,17 +140,21 @@ def main(argv=None) -> int:
     seeds = list(a.seeds) + (failing_seeds(a.from_json) if a.from_json else [])
     if not seeds:
         ap.error("no seeds: --seeds or --from-json")
-    forced = 0
+    forced = unsolved = 0
     with cf.ProcessPoolExecutor(a.workers) as pool:
-        for r in pool.map(solve, seeds):
-            forced += r["excess_min_m"] > FENCE_EXIT_M
+        for fut in cf.as_completed([pool.submit(solve, seed) for seed in seeds]):
+            r = fut.result()
+            forced += r["solved"] and r["excess_min_m"] > FENCE_EXIT_M
+            unsolved += not r["solved"]
             print(f"seed {r['seed']}: least fence excess {r['excess_min_m']:.3f} m"
                   f"{'' if r['solved'] else ' (not converged)'}, then least max error "
                   f"{r['err_max_at_excess_m']:.2f} m", flush=True)  # fmt: skip
             if a.out:
                 with open(a.out, "a") as f:
                     f.write(json.dumps(r) + "\n")
-    print(f"{forced} of {len(seeds)} draws force an exit past {FENCE_EXIT_M * 100:g} cm")
+    print(f"{forced} of {len(seeds) - unsolved} solved draws force an exit past "
+          f"{FENCE_EXIT_M * 100:g} cm (the optimiser's best); {unsolved} not solved "
+          f"(their last iterate need not be a trajectory of the plant)")  # fmt: skip
     return 0
 
 
