@@ -25,7 +25,8 @@ on that draw.  IPOPT finds a local optimum from the reference's inputs held, so
 by more than 5 cm.  Prints one line per seed; ``--out`` appends JSON lines.
 
 Measured 2026-12-25 on the 173 draws the packaged ``mpc-preview`` (linearised at the
-reference, c1 = 3) failed: see the README's Monte-Carlo paragraph.
+reference, c1 = 3) failed: 169 solved, 114 of them force an exit past 5 cm (0.05-1.5 m);
+the README's Monte-Carlo paragraph has the rest.
 """
 
 from __future__ import annotations
