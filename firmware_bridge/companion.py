@@ -88,7 +88,13 @@ from firmware_bridge.flight_log import (
     report_flight,
     summary_of,
 )
-from firmware_bridge.fly_config import FlyConfig, FlyError, check_config, estimator_name
+from firmware_bridge.fly_config import (
+    FlyConfig,
+    FlyError,
+    check_config,
+    estimator_name,
+    refuse,
+)
 from firmware_bridge.mavlink_io import mavlink
 from firmware_bridge.mission import (
     PHASES,
@@ -590,8 +596,7 @@ def run_fly(cfg: FlyConfig) -> int:
     try:
         comp = Companion(cfg)
     except FlyError as exc:
-        print(f"se23gen fly: error: {exc}", file=sys.stderr)
-        return 2
+        return refuse(exc)
 
     def _sig(signum, frame):
         comp.request_stop()

@@ -11,16 +11,23 @@ reference is built.  Units are SI except where an option says otherwise
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 from firmware_bridge import mavlink_io as mio
 from firmware_bridge.estimator import ESTIMATORS
 
-__all__ = ["FlyConfig", "FlyError", "check_config"]
+__all__ = ["FlyConfig", "FlyError", "check_config", "refuse"]
 
 
 class FlyError(Exception):
     """A refusal before flight (bad configuration, unsafe autopilot, no link)."""
+
+
+def refuse(exc: BaseException) -> int:
+    """How ``se23gen fly`` refuses: one line on stderr naming the reason; exit code 2."""
+    print(f"se23gen fly: error: {exc}", file=sys.stderr)
+    return 2
 
 
 @dataclass

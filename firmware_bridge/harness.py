@@ -32,7 +32,6 @@ from __future__ import annotations
 import math
 import random
 import struct
-import sys
 from dataclasses import dataclass, field
 
 from firmware_bridge import mavlink_io as mio
@@ -309,14 +308,14 @@ def run_lockstep_fly(cfg, sitl: dict | None = None, seconds: float | None = None
     from dataclasses import fields
 
     from firmware_bridge.companion import FlyError, report_flight
+    from firmware_bridge.fly_config import refuse
 
     key = None
     if cfg.signing_key:
         try:
             key = mio.load_signing_key(cfg.signing_key)
         except (mio.SigningError, OSError) as exc:
-            print(f"se23gen fly: error: {exc}", file=sys.stderr)
-            return 2
+            return refuse(exc)
     fly = {f.name: getattr(cfg, f.name) for f in fields(cfg)}
     fly.update(signing_key=None, watchdog_thread=False, overrun_check=False, realtime=False)
     if seconds is None:
@@ -324,8 +323,7 @@ def run_lockstep_fly(cfg, sitl: dict | None = None, seconds: float | None = None
     try:
         comp, vehicle, _, _ = lockstep_flight(fly=fly, sitl=sitl, seconds=seconds, signing_key=key)
     except (FlyError, ValueError) as exc:  # the companion's refusals, the SITL's bad options
-        print(f"se23gen fly: error: {exc}", file=sys.stderr)
-        return 2
+        return refuse(exc)
     vehicle.close()  # flushes its ground-truth log
     summary = comp.summary()
     report_flight(comp, summary, cfg)

@@ -21,6 +21,7 @@ from se23gen import build, codegen
 from se23gen.cli import main
 from se23gen.controllers import lqr as lqr_mod
 from se23gen.controllers import mpc as mpc_mod
+from se23gen.controllers import mpc_config
 from se23gen.exceptions import ConfigError
 from se23gen.lie import so3_exp
 from se23gen.model import QuadrotorParams
@@ -102,6 +103,7 @@ def test_packaged_configs_are_the_python_presets_and_the_scenarios_params():
     assert mpc.mpc == mpc_mod.default_config()
     assert paper.mpc == mpc_mod.paper_config()
     assert preview.mpc == mpc_mod.preview_config()
+    assert preview.qp.max_iter == mpc_config.PREVIEW_QP_MAX_ITER
     assert preview.params == mpc.params and preview.limits == mpc.limits
     assert mpc.mpc.terminal == "dare-hover"
     for cfg in (mpc, paper):

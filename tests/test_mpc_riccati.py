@@ -479,6 +479,31 @@ def test_rollout_is_validated():
     assert MPCConfig(linearize="rollout").to_dict()["linearize"] == "rollout"
 
 
+def test_rollout_with_a_dare_terminal_keeps_stage_n_at_the_reference():
+    """With terminal = "dare" the rollout's twin linearises stages 0..N-1 along the rollout
+    and takes the DARE of stage N's reference model (the only reference model it needs)."""
+    from se23gen.controllers.common import error_and_rotation
+    from se23gen.controllers.mpc_config import preview_config
+    from se23gen.controllers.riccati import sda
+    from se23gen.sim.runner import WindowSampler
+
+    py = SE23MPC(preview_config().replace(terminal="dare"), PARAMS, 0.002, solver="riccati")
+    ref = reference.circle_fast(params=PARAMS, drag_aware=True)
+    W = WindowSampler.of(ref, py)(1.0)
+    x = _large_error(np.random.default_rng(5), W[0], 40)
+    u, info = py.step(1.0, x, W)
+    assert info.status == Status.OK and np.all(np.isfinite(u))
+    As, Bs = py.models(W)
+    A_N, B_N = py.models(W, first=py.N)
+    np.testing.assert_array_equal(A_N[0], As[py.N])
+    np.testing.assert_array_equal(B_N[0], Bs[py.N])
+    scale = float(py.config.cost_scale[-1])
+    P = sda(As[py.N], Bs[py.N], scale * py.Q, scale * py.R)
+    np.testing.assert_allclose(py._terminal_P, P, rtol=1e-12, atol=0)  # the step's P
+    rolled = py.rollout_models(W, error_and_rotation(x, W[0])[0])[0]
+    assert np.max(np.abs(rolled[0] - As[0])) > 1e-3  # stage 0 is not the reference's
+
+
 def _large_error(rng, stage, deg):
     x = np.zeros(18)
     ax = rng.normal(size=3)

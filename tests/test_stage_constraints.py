@@ -207,6 +207,7 @@ def test_an_absent_table_keeps_the_configs_and_the_packaged_preview_has_its_rows
     hover = reference.hover(params=PARAMS)
     py = make_controller("mpc-preview", hover, PARAMS)
     assert py.solver == "riccati" and py.constraints == preview.constraints
+    assert py.qp_max_iter == preview.qp.max_iter  # the twin stops where the C stops
     assert py.accepts_constraints
     assert not make_controller("mpc-preview-free", hover, PARAMS).accepts_constraints
     c = runtime.make_c_controller("mpc-preview-free", hover, PARAMS)

@@ -12,7 +12,6 @@ firmware_bridge lazily, and ``se23gen --help`` never loads it.
 from __future__ import annotations
 
 import json
-import sys
 from operator import itemgetter
 from pathlib import Path
 
@@ -282,7 +281,7 @@ def _target_ids(args) -> tuple:
 
 def cmd_fly(args) -> int:
     from firmware_bridge.companion import FlyConfig, run_fly
-    from firmware_bridge.fly_config import FlyError, check_config
+    from firmware_bridge.fly_config import FlyError, check_config, refuse
 
     _check_fly_numbers(args)
     if args.connect is not None and not args.lockstep:
@@ -302,8 +301,7 @@ def cmd_fly(args) -> int:
     try:
         check_config(cfg)  # every option before anything starts
     except FlyError as exc:
-        print(f"se23gen fly: error: {exc}", file=sys.stderr)
-        return 2
+        return refuse(exc)
     if args.lockstep:
         return _fly_lockstep(args, cfg)
     lockstep_only = {

@@ -14,7 +14,8 @@
   its stages linearised along a rollout of the exact error dynamics each step
   (``MPCConfig.linearize = "rollout"``), with linearised stage constraints
   (:func:`~se23gen.controllers.mpc_config.preview_constraints`: the simulator hands
-  it a run's geofence and tilt limit);
+  it a run's geofence and tilt limit), stopping its stage-wise QP at the packaged
+  folder's ``[qp] max_iter`` (:data:`~se23gen.controllers.mpc_config.PREVIEW_QP_MAX_ITER`);
 * ``mpc-preview-free`` -- the same controller, not handed the run's constraints (its
   rows keep no limits: the unconstrained preview MPC, for comparison);
 * ``pid`` -- :class:`~se23gen.controllers.piv.PIVController`, the cascaded PIV
@@ -46,6 +47,7 @@ from se23gen.controllers.common import check_reference_mass
 from se23gen.controllers.lqr import DARELQR, TVLQR, dare
 from se23gen.controllers.mpc import SE23MPC
 from se23gen.controllers.mpc_config import (
+    PREVIEW_QP_MAX_ITER,
     MPCConfig,
     default_config,
     paper_config,
@@ -107,7 +109,7 @@ def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict, **preset)
     config = options.pop("config", None)
     limits = options.pop("limits", None)
     solver = options.pop("solver", preset.pop("solver", "clarabel"))
-    for key in ("constraints", "accepts_constraints"):
+    for key in ("constraints", "accepts_constraints", "qp_max_iter"):
         if key in options:
             preset[key] = options.pop(key)
     if config is None:
@@ -117,7 +119,8 @@ def _mpc(base: MPCConfig, name: str, params, dt: float, options: dict, **preset)
     if options:
         raise ConfigError(
             f"make_controller({name!r}).options",
-            f"config=, solver=, constraints=, accepts_constraints= or MPCConfig fields "
+            f"config=, solver=, constraints=, accepts_constraints=, qp_max_iter= or MPCConfig "
+            f"fields "
             f"({', '.join(sorted(_MPC_FIELDS))})",
             sorted(options),
         )
@@ -137,9 +140,9 @@ def make_controller(
     controllers do not need it.  ``options`` go to the constructor: TVLQR /
     DARELQR / PIVController keyword arguments, or for the MPCs
     ``config=MPCConfig(...)`` or MPCConfig fields overriding the preset
-    (``step`` defaults to ``dt``); every controller takes ``limits=InputLimits(...)``.
-    ``ref`` (when given) must have been built for ``params``' mass: ConfigError
-    otherwise.
+    (``step`` defaults to ``dt``) and ``qp_max_iter=`` (the stage-wise solver's cap);
+    every controller takes ``limits=InputLimits(...)``.  ``ref`` (when given) must have
+    been built for ``params``' mass: ConfigError otherwise.
     """
     options = dict(options)
     if params is not None:
@@ -163,6 +166,7 @@ def make_controller(
     if name == "mpc-paper":
         return _mpc(MPC_PRESETS[name](), name, params, dt, options)
     if name in ("mpc-preview", "mpc-preview-free"):  # the packaged config's solver and rows
+        options.setdefault("qp_max_iter", PREVIEW_QP_MAX_ITER)
         return _mpc(MPC_PRESETS[name](), name, params, dt, options, solver="riccati",
                     constraints=preview_constraints(),
                     accepts_constraints=name == "mpc-preview")  # fmt: skip

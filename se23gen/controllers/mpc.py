@@ -466,17 +466,18 @@ class SE23MPC:
 
     # -- pieces, public for tests and the C comparison --------------------------------
 
-    def models(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(A_k, B_k) of stages 0..N-1 of a window (and stage N's appended when terminal)."""
+    def models(self, window: np.ndarray, first: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(A_k, B_k) of stages first..N-1 of a window (and stage N's appended when
+        terminal = "dare", whose DARE needs it)."""
         c = self.config
         n = self.n_stages if c.terminal == "dare" else self.N
         return stage_models(
-            window[:n],
+            window[first:n],
             self.params,
             model_drag=c.model_drag,
             integral=c.integral,
             c1=c.c1,
-            h=c.step if c.uniform else np.append(c.grid, c.grid[-1])[:n],
+            h=c.step if c.uniform else np.append(c.grid, c.grid[-1])[first:n],
             method=c.discretization,
             rate_lag=c.rate_lag,
         )
@@ -579,10 +580,14 @@ class SE23MPC:
         xi, dR = error_and_rotation(x, stage)
         w_ref = self._rate_references(W)  # w_r, or the rate commands w_cmd_r with the lag
         try:
-            As, Bs = self.models(W)
             b = None
-            if self.config.linearize == "rollout":
-                As[: self.N], Bs[: self.N], b, _ = self.rollout_models(W, xi)
+            if self.config.linearize == "rollout":  # stages 0..N-1 along the rollout
+                As, Bs, b, _ = self.rollout_models(W, xi)
+                if self.config.terminal == "dare":  # stage N's model at the reference
+                    A_N, B_N = self.models(W, first=self.N)
+                    As, Bs = np.concatenate([As, A_N]), np.concatenate([Bs, B_N])
+            else:
+                As, Bs = self.models(W)
             if self.config.terminal == "dare":
                 P = self.terminal_cost(As[self.N], Bs[self.N])
             else:

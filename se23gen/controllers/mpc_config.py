@@ -308,6 +308,12 @@ def preview_config() -> MPCConfig:
     )  # fmt: skip
 
 
+#: The ``mpc-preview`` config's ``[qp] max_iter``: the generated step's iteration cap,
+#: which the Python ``mpc-preview`` also stops at (``make_controller``), so that twin and
+#: C agree on the steps that reach it (the Monte-Carlo's cold 90 deg starts do).
+PREVIEW_QP_MAX_ITER = 200
+
+
 def preview_constraints():
     """The ``mpc-preview`` config's ``[constraints]``: soft linearised stage rows with no
     limits of their own (the simulator sets a run's geofence, floor and tilt limit at
