@@ -310,6 +310,109 @@ def test_growth_is_the_ratio_of_the_two_largest_horizons_and_targets_use_acados_
     assert hit["value"] == 2.5 and hit["met"] is False
 
 
+class _LoadedClock:
+    """A ns clock of a machine whose speed drifts: every ``period`` solves it turns 4x
+    slower or back, and every 37th solve stalls 3 ms (the VM's habits, on a schedule)."""
+
+    def __init__(self, period=1000):
+        self.now, self.solves, self.period = 0, 0, period
+
+    def __call__(self):
+        return self.now
+
+    def spend(self, ns):
+        slow = 4 if (self.solves // self.period) % 2 else 1
+        self.now += ns * slow + (3_000_000 if self.solves % 37 == 36 else 0)
+        self.solves += 1
+
+
+class _FixedCostSolver:
+    def __init__(self, clock, ns):
+        self.clock, self.ns, self.prepared = clock, ns, []
+
+    def prepare(self, qps, i):
+        self.prepared.append(i)
+
+    def solve(self, _args):
+        self.clock.spend(self.ns)
+
+    def result(self):
+        return None, True, 1
+
+
+def test_the_paired_growth_is_the_cost_ratio_under_drift_and_stalls():
+    """Two horizons whose solves cost 40 and 84 us on a machine that turns 4x slower every
+    1000 solves and stalls 3 ms every 37th: the paired growth is 2.1 exactly (median of
+    the pairs), where the ratio of two rows timed in different eras is not; each replay
+    walks its own sequence in order, wrapping."""
+    from se23gen.bench import paired
+    from se23gen.bench.recording import QPSet
+
+    def seq(K):
+        z = np.zeros((K, 8))
+        return QPSet(H=np.empty((K, 0, 0)), g=z, lb=z, ub=z, xi0=np.zeros((K, 12)))
+
+    clock = _LoadedClock()
+    a = paired.Replay(50, _FixedCostSolver(clock, 40_000), seq(300), clock=clock)
+    b = paired.Replay(100, _FixedCostSolver(clock, 84_000), seq(300), clock=clock)
+    p = paired.paired_growth(a, b, rounds=40, block=50)
+    assert p["ratio_median"] == pytest.approx(2.1, rel=1e-12)
+    assert p["ratio_p10"] <= 2.1 <= p["ratio_p90"]
+    assert (p["from_N"], p["to_N"], p["rounds"], p["failed_solves"]) == (50, 100, 40, 0)
+    assert a.solver.prepared[:301] == [*range(300), 0]  # in order, wrapping at the end
+    # the same two rows timed one after the other, in different eras of the machine
+    clock2 = _LoadedClock()
+    ta = paired.Replay(50, _FixedCostSolver(clock2, 40_000), seq(300), clock=clock2).block(1000)
+    tb = paired.Replay(100, _FixedCostSolver(clock2, 84_000), seq(300), clock=clock2).block(1000)
+    assert np.median(tb) / np.median(ta) == pytest.approx(8.4)  # the drift's, not the solver's
+
+
+def test_the_growth_targets_hold_the_rows_and_the_paired_growth():
+    from se23gen.bench.table import targets
+
+    res = [_row("ocp_riccati", 50, 50.0), {**_row("ocp_riccati", 100, 120.0),
+           "growth": {"from_N": 50, "to_N": 100, "median": 2.4}}]  # fmt: skip
+    doc = {"paired_growth": {"mpc": {"run": {"from_N": 50, "to_N": 100, "rounds": 100,
+                                             "ratio_median": 2.1}}}}  # fmt: skip
+    t = {x["target"]: x for x in targets(res, doc)}
+    rows = t["ocp_riccati mpc t(100) / t(50) <= 2.3 (the rows' medians)"]
+    assert rows["value"] == 2.4 and rows["met"] is False
+    pair = t["ocp_riccati mpc t(100) / t(50) <= 2.3 (paired, run QPs, median of 100 pairs)"]
+    assert pair["value"] == 2.1 and pair["met"] is True
+
+
+@pytest.mark.slow
+def test_a_two_horizon_run_times_the_paired_growth_of_every_sequence(tmp_path):
+    """Two small horizons: the paired growth of ocp_riccati on the run's QPs, the
+    active-bound sequence and the state-row problem's run, each with its target (the
+    numbers are the machine's; what is checked is that they are there and sound)."""
+    out = tmp_path / "bench.json"
+    argv = [
+        "bench", "--json", str(out), "--steps", "200", "--horizons", "4,8", "--skip-peers",
+        "--realtime-duration", "0", "--sim-duration", "0", "--work", str(tmp_path / "work"),
+        "--state-steps", "200", "--active-qps", "100", "--paired-rounds", "6",
+        "--row-budget", "1", "--reference-budget", "5",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    doc = json.loads(out.read_text())
+    pairs = doc["paired_growth"]
+    assert {k: sorted(v) for k, v in pairs.items()} == {
+        "mpc": ["active", "run"], "mpc+tube": ["run"],
+    }  # fmt: skip
+    for config, by_sequence in pairs.items():
+        for sequence, p in by_sequence.items():
+            assert (p["from_N"], p["to_N"], p["rounds"], p["block"]) == (4, 8, 6, 50)
+            assert p["failed_solves"] == 0
+            assert all(_finite(p[k]) and p[k] > 0 for k in ("ratio_median", "median_us_from",
+                                                              "median_us_to"))  # fmt: skip
+            assert p["ratio_p10"] <= p["ratio_median"] <= p["ratio_p90"]
+            what = (f"ocp_riccati {config} t(8) / t(4) <= 2.3 (paired, {sequence} QPs, "
+                    f"median of 6 pairs)")  # fmt: skip
+            assert [t["value"] for t in doc["targets"] if t["target"] == what] == [
+                p["ratio_median"]
+            ]
+
+
 def test_the_cond_n_sweep_is_clipped_and_deduplicated():
     assert bench.peers.cond_n_candidates(1) == [1]
     assert bench.peers.cond_n_candidates(20) == [1, 2, 5, 10, 20]
@@ -334,6 +437,8 @@ def test_options_are_validated():
         bench.BenchOptions(horizons=(0,))
     with pytest.raises(Se23genError, match="--configs"):
         bench.BenchOptions(configs=("nope",))
+    with pytest.raises(Se23genError, match="--paired-rounds"):
+        bench.BenchOptions(paired_rounds=-1)
     assert main(["bench", "--horizons", "10,x"]) == 2
 
 

@@ -27,7 +27,11 @@ initial error scaled until input bounds bind on each
   (a ``skipped`` row, with the reason, when they cannot be had).
 
 Each row at the largest horizon carries its growth ratio t(N) / t(previous N)
-(t(100) / t(50) by default: :func:`~.table.growth`).
+(t(100) / t(50) by default: :func:`~.table.growth`).  Those rows were timed
+minutes apart, so for ``ocp_riccati`` the growth is also timed *paired*
+(:mod:`~.paired`, ``--paired-rounds``): the two horizons' solvers replay their
+sequences in alternating blocks, and the growth is the median ratio of paired
+blocks (the document's ``paired_growth``).
 
 **The problem with active state rows** (:mod:`~.state_rows`, ``--state-steps``,
 0 = skip): at every N, the same configuration plus a soft position-error tube
@@ -63,6 +67,8 @@ module                          holds
                                 registry ``PEER_ROWS``, and the scripts they run
 :mod:`~.state_rows`             the problem with state rows: the tube, its recording
                                 window, the condensed rows, the tight reference with rows
+:mod:`~.paired`                 the paired growth of ``ocp_riccati``: two horizons timed
+                                in alternating blocks (:func:`~.paired.paired_growth`)
 :mod:`~.realtime`               the real-time factor and the ``se23gen sim`` subprocess
 :mod:`~.table`                  targets, verdicts, machine and settings, the printed
                                 table, the JSON file

@@ -59,6 +59,9 @@ class BenchOptions:
     active_qps: int = 2000
     #: closed-loop steps of the state-row problem (se23gen.bench.state_rows; 0 = skip it)
     state_steps: int = 1000
+    #: interleaved block pairs of the paired growth of ocp_riccati (se23gen.bench.paired;
+    #: 0 = skip it)
+    paired_rounds: int = 100
     peer_install_timeout_s: float = 600.0
     peer_run_timeout_s: float = 900.0
     realtime_duration_s: float = 30.0
@@ -103,6 +106,12 @@ class BenchOptions:
         if isinstance(ss, bool) or not isinstance(ss, int) or (ss != 0 and ss < 10):
             raise Se23genError(
                 f"--state-steps = {ss!r} is invalid: allowed 0 (skip) or an integer >= 10"
+            )
+        pr = self.paired_rounds
+        if isinstance(pr, bool) or not isinstance(pr, int) or not 0 <= pr <= 100000:
+            raise Se23genError(
+                f"--paired-rounds = {pr!r} is invalid: allowed 0 (skip) or an integer in "
+                f"[1, 100000]"
             )
         if not isinstance(self.workers, int) or self.workers < 1:
             raise Se23genError(f"workers = {self.workers!r} is invalid: allowed an integer >= 1")

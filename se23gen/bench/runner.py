@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from se23gen import __version__
+from se23gen.bench import paired
 from se23gen.bench import state_rows as sr
 from se23gen.bench.library import generated_dir, library_dir
 from se23gen.bench.options import BenchOptions, log, steps_at
@@ -63,6 +64,8 @@ ROW_NAMES = (
 #: present wins: DAQP's answer where it ran, else the generated QP's, else the OCP
 #: solver's, which covers every step at every N).
 SEED_ROWS = ("ocp_riccati", "generated_qp_only", "daqp")
+#: The row whose growth is also timed paired (se23gen.bench.paired): the Riccati solver.
+PAIRED_ROW = "ocp_riccati"
 
 
 def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
@@ -93,10 +96,14 @@ def _qp_rows(
     config: str,
     tag: str,
     state_rows: bool = False,
+    replays: dict | None = None,
 ) -> list[RowData | dict]:
     """Every row of QP_ROWS on the run's QPs and on the active-bound sequence, each
     timed with the same budget (warm rows in order, cold ones in spread order);
-    ``state_rows``: the state-row problem's (``QPRow.make_rows``; rows without skipped)."""
+    ``state_rows``: the state-row problem's (``QPRow.make_rows``; rows without skipped);
+    ``replays``: {sequence: Replay} receives fresh ``ocp_riccati`` solvers on light
+    copies of the run's QPs ("run") and the active-bound sequence ("active") for the
+    paired growth (:mod:`~se23gen.bench.paired`)."""
 
     def order(solver, K):
         return np.arange(K) if solver.warm else spread_order(K)
@@ -127,6 +134,11 @@ def _qp_rows(
                 a = row.make(ctx, aq)
                 ra = run_qp_solver(a, aq, order(a, len(aq)), budget_s)
                 rd.U_active, rd.active_idx, rd.active_times_us = ra.U, ra.idx, ra.times_us
+            if replays is not None and row.name == PAIRED_ROW:
+                for sequence, q in (("run", qps), ("active", aq)):
+                    if len(q):
+                        light = paired.light_qps(q)
+                        replays[sequence] = paired.Replay(N, make(ctx, light), light)
         out.append(rd)
     return out
 
@@ -200,8 +212,11 @@ def _scored_rows(rows, N: int, config: str, Ustar, qps: QPSet, active_of) -> lis
     return out
 
 
-def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list[dict], dict]:
-    """Every row of one configuration at horizon N; (rows, info)."""
+def bench_one(
+    config: str, N: int, opts: BenchOptions, envs: dict, replays: dict | None = None
+) -> tuple[list[dict], dict]:
+    """Every row of one configuration at horizon N; (rows, info).  ``replays`` (a dict)
+    receives this horizon's ``ocp_riccati`` replays by sequence (see :func:`_qp_rows`)."""
     from se23gen import build
 
     tag = f"{config}-n{N}"
@@ -214,7 +229,7 @@ def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list
     rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
-    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag)
+    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag, replays=replays)
     if envs:
         rows += peer_rows(cfg, config, rec, qps, opts, envs, tag, (aq, a_idx))
     by_name = {r.name: r for r in rows if isinstance(r, RowData)}
@@ -232,11 +247,14 @@ def bench_one(config: str, N: int, opts: BenchOptions, envs: dict) -> tuple[list
     return out, info
 
 
-def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
+def bench_state_rows(
+    config: str, N: int, opts: BenchOptions, envs: dict, replays: dict | None = None
+):
     """The rows of the state-row problem of one configuration at horizon N (rows, info):
     ``config`` plus the tube of :mod:`~se23gen.bench.state_rows`, flown on its own
     recording; the rows' ``config`` is ``CONFIG+tube`` and their ``active_bounds`` is
-    their score and time on the QPs with an active state row."""
+    their score and time on the QPs with an active state row; ``replays`` as
+    :func:`bench_one`'s (the run's QPs only)."""
     from se23gen import build
     from se23gen.bench.peers.stage_data import stage_params
     from se23gen.controllers.mpc import _state_rows
@@ -260,7 +278,7 @@ def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
     none = active_bound_set(qps, 0)[0]
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     budget = min(opts.row_budget_s, sr.STATE_ROW_BUDGET_S)
-    rows += _qp_rows(ctx, qps, none, budget, N, label, tag, state_rows=True)
+    rows += _qp_rows(ctx, qps, none, budget, N, label, tag, state_rows=True, replays=replays)
     if envs:
         popts = dataclasses.replace(opts, row_budget_s=budget)
         rows += peer_rows(cfg, label, rec, qps, popts, envs, tag)
@@ -291,6 +309,22 @@ def bench_state_rows(config: str, N: int, opts: BenchOptions, envs: dict):
         "wall_s": time.perf_counter() - t_start,
     }
     return out, info
+
+
+def _paired_horizons(opts: BenchOptions) -> tuple:
+    """The two largest horizons, whose ``ocp_riccati`` growth is also timed paired."""
+    return tuple(sorted(set(opts.horizons))[-2:]) if len(set(opts.horizons)) >= 2 else ()
+
+
+def _pair(replays: dict, opts: BenchOptions, into: dict) -> None:
+    """The paired growth (:func:`~se23gen.bench.paired.paired_growth`) of every
+    (config, sequence) kept at both paired horizons, into ``into[config][sequence]``."""
+    for (config, sequence), by_N in replays.items():
+        if len(by_N) < 2:
+            continue
+        a, b = (by_N[N] for N in sorted(by_N)[-2:])
+        log(f"{config}: paired growth of {PAIRED_ROW}, {sequence}, N = {a.N} -> {b.N}")
+        into.setdefault(config, {})[sequence] = paired.paired_growth(a, b, opts.paired_rounds)
 
 
 def _peer_environments(opts: BenchOptions) -> tuple[dict, dict]:
@@ -333,16 +367,28 @@ def run(opts: BenchOptions) -> dict:
     envs, peers_info = _peer_environments(opts)
     results: list[dict] = []
     runs: list[dict] = []
+    pairs: dict = {}
     for config in opts.configs:
+        replays: dict = {}
         for N in opts.horizons:
-            rows, info = bench_one(config, N, opts, envs)
+            keep = {} if opts.paired_rounds and N in _paired_horizons(opts) else None
+            rows, info = bench_one(config, N, opts, envs, keep)
             results.extend(rows)
             runs.append(info)
+            for sequence, r in (keep or {}).items():
+                replays.setdefault((config, sequence), {})[N] = r
+        _pair(replays, opts, pairs)
+        replays = {}
+        label = sr.problem_label(config)
         for N in opts.horizons if opts.state_steps else ():
-            rows, info = bench_state_rows(config, N, opts, envs)
+            keep = {} if opts.paired_rounds and N in _paired_horizons(opts) else None
+            rows, info = bench_state_rows(config, N, opts, envs, keep)
             results.extend(rows)
             runs.append(info)
-    doc: dict = {"results": results, "growth": growth(results)}
+            for sequence, r in (keep or {}).items():
+                replays.setdefault((label, sequence), {})[N] = r
+        _pair(replays, opts, pairs)
+    doc: dict = {"results": results, "growth": growth(results), "paired_growth": pairs}
     _add_realtime(doc, opts)
     doc["targets"] = targets(results, doc)
     doc["peers"] = peers_info

@@ -10,7 +10,9 @@
   <= 60 us with no active constraint), each ``{target, value, limit, met}``;
 * :func:`growth` -- each row's growth ratio t(N_max) / t(N_prev) of the two
   largest horizons of the run (t(100) / t(50) by default), median and p99,
-  also with active bounds;
+  also with active bounds; the targets hold ``ocp_riccati``'s to <= 2.3, and also
+  its *paired* growth (the document's ``paired_growth``, :mod:`se23gen.bench.paired`:
+  the two horizons timed interleaved, which this VM's drift cannot split);
 * :func:`machine` and :func:`settings` -- what ran, where;
 * :func:`verdict` -- a row's last column: ``ok``, ``WRONG on the run`` and / or
   ``WRONG with active bounds`` (with the counts), or ``skipped: why``;
@@ -87,6 +89,7 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
             )
             add(what, ba / qa, 3.0, ba >= 3.0 * qa)
     _state_row_targets(get, add, results)
+    _growth_targets(results, doc, add)
     rt = doc.get("realtime") or {}
     if "realtime_factor" in rt:
         f = rt["realtime_factor"]
@@ -100,6 +103,32 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
             what = f"{r['name']} {r['config']} N={r['N']} max_err <= 1e-6"
             add(what, r["max_err"], ERR_TOL, not r["wrong"])
     return out
+
+
+#: the Riccati solver's growth t(100) / t(50) may be at most this.
+GROWTH_LIMIT = 2.3
+
+
+def _growth_targets(results: list[dict], doc: dict, add) -> None:
+    """``ocp_riccati``'s growth t(N_max) / t(N_prev) <= GROWTH_LIMIT: of its rows' medians
+    (timed minutes apart, the table's column) and paired (the two horizons interleaved,
+    :mod:`se23gen.bench.paired`), for every configuration and sequence."""
+    for r in results:
+        g = r.get("growth")
+        if r["name"] == "ocp_riccati" and g:
+            what = (
+                f"ocp_riccati {r['config']} t({g['to_N']}) / t({g['from_N']}) <= "
+                f"{GROWTH_LIMIT:g} (the rows' medians)"
+            )
+            add(what, g["median"], GROWTH_LIMIT, g["median"] <= GROWTH_LIMIT)
+    for config, by_sequence in (doc.get("paired_growth") or {}).items():
+        for sequence, p in by_sequence.items():
+            what = (
+                f"ocp_riccati {config} t({p['to_N']}) / t({p['from_N']}) <= {GROWTH_LIMIT:g} "
+                f"(paired, {sequence} QPs, median of {p['rounds']} pairs)"
+            )
+            v = p["ratio_median"]
+            add(what, v, GROWTH_LIMIT, v <= GROWTH_LIMIT)
 
 
 def _state_row_targets(get, add, results: list[dict]) -> None:
@@ -384,11 +413,25 @@ def _print_growth(growth_: dict, f) -> None:
             )
 
 
+def _print_paired_growth(pairs: dict, f) -> None:
+    for config, by_sequence in (pairs or {}).items():
+        for sequence, p in by_sequence.items():
+            print(
+                f"paired growth {config} ocp_riccati ({sequence} QPs): t({p['to_N']}) / "
+                f"t({p['from_N']}) = {p['ratio_median']:.2f} (median of {p['rounds']} pairs "
+                f"of {p['block']}-solve blocks; 10-90 %: {p['ratio_p10']:.2f} .. "
+                f"{p['ratio_p90']:.2f}; block medians {p['median_us_from']:.1f} / "
+                f"{p['median_us_to']:.1f} us; {p['failed_solves']} failed solves)",
+                file=f,
+            )
+
+
 def print_table(doc: dict, file=None) -> None:
     """The readable table of a bench document."""
     f = file or sys.stdout
     _print_results(doc["results"], f)
     _print_growth(doc.get("growth"), f)
+    _print_paired_growth(doc.get("paired_growth"), f)
     flops = next((r["flops_per_stage"] for r in doc["results"] if r.get("flops_per_stage")), None)
     if flops:
         print(

@@ -24,6 +24,7 @@ BENCH = ConfigDefaults(
         "reference_budget": "reference_budget_s",
         "active_qps": "active_qps",
         "state_steps": "state_steps",
+        "paired_rounds": "paired_rounds",
         "peer_install_timeout": "peer_install_timeout_s",
         "realtime_duration": "realtime_duration_s",
         "sim_duration": "sim_duration_s",
@@ -99,6 +100,13 @@ def _add_bench(sub) -> None:
         type=int,
         help="closed-loop steps of the problem with active state rows (default %(default)s; "
         "0 = skip it)",
+    )
+    BENCH.add(
+        sp,
+        "--paired-rounds",
+        type=int,
+        help="interleaved pairs of blocks timing ocp_riccati's growth between the two "
+        "largest horizons (default %(default)s; 0 = skip)",
     )
     BENCH.add(
         sp,

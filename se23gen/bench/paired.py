@@ -1,0 +1,108 @@
+"""The paired growth of the stage-wise solver: t(N_b) / t(N_a), the two horizons interleaved.
+
+Why: the table's growth t(100) / t(50) (:func:`se23gen.bench.table.growth`)
+divides two rows timed minutes apart, and this VM's speed drifts up to 4x with
+load and stalls between them: two runs of the same code gave 3.38 and 1.85,
+where the instruction counts grow 2.10 (``python tests/ocp_callgrind.py``).  So
+the bench also times the two horizons' ``ocp_riccati`` solvers *against each
+other*: each replays its own recorded sequence (warm, in order, as its row does)
+in alternating blocks of :data:`BLOCK` solves, ``rounds`` pairs of blocks, the
+order within a pair alternating; each block gives its median, each pair the
+ratio of its two medians, and the growth is the median of those ratios (with
+its 10th and 90th percentiles).  A stall or a change of load then falls inside
+one pair, and moves one ratio of many, not one horizon's whole row.
+
+:class:`Replay` is one horizon's solver with a light copy of the QPs it replays
+(no condensed Hessians: the stage-wise solver reads the stage data, x0 and the
+boxes); :func:`paired_growth` times two of them.  The runner keeps a Replay of
+every horizon's ``ocp_riccati`` (the run's QPs and, where there are some, the
+active-bound sequence) and pairs the two largest horizons of each configuration.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from se23gen.bench.recording import QPSet
+from se23gen.bench.timing import no_gc
+
+#: solves per block (its median is one side of a pair's ratio).
+BLOCK = 50
+#: the QPs a Replay keeps (its sequence wraps after them).
+KEEP = 2000
+
+
+def light_qps(qps: QPSet, keep: int = KEEP) -> QPSet:
+    """The first ``keep`` QPs of ``qps`` without their condensed Hessians (H empty):
+    what a stage-wise adapter's ``prepare`` reads."""
+    k = min(int(keep), len(qps))
+    return QPSet(
+        H=np.empty((k, 0, 0)),
+        g=qps.g[:k].copy(),
+        lb=qps.lb[:k].copy(),
+        ub=qps.ub[:k].copy(),
+        xi0=qps.xi0[:k].copy(),
+        step=None if qps.step is None else qps.step[:k].copy(),
+    )
+
+
+@dataclass
+class Replay:
+    """One horizon's solver adapter and the QPs it replays, in order, wrapping."""
+
+    N: int
+    solver: object  # prepare(qps, i) untimed, solve(args) timed (se23gen.bench.timing)
+    qps: QPSet
+    next: int = 0
+    failures: int = 0  # solves whose adapter reported no success
+    clock: Callable[[], int] = time.perf_counter_ns  # ns; injected by the tests
+
+    def block(self, n: int) -> np.ndarray:
+        """The times (us) of the next ``n`` solves of the sequence."""
+        perf = self.clock
+        out = np.empty(n)
+        K = len(self.qps)
+        for j in range(n):
+            args = self.solver.prepare(self.qps, self.next)
+            a = perf()
+            self.solver.solve(args)
+            b = perf()
+            out[j] = (b - a) * 1e-3
+            self.failures += not self.solver.result()[1]
+            self.next = (self.next + 1) % K
+        return out
+
+
+def paired_growth(a: Replay, b: Replay, rounds: int, block: int = BLOCK) -> dict:
+    """t(b.N) / t(a.N) over ``rounds`` interleaved pairs of ``block`` solves each:
+    the median over pairs of (median of b's block) / (median of a's block), its 10th
+    and 90th percentiles, both horizons' median block medians (us) and counts."""
+    ratios = np.empty(rounds)
+    med_a = np.empty(rounds)
+    med_b = np.empty(rounds)
+    with no_gc():
+        for r in range(rounds):
+            if r % 2 == 0:  # which horizon goes first alternates
+                ta, tb = a.block(block), b.block(block)
+            else:
+                tb, ta = b.block(block), a.block(block)
+            med_a[r], med_b[r] = np.median(ta), np.median(tb)
+            ratios[r] = med_b[r] / med_a[r]
+    return {
+        "from_N": a.N,
+        "to_N": b.N,
+        "rounds": int(rounds),
+        "block": int(block),
+        "ratio_median": float(np.median(ratios)),
+        "ratio_p10": float(np.percentile(ratios, 10)),
+        "ratio_p90": float(np.percentile(ratios, 90)),
+        "median_us_from": float(np.median(med_a)),
+        "median_us_to": float(np.median(med_b)),
+        "qps_from": len(a.qps),
+        "qps_to": len(b.qps),
+        "failed_solves": int(a.failures + b.failures),
+    }
