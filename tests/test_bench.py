@@ -83,6 +83,14 @@ def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
     if doc["runs"][0]["library"] == "generated/mpc":  # the packaged library is current
         assert doc["sim_subprocess"]["returncode"] == 0, doc["sim_subprocess"]
     assert all(isinstance(t["met"], bool) for t in doc["targets"])
+    # the packaged horizon's auto choice (the Riccati step) against the condensed step
+    auto = doc["runs"][0]["auto_choice"]
+    assert (auto["chosen"], auto["other"], auto["N"]) == ("riccati", "condensed", 10)
+    assert auto["max_abs_du"] <= 1e-9 * 24.0  # the same controller, two solvers
+    assert _finite(auto["ratio_median"]) and auto["ratio_median"] > 0
+    what = ("generated_c mpc N=10: the auto choice (riccati) no slower than condensed "
+            "(t ratio, paired, median of 10 runs)")  # fmt: skip
+    assert [t["value"] for t in doc["targets"] if t["target"] == what] == [auto["ratio_median"]]
 
 
 @pytest.mark.slow
@@ -365,6 +373,29 @@ def test_the_paired_growth_is_the_cost_ratio_under_drift_and_stalls():
     ta = paired.Replay(50, _FixedCostSolver(clock2, 40_000), seq(300), clock=clock2).block(1000)
     tb = paired.Replay(100, _FixedCostSolver(clock2, 84_000), seq(300), clock=clock2).block(1000)
     assert np.median(tb) / np.median(ta) == pytest.approx(8.4)  # the drift's, not the solver's
+
+
+def test_the_paired_steps_are_the_cost_ratio_when_the_machine_slows_between_runs():
+    """Two whole steps of 9 and 18 us whose replays alternate on a machine that is 4x
+    slower on every third replay: the ratio is 0.5 exactly; their inputs' difference is
+    reported."""
+    from se23gen.bench import paired
+
+    replays = []
+
+    def replay(us, u):
+        def once():
+            slow = 4.0 if len(replays) % 3 == 2 else 1.0
+            replays.append(us)
+            return np.full(500, us * slow * 1e3), np.full((500, 4), u)
+
+        return once
+
+    p = paired.paired_steps(replay(9.0, 1.0), replay(18.0, 1.0 + 1e-12), pairs=8)
+    assert p["ratio_median"] == pytest.approx(0.5, rel=1e-12)
+    assert p["median_us_chosen"] == pytest.approx(9.0) and p["pairs"] == 8
+    assert p["max_abs_du"] == pytest.approx(1e-12, rel=1e-3)
+    assert replays[:4] == [9.0, 18.0, 18.0, 9.0]  # the order alternates
 
 
 def test_the_growth_targets_hold_the_rows_and_the_paired_growth():

@@ -17,6 +17,12 @@ one pair, and moves one ratio of many, not one horizon's whole row.
 boxes); :func:`paired_growth` times two of them.  The runner keeps a Replay of
 every horizon's ``ocp_riccati`` (the run's QPs and, where there are some, the
 active-bound sequence) and pairs the two largest horizons of each configuration.
+
+The same holds for the ``[qp] solver = "auto"`` choice of the packaged horizon
+(N = 10 for ``mpc``: the Riccati step, chosen by the flop model): "no slower than the
+condensed step" is a ratio of two whole steps, so :func:`paired_steps` replays the
+recording through both generated steps' C harnesses in turn, :data:`STEP_PAIRS`
+times, and takes the median ratio of the runs' medians.
 """
 
 from __future__ import annotations
@@ -105,4 +111,41 @@ def paired_growth(a: Replay, b: Replay, rounds: int, block: int = BLOCK) -> dict
         "qps_from": len(a.qps),
         "qps_to": len(b.qps),
         "failed_solves": int(a.failures + b.failures),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# The auto choice of the whole step, paired with the other solver
+# --------------------------------------------------------------------------------------
+
+#: pairs of whole-recording harness runs comparing the auto choice with the other solver.
+STEP_PAIRS = 10
+
+
+def paired_steps(run_chosen, run_other, pairs: int = STEP_PAIRS) -> dict:
+    """t(chosen) / t(other) of two whole steps over ``pairs`` interleaved replays of the
+    same recording: ``run_*()`` replays it once through one generated step's C harness
+    and returns (ns per step, u); the ratio of each pair's medians, its median, 10th and
+    90th percentiles, both steps' median per-run medians (us) and the largest
+    difference of their inputs (the same controller, two solvers)."""
+    ratios = np.empty(pairs)
+    med_c = np.empty(pairs)
+    med_o = np.empty(pairs)
+    du = 0.0
+    for r in range(pairs):
+        if r % 2 == 0:  # which goes first alternates
+            (nc, uc), (no, uo) = run_chosen(), run_other()
+        else:
+            (no, uo), (nc, uc) = run_other(), run_chosen()
+        med_c[r], med_o[r] = np.median(nc) * 1e-3, np.median(no) * 1e-3
+        ratios[r] = med_c[r] / med_o[r]
+        du = max(du, float(np.max(np.abs(uc - uo))))
+    return {
+        "pairs": int(pairs),
+        "ratio_median": float(np.median(ratios)),
+        "ratio_p10": float(np.percentile(ratios, 10)),
+        "ratio_p90": float(np.percentile(ratios, 90)),
+        "median_us_chosen": float(np.median(med_c)),
+        "median_us_other": float(np.median(med_o)),
+        "max_abs_du": du,
     }

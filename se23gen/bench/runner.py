@@ -24,7 +24,7 @@ import numpy as np
 from se23gen import __version__
 from se23gen.bench import paired
 from se23gen.bench import state_rows as sr
-from se23gen.bench.library import generated_dir, library_dir
+from se23gen.bench.library import generated_dir, library_dir, with_solver
 from se23gen.bench.options import BenchOptions, log, steps_at
 from se23gen.bench.peers import ACADOS_ROWS, PEER_ROWS, PEERS, ensure_peer_env, peer_rows
 from se23gen.bench.realtime import realtime_factor, sim_subprocess
@@ -227,6 +227,7 @@ def bench_one(
     log(f"{tag}: {origin}; recording {steps} closed-loop steps")
     rec = record_closed_loop(lib_dir, steps, opts.seed)
     rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
+    auto = _auto_choice(config, cfg, lib_dir, sizes, N, rec, opts, tag)
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag, replays=replays)
@@ -242,9 +243,43 @@ def bench_one(
         "steps_recorded": len(rec),
         "reference": ref_info,
         "active_bound_qps": a_ref,
+        "auto_choice": auto,
         "wall_s": time.perf_counter() - t_start,
     }
     return out, info
+
+
+def _auto_choice(
+    config: str, cfg, lib_dir, sizes, N: int, rec: Recording, opts: BenchOptions, tag: str
+):
+    """At the packaged horizon of a ``[qp] solver = "auto"`` config (where
+    :func:`~se23gen.bench.library.library_dir` gives the packaged config itself): its
+    chosen step against the same config generated with the other solver, paired
+    (:func:`~se23gen.bench.paired.paired_steps`); None elsewhere or with
+    ``--paired-rounds 0``."""
+    from se23gen import build
+
+    if not opts.paired_rounds or cfg.qp.solver != "auto" or cfg.name != config:
+        return None
+    chosen = sizes.get("qp_solver")
+    other = {"riccati": "condensed", "condensed": "riccati"}.get(chosen)
+    if other is None:
+        return None
+    other_dir, _ = generated_dir(with_solver(cfg, other), opts.work)
+    build.ensure_built(other_dir)
+    exe_c, _ = checked_harness(lib_dir, N, opts.work, tag)
+    exe_o, _ = checked_harness(other_dir, N, opts.work, f"{tag}-{other}")
+    log(f"{tag}: the auto choice ({chosen}) against {other}, {paired.STEP_PAIRS} paired runs")
+
+    def replay(exe, t):
+        def once():
+            h = run_harness(exe, rec, opts.work, t)
+            return h["ns"], h["u"]
+
+        return once
+
+    p = paired.paired_steps(replay(exe_c, tag), replay(exe_o, f"{tag}-{other}"))
+    return {"chosen": chosen, "other": other, "N": N, **p}
 
 
 def bench_state_rows(
@@ -390,9 +425,9 @@ def run(opts: BenchOptions) -> dict:
         _pair(replays, opts, pairs)
     doc: dict = {"results": results, "growth": growth(results), "paired_growth": pairs}
     _add_realtime(doc, opts)
+    doc["runs"] = runs  # the targets read its auto choices
     doc["targets"] = targets(results, doc)
     doc["peers"] = peers_info
-    doc["runs"] = runs
     doc["settings"] = settings(opts)
     doc["machine"] = {**machine(), "loadavg_start": load0, "loadavg_end": os.getloadavg()}
     doc["se23gen"] = __version__

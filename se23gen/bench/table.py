@@ -12,7 +12,9 @@
   largest horizons of the run (t(100) / t(50) by default), median and p99,
   also with active bounds; the targets hold ``ocp_riccati``'s to <= 2.3, and also
   its *paired* growth (the document's ``paired_growth``, :mod:`se23gen.bench.paired`:
-  the two horizons timed interleaved, which this VM's drift cannot split);
+  the two horizons timed interleaved, which this VM's drift cannot split) and, at the
+  packaged horizon of an ``auto`` config, the chosen step no slower than the other
+  solver's, paired (``runs[].auto_choice``);
 * :func:`machine` and :func:`settings` -- what ran, where;
 * :func:`verdict` -- a row's last column: ``ok``, ``WRONG on the run`` and / or
   ``WRONG with active bounds`` (with the counts), or ``skipped: why``;
@@ -121,6 +123,14 @@ def _growth_targets(results: list[dict], doc: dict, add) -> None:
                 f"{GROWTH_LIMIT:g} (the rows' medians)"
             )
             add(what, g["median"], GROWTH_LIMIT, g["median"] <= GROWTH_LIMIT)
+    for run_ in doc.get("runs") or []:
+        a = run_.get("auto_choice")
+        if a:
+            what = (
+                f"generated_c {run_['config']} N={a['N']}: the auto choice ({a['chosen']}) no "
+                f"slower than {a['other']} (t ratio, paired, median of {a['pairs']} runs)"
+            )
+            add(what, a["ratio_median"], 1.0, a["ratio_median"] <= 1.0)
     for config, by_sequence in (doc.get("paired_growth") or {}).items():
         for sequence, p in by_sequence.items():
             what = (
@@ -426,12 +436,27 @@ def _print_paired_growth(pairs: dict, f) -> None:
             )
 
 
+def _print_auto_choices(runs: list[dict], f) -> None:
+    for run_ in runs:
+        a = run_.get("auto_choice")
+        if a:
+            print(
+                f"auto choice {run_['config']} N={a['N']}: {a['chosen']} / {a['other']} whole "
+                f"step = {a['ratio_median']:.2f} (median of {a['pairs']} paired replays; "
+                f"10-90 %: {a['ratio_p10']:.2f} .. {a['ratio_p90']:.2f}; medians "
+                f"{a['median_us_chosen']:.1f} / {a['median_us_other']:.1f} us; inputs "
+                f"differ by {a['max_abs_du']:.1e} at most)",
+                file=f,
+            )
+
+
 def print_table(doc: dict, file=None) -> None:
     """The readable table of a bench document."""
     f = file or sys.stdout
     _print_results(doc["results"], f)
     _print_growth(doc.get("growth"), f)
     _print_paired_growth(doc.get("paired_growth"), f)
+    _print_auto_choices(doc.get("runs") or [], f)
     flops = next((r["flops_per_stage"] for r in doc["results"] if r.get("flops_per_stage")), None)
     if flops:
         print(
