@@ -22,6 +22,11 @@ point from R_r, the drag term depending on R; the gust ends before the last thir
 For every draw of the campaign JSON it prints the floor beside the run's own
 ``att_err_ss_deg``, and counts the non-converged, non-diverged runs whose floor is
 past 2 deg: no controller that tracks the position converges there by the criterion.
+
+Measured 2026-12-25 on the packaged campaign (``report/mc_aggressive_mpc-preview.json``,
+455 / 500 converged, 18 diverged): of the 27 runs that neither converged nor diverged,
+19 have floors past 2 deg (2.01-2.19), the other 8 1.89-1.99; their attitude errors
+are 0.01-0.13 deg above their floors; the converged draws' floors are 0.02-1.89 deg.
 """
 
 from __future__ import annotations
