@@ -300,7 +300,9 @@ def preview_config() -> MPCConfig:
     (``linearize = "rollout"``), by measurement (``se23gen montecarlo --scenario
     aggressive --controller mpc-preview --runs 500 --backend c``): 455 converged, 18
     diverged, 186 exits past 5 cm against 437 / 37 / 171 linearised at the reference;
-    the nominal runs move by 0.1 mm, the step costs about 2.7x.
+    the nominal runs move by 0.1 mm, the step costs about 2.7x.  Its input guess is the
+    previous solution shifted one stage (a time-consistent guess, each stage's average of
+    the previous plan over the same time, flew the campaign worse: 449 / 23 / 196).
     """
     return default_config().replace(
         horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1,
