@@ -14,14 +14,17 @@ at its velocity v_r, the plant's thrust must point along
 where R is the plant's attitude.  The attitude nearest the reference's R_r with that
 body z axis is R_r turned about z_r x z, and its distance to R_r is the angle between
 z_r and z; no attitude with body axis z is nearer.  So a controller whose position
-error converges (the path followed, its acceleration error small: 5 mm at this
-circle's 3 rad/s is 0.05 m/s^2, 0.3 deg) keeps at least that angle of attitude error;
+error converges (the path followed at the reference's speed, its acceleration error
+small: 5 mm at this circle's 3 rad/s is 0.05 m/s^2, 0.2 deg) keeps at least that angle
+of attitude error (the drag mismatch pushes along the velocity; a path offset within
+the criterion's 5 cm, a smaller or larger circle, turns the thrust about the other
+axis);
 its last-third mean over the draw is the draw's *attitude floor* (R found by fixed
 point from R_r, the drag term depending on R; the gust ends before the last third).
 
 For every draw of the campaign JSON it prints the floor beside the run's own
 ``att_err_ss_deg``, and counts the non-converged, non-diverged runs whose floor is
-past 2 deg: no controller that tracks the position converges there by the criterion.
+past 2 deg: no controller that tracks the path converges there by the criterion.
 
 Measured 2026-12-25 on the packaged campaign (``report/mc_aggressive_mpc-preview.json``,
 455 / 500 converged, 18 diverged): of the 27 runs that neither converged nor diverged,
