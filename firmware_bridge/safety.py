@@ -22,7 +22,8 @@ is finite.
 * :class:`SetpointLimiter` -- every setpoint is finite, its thrust within the
   vehicle's limits, its rates within rate_max, and a tilt limit holds: a rate
   command that would carry the vehicle past ``tilt_max`` within the look-ahead
-  is replaced by a levelling command.  :meth:`SetpointLimiter.level` gives the
+  (:data:`TILT_LOOKAHEAD_S`, first order in the commanded rates) is replaced by a
+  levelling command.  :meth:`SetpointLimiter.level` gives the
   level-hover command (level attitude from the predicted R, yaw rate zero,
   thrust m g / cos(tilt)).
 * :class:`Geofence` -- an axis-aligned box in the world frame.
@@ -69,6 +70,7 @@ __all__ = [
     "PoseSample",
     "PoseValidator",
     "SetpointLimiter",
+    "TILT_LOOKAHEAD_S",
     "Watchdog",
     "check_autopilot_params",
     "machine_steal_s",
@@ -271,11 +273,25 @@ class Geofence:
         return cls(lo=lo, hi=hi)
 
 
+#: The tilt limiter's look-ahead (s): one period of the realistic vehicle's 30 ms rate
+#: loop.  0.1 s of the commanded rate, held first order, read a correction the MPC makes
+#: for a few periods as 0.1 s of tilting: on ``aggressive`` circle-fast (tilt limit 61.5
+#: deg, the preview MPC at 57-58 deg) it levelled from 11 s on and fought the MPC into a
+#: geofence breach, in the lockstep flight and in 3 of 4 real-time ones; at 0.03 s it
+#: never fires there (``tests/test_aggressive.py``, 20 s), and it still levels any
+#: command that would pass the limit within 30 ms.
+TILT_LOOKAHEAD_S = 0.03
+
+
 class SetpointLimiter:
     """Finite, clamped, tilt-limited (f, w) setpoints (module docstring)."""
 
     def __init__(
-        self, params, tilt_max_deg: float = 35.0, lookahead_s: float = 0.1, k_level: float = 6.0
+        self,
+        params,
+        tilt_max_deg: float = 35.0,
+        lookahead_s: float = TILT_LOOKAHEAD_S,
+        k_level: float = 6.0,
     ) -> None:
         from se23gen import validate
 

@@ -27,9 +27,11 @@ For every draw of the campaign JSON it prints the floor beside the run's own
 past 2 deg: no controller that tracks the path converges there by the criterion.
 
 Measured 2026-12-25 on the packaged campaign (``report/mc_aggressive_mpc-preview.json``,
-455 / 500 converged, 18 diverged): of the 27 runs that neither converged nor diverged,
-19 have floors past 2 deg (2.01-2.19), the other 8 1.89-1.99; their attitude errors
-are 0.01-0.13 deg above their floors; the converged draws' floors are 0.02-1.89 deg.
+458 / 500 converged, 14 diverged): of the 28 runs that neither converged nor diverged,
+27 missed the attitude criterion only: 19 have floors past 2 deg (2.01-2.19), the other
+8 1.89-1.99, and their attitude errors are 0.02-0.12 deg above their floors; the 28th
+(seed 64) settled 0.26 m off (floor 1.41 deg); the converged draws' floors are
+0.02-1.89 deg.  (The campaign at l1 = 1e5, 455 converged: the same 19 / 8.)
 """
 
 from __future__ import annotations

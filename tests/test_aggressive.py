@@ -424,10 +424,12 @@ def test_the_bridge_flies_the_aggressive_circle_inside_its_limits_in_lockstep(co
     entered from rest, the bridge's tilt limit and fence are the scenario's, the estimate
     is the model-aided filter's; the flight completes with no failsafe and no tilt clip.
     mpc-preview (C) flies the drag-aware reference with the bridge's fence and tilt limit
-    as its stage constraints."""
+    as its stage constraints.  20 s: with the limiter's old 0.1 s look-ahead its
+    levelling fired from 11 s on, at 57-58 deg, and fought mpc-preview into a geofence
+    breach (safety.SetpointLimiter)."""
     from firmware_bridge.harness import lockstep_flight
 
-    fly = {"scenario": "aggressive", "trajectory": "circle-fast", "duration": 10.0,
+    fly = {"scenario": "aggressive", "trajectory": "circle-fast", "duration": 20.0,
            "controller": controller, "backend": "c"}  # fmt: skip
     sitl_cfg = {"scenario": "aggressive", "trajectory": "circle-fast"}
     comp, sitl, _, _ = lockstep_flight(fly=fly, sitl=sitl_cfg, seconds=400.0)

@@ -516,23 +516,31 @@ def _large_error(rng, stage, deg):
     return x
 
 
-@pytest.mark.parametrize("fenced", [False, True])
-def test_the_rollout_c_step_equals_the_python_mpc(fenced):
+@pytest.mark.parametrize("case", ["free", "fenced", "capped"])
+def test_the_rollout_c_step_equals_the_python_mpc(case, tmp_path):
     """The packaged mpc-preview (rollout) in C against its Python twin from 40-80 deg
     starts on circle-fast, five steps each (so the previous solution's shifted inputs
     are the rollout's): the same statuses and iterations, inputs to 1e-9 of the range;
-    ``fenced``: with the aggressive scenario's geofence and tilt limit (the rows bind;
-    cold starts reach the [qp] cap: MAX_ITER in both, the twin given the same cap)."""
+    "fenced": with the aggressive scenario's geofence and tilt limit (the rows bind);
+    "capped": the same with the folder generated at [qp] max_iter = 40, which the cold
+    starts reach (MAX_ITER in both, the twin given the same cap)."""
     from se23gen.controllers.mpc_config import preview_constraints
     from se23gen.sim.runner import WindowSampler
 
     cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc-preview.toml")
     assert cfg.mpc.linearize == "rollout"
     P = cfg.params
-    c = runtime.CMPC("mpc-preview", params=P, dt=0.002)
+    if case == "capped":
+        cfg = dataclasses.replace(
+            cfg, name="t-preview-cap", qp=dataclasses.replace(cfg.qp, max_iter=40)
+        )
+        codegen.generate(cfg, tmp_path / cfg.name)
+        c = runtime.CMPC(directory=tmp_path / cfg.name, params=P, dt=0.002)
+    else:
+        c = runtime.CMPC("mpc-preview", params=P, dt=0.002)
     py = SE23MPC(cfg.mpc.replace(tight=True), P, 0.002, solver="riccati",
                  constraints=preview_constraints(), qp_max_iter=cfg.qp.max_iter)  # fmt: skip
-    if fenced:
+    if case != "free":
         lim = {"fence_lower": (-1.8, -1.8, 0.7), "fence_upper": (1.8, 1.8, 1.3),
                "tilt_max_deg": 61.47}  # fmt: skip
         c.set_constraints(lim)
@@ -551,23 +559,23 @@ def test_the_rollout_c_step_equals_the_python_mpc(fenced):
             uc, ic = c.step(tk, x, sc(tk))
             up, ip = py.step(tk, x, sp(tk))
             assert ic.status == ip.status
-            assert ic.status in ((Status.OK, Status.MAX_ITER) if fenced else (Status.OK,))
+            assert ic.status in ((Status.OK,) if case == "free" else (Status.OK, Status.MAX_ITER))
             assert ic.iterations == ip.iterations
             worst = max(worst, float(np.max(np.abs(uc - up) / SPAN)))
             iterations += ic.iterations
             capped += ic.status == Status.MAX_ITER
     assert worst <= 1e-9, worst
     assert iterations > 40  # the bounds bind from these starts
-    assert capped > 0 if fenced else capped == 0
+    assert capped > 0 if case == "capped" else capped == 0
 
 
 @pytest.mark.slow
 def test_rollout_recovers_a_start_the_reference_linearisation_loses(tmp_path, monkeypatch):
-    """Monte-Carlo draw 155 of the aggressive campaign (78 deg, 0.86 m behind a reference
-    at 4.7 m/s; a recovery inside the fence with at most 1.24 m of error exists,
-    ``python tests/mc_oracle.py --seeds 155``): the packaged mpc-preview recovers it inside
-    the fence; the same controller linearised at the reference pulls the thrust against
-    the motion and loses the reference by 2 m (diverged) within 0.5 s."""
+    """Monte-Carlo draw 447 of the aggressive campaign (90 deg and 0.88 m off a reference
+    at 4.7 m/s): the packaged mpc-preview recovers it inside the fence with at most
+    1.22 m of error; the same controller linearised at the reference loses the reference
+    by 2 m (diverged) within 0.4 s.  (Draw 155, this test's before the preview's l1 went
+    from 1e5 to 1e4, is still recovered, with a 6.9 cm exit.)"""
     from se23gen.montecarlo import RunSpec, _draw
     from se23gen.runs import run_named
 
@@ -576,11 +584,11 @@ def test_rollout_recovers_a_start_the_reference_linearisation_loses(tmp_path, mo
         cfg, name="t-preview-reference", mpc=cfg.mpc.replace(linearize="reference")
     )
     codegen.generate(ref_cfg, tmp_path / ref_cfg.name)
-    spec = RunSpec("mpc-preview", 155, 15.0, "circle-fast", "c", "aggressive")
-    sc = _draw(spec, np.random.default_rng(155))
-    rollout = run_named("mpc-preview", "circle-fast", sc, 1.5, 155, "c")
+    spec = RunSpec("mpc-preview", 447, 15.0, "circle-fast", "c", "aggressive")
+    sc = _draw(spec, np.random.default_rng(447))
+    rollout = run_named("mpc-preview", "circle-fast", sc, 1.5, 447, "c")
     assert not rollout.diverged
-    assert float(np.max(rollout.pos_err)) < 1.6
+    assert float(np.max(rollout.pos_err)) < 1.3
     m = rollout.metrics()
     assert m["fence_violation_worst_m"] <= 0.05
 
@@ -591,5 +599,5 @@ def test_rollout_recovers_a_start_the_reference_linearisation_loses(tmp_path, mo
     monkeypatch.setattr(
         rt, "make_c_controller", lambda n, *a, **k: orig(n, *a, directory=folder, **k)
     )
-    lost = run_named("mpc-preview", "circle-fast", sc, 1.5, 155, "c")
-    assert lost.diverged and lost.t[-1] < 0.5
+    lost = run_named("mpc-preview", "circle-fast", sc, 1.5, 447, "c")
+    assert lost.diverged and lost.t[-1] < 0.4

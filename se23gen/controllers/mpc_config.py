@@ -298,11 +298,13 @@ def preview_config() -> MPCConfig:
     bridge's limit for 6 cycles, c1 = 3 stays inside.
     Its stages are linearised along a rollout of the exact error dynamics
     (``linearize = "rollout"``), by measurement (``se23gen montecarlo --scenario
-    aggressive --controller mpc-preview --runs 500 --backend c``): 455 converged, 18
-    diverged, 186 exits past 5 cm against 437 / 37 / 171 linearised at the reference;
+    aggressive --controller mpc-preview --runs 500 --backend c``, rows at l1 = 1e5): 455
+    converged, 18 diverged, 186 exits past 5 cm against 437 / 37 / 171 linearised at the
+    reference;
     the nominal runs move by 0.1 mm, the step costs about 2.7x.  Its input guess is the
     previous solution shifted one stage (a time-consistent guess, each stage's average of
-    the previous plan over the same time, flew the campaign worse: 449 / 23 / 196).
+    the previous plan over the same time, flew the campaign worse: 449 / 23 / 196 at
+    l1 = 1e5).
     """
     return default_config().replace(
         horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1,
@@ -316,14 +318,28 @@ def preview_config() -> MPCConfig:
 PREVIEW_QP_MAX_ITER = 200
 
 
+#: The ``mpc-preview`` rows' slack penalty l1 (the default is
+#: :data:`~se23gen.codegen_config.DEFAULT_STAGE_L1` = 1e5), by measurement below.
+PREVIEW_L1 = 1e4
+
+
 def preview_constraints():
     """The ``mpc-preview`` config's ``[constraints]``: soft linearised stage rows with no
     limits of their own (the simulator sets a run's geofence, floor and tilt limit at
-    run time, ``set_constraints``) and the default penalty weights
-    (:class:`~se23gen.codegen_config.StageConstraints`)."""
+    run time, ``set_constraints``), the default l2 and l1 = :data:`PREVIEW_L1`
+    (:class:`~se23gen.codegen_config.StageConstraints`).
+
+    l1 = 1e4 rather than the default 1e5, by measurement (``se23gen montecarlo
+    --scenario aggressive --controller mpc-preview --runs 500 --backend c``): 458
+    converged, 14 diverged, 181 exits past 5 cm against 455 / 18 / 186 at 1e5.  From
+    the Monte-Carlo's 90 deg starts many draws force an exit anyway, and at 1e5 the
+    rows bought millimetres of excess with the lead (7 of the 18 divergences at 1e5
+    converge with the rows off); on the nominal runs the rows do not bind and the two
+    fly the same, and 1e4 is exact on the scenario's limits (README "Stage
+    constraints")."""
     from se23gen.codegen_config import StageConstraints
 
-    return StageConstraints(soft=True)
+    return StageConstraints(soft=True, l1=PREVIEW_L1)
 
 
 def check_rate_lag_steps(config: MPCConfig, params, field: str) -> None:
