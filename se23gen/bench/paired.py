@@ -42,6 +42,15 @@ BLOCK = 50
 KEEP = 2000
 
 
+def _ratio_summary(ratios: np.ndarray) -> dict:
+    """The paired ratios' median and 10th / 90th percentiles."""
+    return {
+        "ratio_median": float(np.median(ratios)),
+        "ratio_p10": float(np.percentile(ratios, 10)),
+        "ratio_p90": float(np.percentile(ratios, 90)),
+    }
+
+
 def light_qps(qps: QPSet, keep: int = KEEP) -> QPSet:
     """The first ``keep`` QPs of ``qps`` without their condensed Hessians (H empty):
     what a stage-wise adapter's ``prepare`` reads."""
@@ -103,9 +112,7 @@ def paired_growth(a: Replay, b: Replay, rounds: int, block: int = BLOCK) -> dict
         "to_N": b.N,
         "rounds": int(rounds),
         "block": int(block),
-        "ratio_median": float(np.median(ratios)),
-        "ratio_p10": float(np.percentile(ratios, 10)),
-        "ratio_p90": float(np.percentile(ratios, 90)),
+        **_ratio_summary(ratios),
         "median_us_from": float(np.median(med_a)),
         "median_us_to": float(np.median(med_b)),
         "qps_from": len(a.qps),
@@ -142,9 +149,7 @@ def paired_steps(run_chosen, run_other, pairs: int = STEP_PAIRS) -> dict:
         du = max(du, float(np.max(np.abs(uc - uo))))
     return {
         "pairs": int(pairs),
-        "ratio_median": float(np.median(ratios)),
-        "ratio_p10": float(np.percentile(ratios, 10)),
-        "ratio_p90": float(np.percentile(ratios, 90)),
+        **_ratio_summary(ratios),
         "median_us_chosen": float(np.median(med_c)),
         "median_us_other": float(np.median(med_o)),
         "max_abs_du": du,
