@@ -579,14 +579,16 @@ def test_rollout_recovers_a_start_the_reference_linearisation_loses(tmp_path, mo
     from se23gen.montecarlo import RunSpec, _draw
     from se23gen.runs import run_named
 
+    seed = 447
+
     cfg = codegen.load_config(codegen.CONFIG_DIR / "mpc-preview.toml")
     ref_cfg = dataclasses.replace(
         cfg, name="t-preview-reference", mpc=cfg.mpc.replace(linearize="reference")
     )
     codegen.generate(ref_cfg, tmp_path / ref_cfg.name)
-    spec = RunSpec("mpc-preview", 447, 15.0, "circle-fast", "c", "aggressive")
-    sc = _draw(spec, np.random.default_rng(447))
-    rollout = run_named("mpc-preview", "circle-fast", sc, 1.5, 447, "c")
+    spec = RunSpec("mpc-preview", seed, 15.0, "circle-fast", "c", "aggressive")
+    sc = _draw(spec, np.random.default_rng(seed))
+    rollout = run_named("mpc-preview", "circle-fast", sc, 1.5, seed, "c")
     assert not rollout.diverged
     assert float(np.max(rollout.pos_err)) < 1.3
     m = rollout.metrics()
@@ -599,5 +601,5 @@ def test_rollout_recovers_a_start_the_reference_linearisation_loses(tmp_path, mo
     monkeypatch.setattr(
         rt, "make_c_controller", lambda n, *a, **k: orig(n, *a, directory=folder, **k)
     )
-    lost = run_named("mpc-preview", "circle-fast", sc, 1.5, 447, "c")
+    lost = run_named("mpc-preview", "circle-fast", sc, 1.5, seed, "c")
     assert lost.diverged and lost.t[-1] < 0.4

@@ -69,7 +69,8 @@ PAIRED_ROW = "ocp_riccati"
 
 
 def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
-    """([generated_c, generated_ctypes], the library's sizes, the QPs the step built).
+    """([generated_c, generated_ctypes], the library's sizes, the QPs the step built, the
+    C harness).
 
     Both rows are compared by du_0, which needs the QPs' rate boxes; their extras
     check that the replays agree (the harness with ctypes, ctypes with the QP replay)."""
@@ -84,7 +85,7 @@ def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
     c_row.extra["max_abs_u_vs_ctypes"] = float(np.max(np.abs(hr["u"] - ctypes_row.U)))
     ctypes_row.U = du0_of_u(ctypes_row.U, rec, qps)
     ctypes_row.extra["max_abs_u_vs_qp_replay"] = float(np.max(np.abs(du0_step - ctypes_row.U)))
-    return [c_row, ctypes_row], sizes, qps
+    return [c_row, ctypes_row], sizes, qps, exe
 
 
 def _qp_rows(
@@ -226,8 +227,8 @@ def bench_one(
     steps = steps_at(opts.steps, N)
     log(f"{tag}: {origin}; recording {steps} closed-loop steps")
     rec = record_closed_loop(lib_dir, steps, opts.seed)
-    rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
-    auto = _auto_choice(config, cfg, lib_dir, sizes, N, rec, opts, tag)
+    rows, sizes, qps, exe = _step_rows(lib_dir, N, rec, opts, tag)
+    auto = _auto_choice(config, cfg, exe, sizes, N, rec, opts, tag)
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag, replays=replays)
@@ -250,11 +251,12 @@ def bench_one(
 
 
 def _auto_choice(
-    config: str, cfg, lib_dir, sizes, N: int, rec: Recording, opts: BenchOptions, tag: str
+    config: str, cfg, exe, sizes, N: int, rec: Recording, opts: BenchOptions, tag: str
 ):
     """At the packaged horizon of a ``[qp] solver = "auto"`` config (where
     :func:`~se23gen.bench.library.library_dir` gives the packaged config itself): its
-    chosen step against the same config generated with the other solver, paired
+    chosen step (the harness ``exe`` of the step rows) against the same config generated
+    with the other solver, paired
     (:func:`~se23gen.bench.paired.paired_steps`); None elsewhere or with
     ``--paired-rounds 0``."""
     from se23gen import build
@@ -267,18 +269,18 @@ def _auto_choice(
         return None
     other_dir, _ = generated_dir(with_solver(cfg, other), opts.work)
     build.ensure_built(other_dir)
-    exe_c, _ = checked_harness(lib_dir, N, opts.work, tag)
-    exe_o, _ = checked_harness(other_dir, N, opts.work, f"{tag}-{other}")
+    other_tag = f"{cfg.name}-{other}"
+    exe_o, _ = checked_harness(other_dir, N, opts.work, other_tag)
     log(f"{tag}: the auto choice ({chosen}) against {other}, {paired.STEP_PAIRS} paired runs")
 
-    def replay(exe, t):
+    def replay(harness, t):
         def once():
-            h = run_harness(exe, rec, opts.work, t)
+            h = run_harness(harness, rec, opts.work, t)
             return h["ns"], h["u"]
 
         return once
 
-    p = paired.paired_steps(replay(exe_c, tag), replay(exe_o, f"{tag}-{other}"))
+    p = paired.paired_steps(replay(exe, tag), replay(exe_o, other_tag))
     return {"chosen": chosen, "other": other, "N": N, **p}
 
 
@@ -309,7 +311,7 @@ def bench_state_rows(
     )
     window = sr.binding_window(flown, steps)
     rec = sr.trimmed(flown, window)
-    rows, sizes, qps = _step_rows(lib_dir, N, rec, opts, tag)
+    rows, sizes, qps, _ = _step_rows(lib_dir, N, rec, opts, tag)
     none = active_bound_set(qps, 0)[0]
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     budget = min(opts.row_budget_s, sr.STATE_ROW_BUDGET_S)
@@ -403,26 +405,25 @@ def run(opts: BenchOptions) -> dict:
     results: list[dict] = []
     runs: list[dict] = []
     pairs: dict = {}
-    for config in opts.configs:
+    paired_at = _paired_horizons(opts) if opts.paired_rounds else ()
+
+    def problem(bench, config: str, label: str, horizons) -> None:
+        """Every horizon of one problem (``bench``: :func:`bench_one` or
+        :func:`bench_state_rows`), then the paired growth of its two largest."""
         replays: dict = {}
-        for N in opts.horizons:
-            keep = {} if opts.paired_rounds and N in _paired_horizons(opts) else None
-            rows, info = bench_one(config, N, opts, envs, keep)
-            results.extend(rows)
-            runs.append(info)
-            for sequence, r in (keep or {}).items():
-                replays.setdefault((config, sequence), {})[N] = r
-        _pair(replays, opts, pairs)
-        replays = {}
-        label = sr.problem_label(config)
-        for N in opts.horizons if opts.state_steps else ():
-            keep = {} if opts.paired_rounds and N in _paired_horizons(opts) else None
-            rows, info = bench_state_rows(config, N, opts, envs, keep)
+        for N in horizons:
+            keep = {} if N in paired_at else None
+            rows, info = bench(config, N, opts, envs, keep)
             results.extend(rows)
             runs.append(info)
             for sequence, r in (keep or {}).items():
                 replays.setdefault((label, sequence), {})[N] = r
         _pair(replays, opts, pairs)
+
+    for config in opts.configs:
+        problem(bench_one, config, config, opts.horizons)
+        tube_horizons = opts.horizons if opts.state_steps else ()
+        problem(bench_state_rows, config, sr.problem_label(config), tube_horizons)
     doc: dict = {"results": results, "growth": growth(results), "paired_growth": pairs}
     _add_realtime(doc, opts)
     doc["runs"] = runs  # the targets read its auto choices

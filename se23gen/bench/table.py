@@ -114,7 +114,8 @@ GROWTH_LIMIT = 2.3
 def _growth_targets(results: list[dict], doc: dict, add) -> None:
     """``ocp_riccati``'s growth t(N_max) / t(N_prev) <= GROWTH_LIMIT: of its rows' medians
     (timed minutes apart, the table's column) and paired (the two horizons interleaved,
-    :mod:`se23gen.bench.paired`), for every configuration and sequence."""
+    :mod:`se23gen.bench.paired`), for every configuration and sequence; and each run's
+    auto choice no slower than the other solver (paired, ``runs[].auto_choice``)."""
     for r in results:
         g = r.get("growth")
         if r["name"] == "ocp_riccati" and g:

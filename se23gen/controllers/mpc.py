@@ -295,9 +295,10 @@ def _state_rows(rows, N: int, nx: int, constraints=None, window=None) -> dict:
     :class:`~se23gen.codegen_config.StageConstraints`) its linearised rows at the
     window's stage k reference (:func:`~se23gen.controllers.stage_constraints.window_rows`)
     on the first 9 components of xi_k (at the reference also with ``linearize =
-    "rollout"``: the position rows linearised at the rollout's points fly the
-    aggressive Monte-Carlo better, 166 exits past 5 cm against 186, but breached the
-    geofence of the real-time SITL flight on circle-fast, 12 s, twice)."""
+    "rollout"``: the position rows linearised at the rollout's points flew the
+    aggressive Monte-Carlo better at l1 = 1e5, 166 exits past 5 cm against 186; the
+    SITL breaches that kept them out were the bridge's tilt limiter's, since fixed, so
+    that variant is untried since)."""
     nb = len(rows)
     nl = 0 if constraints is None else stage_constraints.NCONS
     nc = nb + nl
