@@ -24,7 +24,8 @@ config in ``se23gen/configs/`` into ``generated/NAME/``) writes:
     ``terminal="dare-hover"``) or diag(Q) (``terminal="none"``);
   - with ``[constraints]``: ``se23_stage_constraints(stage[19], limits[9]) -> (C[5*9],
     lo[5], hi[5])``, the linearised stage rows of
-    :func:`se23gen.controllers.stage_constraints.rows_function` (the Python MPC's).
+    :func:`se23gen.controllers.stage_constraints.rows_function` (the Python MPC's); with
+    ``points = "rollout"`` a third input, the rollout's point[9] of the stage.
 
   CodeGenerator options: ``casadi_real = se23_real``, ``casadi_int = int``,
   ``prefix = se23_model`` (internal symbols ``se23_model_*``: every symbol starts with ``se23_``),
@@ -77,8 +78,8 @@ from se23gen.codegen_config import (
     packaged_configs,
     template_dir,
 )
+from se23gen.controllers.mpc import bounds_function  # the box's one rule (re-exported)
 from se23gen.exceptions import ConfigError, Se23genError
-from se23gen.model import QuadrotorParams
 from se23gen.reference import STAGE_SIZE
 
 __all__ = [
@@ -178,47 +179,6 @@ def _rowmajor(M) -> ca.SX:
     return ca.reshape(M.T, r * c, 1)
 
 
-def bounds_function(params: QuadrotorParams, horizon: int, name: str = "se23_bounds",
-                    steps=None):  # fmt: skip
-    """``se23_bounds(window[(N+1)*19], dR[9] row-major) -> (lb[4N], ub[4N])``.
-
-    The box of :func:`se23gen.controllers.mpc.qp_bounds` as a CasADi
-    expression: ``du_f,k in [f_r,k - thrust_max, f_r,k - thrust_min]``,
-    ``du_w,k in [c_k - rate_max, c_k + rate_max]``, ``c_0 = dR w_r,0``,
-    ``c_k = w_r,k``.  With ``steps`` (the N stage lengths of a model with the rate
-    lag, tau = ``params.rate_time_constant``) the rates are the commands
-    w_cmd_r,k = w_r,k + tau (w_r,k+1 - w_r,k) / h_k (SE23MPC._rate_references), and a
-    third output ``w0`` (3) is w_cmd_r,0, the rate the applied input is taken about.
-    """
-    N = int(horizon)
-    W = ca.SX.sym("window", (N + 1) * STAGE_SIZE)
-    dRv = ca.SX.sym("dR", 9)
-    dR = ca.reshape(dRv, 3, 3).T
-    rm = [float(x) for x in params.rate_max]
-    tau = float(params.rate_time_constant)
-
-    def w_ref(k):
-        st, nxt = W[k * STAGE_SIZE : (k + 1) * STAGE_SIZE], W[(k + 1) * STAGE_SIZE :]
-        if steps is None:
-            return st[16:19]
-        return st[16:19] + tau * (nxt[16:19] - st[16:19]) / float(steps[k])
-
-    lb, ub = [], []
-    for k in range(N):
-        st = W[k * STAGE_SIZE : (k + 1) * STAGE_SIZE]
-        f_r = st[15]
-        c = dR @ w_ref(k) if k == 0 else w_ref(k)
-        lb.append(f_r - params.thrust_max)
-        ub.append(f_r - params.thrust_min)
-        for a in range(3):
-            lb.append(c[a] - rm[a])
-            ub.append(c[a] + rm[a])
-    outs, names = [ca.vertcat(*lb), ca.vertcat(*ub)], ["lb", "ub"]
-    if steps is not None:  # the rate the applied input is taken about
-        outs, names = [*outs, w_ref(0)], [*names, "w0"]
-    return ca.Function(name, [W, dRv], outs, ["window", "dR"], names)
-
-
 def _const(e, s) -> float | None:
     """The value of a scalar SX that provably does not depend on s, else None."""
     if ca.depends_on(e, s):
@@ -308,6 +268,7 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     rollout = mc.linearize == "rollout"
     generic = not mc.uniform or mc.rate_lag or rollout
     derived: dict = {"generic": generic, "rate_lag": mc.rate_lag, "rollout": rollout}
+    derived["integral_leak"] = mc.integral_leak  # absent from the config's JSON when 0
     # the window check's force balance carries the drag the model carries (common.
     # window_mass_plausible); row-major, None without
     derived["drag"] = [float(x) for x in np.asarray(D).reshape(-1)] if np.any(D) else None
@@ -374,7 +335,8 @@ def model_functions(cfg: CodegenConfig) -> tuple[list[ca.Function], dict]:
     if cfg.constraints is not None:
         from se23gen.controllers import stage_constraints
 
-        fns.append(stage_constraints.rows_function(f"{pfx}_stage_constraints"))
+        at_points = cfg.constraints.points == "rollout"
+        fns.append(stage_constraints.rows_function(f"{pfx}_stage_constraints", at_points))
         derived["constraints"] = _constraint_context(cfg.constraints)
     else:
         derived["constraints"] = None
@@ -537,6 +499,7 @@ def _constraint_context(cons) -> dict:
         "names": list(stage_constraints.ROW_NAMES),
         "defaults": [_c_limit(v) for v in cons.limits_vector()],
         "soft": cons.soft,
+        "at_points": cons.points == "rollout",
         "l1": cons.l1 if cons.soft else 0.0,
         "l2": cons.l2 if cons.soft else 1.0,
         "position_max": cc.STAGE_POSITION_MAX,
@@ -595,6 +558,7 @@ def context_of(cfg: CodegenConfig, derived: dict) -> dict:
     mc, params = cfg.mpc, cfg.params
     h = banner(cfg.sha256(), cfg.name)
     N = mc.horizon
+    rollout = mc.linearize == "rollout"
     d = {
         "N": N,
         "nx": mc.nx,
@@ -604,7 +568,9 @@ def context_of(cfg: CodegenConfig, derived: dict) -> dict:
         "n_state": 15,
         "n_window": (N + 1) * STAGE_SIZE,
         "integral": mc.integral,
-        "euler": mc.discretization == "euler" and mc.uniform and not mc.rate_lag,  # the kernels
+        # the baked-constant Euler kernels: not on a grid, with the lag or along a rollout
+        # (the generic stage model; a uniform "rollout" config took the kernels' path)
+        "euler": mc.discretization == "euler" and mc.uniform and not (mc.rate_lag or rollout),
         # the error state's components, in order (docs/CONVENTIONS.md): the Q comments
         "state_names": [f"{b}_{a}" for b in ("theta", "v", "p") for a in "xyz"]
         + ([f"int_{a}" for a in "xyz"] if mc.integral else [])

@@ -144,6 +144,8 @@ STAGE_CONSTRAINT_LIMITS = ("fence_lower", "fence_upper", "floor", "speed_max", "
 STAGE_POSITION_MAX = 1e6  # m, |fence corner|, |floor|
 STAGE_SPEED_RANGE = (0.01, 1e3)  # m/s: above the speed row's smoothing eps (1e-3 m/s)
 STAGE_WEIGHT_MAX = 1e12
+#: Where the position rows are linearised (StageConstraints.points).
+STAGE_ROW_POINTS = ("reference", "rollout")
 #: The default penalty weights of the stage rows.  l1 by measurement (README "Stage
 #: constraints": the C step on ``aggressive``, l1 = 1e1 .. 1e6): from 1e4 on the scenario's
 #: limits fly identical runs (the penalty is exact), with unreachable ones 1e4 still left
@@ -174,6 +176,13 @@ class StageConstraints:
         l1, l2: the slack's penalty l1 s + 1/2 l2 s^2 of a soft row (l1 in [0, 1e12], l2
             in (0, 1e12]).  Defaults :data:`DEFAULT_STAGE_L1` / :data:`DEFAULT_STAGE_L2`
             (chosen by measurement, README "Stage constraints").
+        points: where the position rows (geofence, floor) are linearised: "reference"
+            (default: at the window's stage k reference, xi = 0) or "rollout" (at the
+            rollout's point xi_k of ``mpc.linearize = "rollout"``, which it needs; the
+            speed and tilt rows stay at the reference).  Far from the reference (a
+            90 deg start) the reference's rows misplace the fence by the error's
+            second-order terms; at the rollout's points they are first order about
+            the plan the step is linearised along.
 
     Needs the stage-wise Riccati solver (``[qp] solver`` "riccati" or "auto").
     """
@@ -186,6 +195,7 @@ class StageConstraints:
     soft: bool = True
     l1: float = DEFAULT_STAGE_L1
     l2: float = DEFAULT_STAGE_L2
+    points: str = "reference"
 
     def validated(self, field: str = "constraints") -> StageConstraints:
         """A copy with every field checked (ConfigError naming ``field.NAME`` and its range)."""
@@ -219,6 +229,7 @@ class StageConstraints:
             soft=validate.boolean(f"{field}.soft", self.soft),
             l1=validate.number(f"{field}.l1", self.l1, 0.0, STAGE_WEIGHT_MAX),
             l2=validate.positive(f"{field}.l2", self.l2, STAGE_WEIGHT_MAX),
+            points=validate.choice(f"{field}.points", self.points, STAGE_ROW_POINTS),
         )
 
     @classmethod
@@ -272,6 +283,8 @@ class StageConstraints:
     def to_dict(self) -> dict:
         """The fields given (absent limits left out: TOML has no None)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if d["points"] == "reference":  # absent by default: the hashes of the configs stay
+            del d["points"]
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items() if v is not None}
 
 
@@ -382,6 +395,15 @@ class CodegenConfig:
         object.__setattr__(
             self, "constraints", StageConstraints.of("constraints", self.constraints)
         )
+        if (
+            self.constraints is not None
+            and self.constraints.points == "rollout"
+            and self.mpc.linearize != "rollout"
+        ):
+            raise ConfigError(
+                "constraints.points", "'reference' unless mpc.linearize = 'rollout'",
+                self.constraints.points, "the rows' points are the rollout's",
+            )  # fmt: skip
         if self.constraints is not None and self.qp.solver == "condensed":
             raise ConfigError(
                 "qp.solver", "'riccati' or 'auto' with [constraints]", self.qp.solver,

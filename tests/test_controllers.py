@@ -305,6 +305,32 @@ def test_polish_certifies_and_plain_clarabel_is_close():
     assert np.max(np.abs(qp_reference.solve_box_qp(H, g, lb, ub).U - tight.U)) < 1e-12
 
 
+def test_qp_bounds_are_the_box_rule_about_the_rates_or_the_rate_commands():
+    """qp_bounds (the CasADi box evaluated): du_f in [f_r - f_max, f_r - f_min], du_w about
+    dR w_r,0 at stage 0 and w_r,k later; with ``steps`` (the rate lag) about the commands
+    w_r,k + tau (w_r,k+1 - w_r,k) / h_k, stage 0 rotated by dR."""
+    rng = np.random.default_rng(SEED + 4)
+    ref = reference.named("lemniscate-fast", PARAMS, 20.0)  # its rates vary
+    rm, tau = np.asarray(PARAMS.rate_max), PARAMS.rate_time_constant
+    steps = 0.002 * 1.25 ** np.arange(10)
+    W = ref.stages(5.0 + np.concatenate([[0.0], np.cumsum(steps)]))
+    dR = lie.so3_exp(rng.normal(size=3) * 0.3)
+    for st in (None, steps):
+        lb, ub = mpc.qp_bounds(W, dR, PARAMS, horizon=10, steps=st)
+        w = W[:10, 16:19].copy()
+        if st is not None:
+            w = w + tau * (W[1:11, 16:19] - w) / st[:, None]
+            assert np.max(np.abs(w - W[:10, 16:19])) > 1e-3  # the commands are not w_r
+        w[0] = dR @ w[0]
+        lb, ub = lb.reshape(10, 4), ub.reshape(10, 4)
+        np.testing.assert_allclose(lb[:, 0], W[:10, 15] - PARAMS.thrust_max, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ub[:, 0], W[:10, 15] - PARAMS.thrust_min, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(lb[:, 1:], w - rm, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ub[:, 1:], w + rm, rtol=0, atol=1e-12)
+    with pytest.raises(ConfigError, match="qp_bounds.window"):
+        mpc.qp_bounds(W[:10], dR, PARAMS, horizon=10, steps=steps)  # stage N is needed
+
+
 def test_qp_bounds_keep_the_applied_input_within_the_limits():
     rng = np.random.default_rng(SEED + 3)
     ref = reference.circle(radius=1.0, period=6.0, params=PARAMS)
@@ -680,6 +706,50 @@ def test_mpc_conditional_integration_band(hover_ref):
     assert np.all(np.isfinite(c.xi_int)) and np.linalg.norm(c.xi_int) > 0
     with pytest.raises(ConfigError, match="integral_band"):
         mpc_config_mod.MPCConfig(integral_band=-0.1)
+
+
+def test_mpc_integral_leak_decays_the_integral_outside_the_band(hover_ref):
+    """integral_leak: outside the band the integral decays by 1 - leak dt a step (0 holds
+    it); inside the band it integrates as without the leak."""
+    base = mpc_config_mod.default_config()
+    band = base.integral_band
+    near = _hover_state((band * 0.5, 0.0, 0.0))
+    far = _hover_state((band * 1.5, 0.0, 0.0))
+    runs = {}
+    for leak in (0.0, 0.5):
+        c = SE23MPC(base.replace(integral_leak=leak), PARAMS, 0.002)
+        hist = []
+        for k, x in enumerate((near, near, far, far, far)):
+            c.step(0.002 * k, x, _window(hover_ref, c, 0.002 * k))
+            hist.append(c.xi_int.copy())
+        runs[leak] = np.array(hist)
+    held, leaked = runs[0.0], runs[0.5]
+    np.testing.assert_array_equal(leaked[:2], held[:2])  # in the band: the same integral
+    assert np.linalg.norm(held[1]) > 0
+    np.testing.assert_array_equal(held[2:], np.repeat(held[1:2], 3, axis=0))  # held
+    for k in (2, 3, 4):
+        np.testing.assert_allclose(leaked[k], (1 - 0.5 * 0.002) * leaked[k - 1], rtol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "fields, match",
+    [
+        ({"integral_leak": -0.1}, r"MPCConfig.integral_leak"),
+        ({"integral_leak": 1.5}, r"MPCConfig.integral_leak.*\[0.0, 1.0\] 1/s"),
+        ({"integral_leak": float("nan")}, r"MPCConfig.integral_leak"),
+        ({"integral_leak": 0.5, "integral_band": 0.0}, r"integral_leak.*integral_band = 0"),
+    ],
+)
+def test_mpc_integral_leak_is_validated(fields, match):
+    with pytest.raises(ConfigError, match=match):
+        mpc_config_mod.MPCConfig(**fields)
+
+
+def test_mpc_integral_leak_of_zero_leaves_the_hash():
+    """Absent from the config's dict at 0, so the configs without it keep their hashes."""
+    base = mpc_config_mod.default_config()
+    assert "integral_leak" not in base.to_dict()
+    assert base.replace(integral_leak=0.25).to_dict()["integral_leak"] == 0.25
 
 
 # --------------------------------------------------------------------------------------

@@ -142,6 +142,42 @@ def test_conditional_integration_band_follows_the_python_mpc(cmpc):
     c.reset()
 
 
+def test_the_c_integral_leak_follows_the_python_mpc(tmp_path):
+    """mpc with integral_leak = 0.5: outside the band the C integral decays as the Python
+    twin's does (1 - leak dt a step), inside it integrates; both hold it when frozen."""
+    import dataclasses
+
+    from se23gen import codegen
+
+    cfg = codegen_config.load_config(codegen_config.CONFIG_DIR / "mpc.toml")
+    cfg = dataclasses.replace(cfg, name="t-mpc-leak", mpc=cfg.mpc.replace(integral_leak=0.5))
+    codegen.generate(cfg, tmp_path / cfg.name)
+    c = runtime.CMPC(directory=tmp_path / cfg.name, params=PARAMS, dt=0.002)
+    py = SE23MPC(cfg.mpc, PARAMS, 0.002)
+    band = cfg.mpc.integral_band
+    ref = reference.circle(params=PARAMS)
+    offsets = [0.5 * band, 0.5 * band, 2.0 * band, 2.0 * band, 2.0 * band, 2.0 * band]
+    c_hist, py_hist = [], []
+    for k, off in enumerate(offsets):
+        t = 0.002 * k
+        c.freeze_integral = py.freeze_integral = k == 4  # step 4 holds in both
+        W = ref.window(t, c.n_stages, c.window_step)
+        x = np.zeros(18)
+        x[0:3] = W[0, 0:3] + np.array([off, 0.0, 0.0])
+        x[3:6], x[6:15], x[15:18] = W[0, 3:6], W[0, 6:15], W[0, 16:19]
+        c.step(t, x, W)
+        py.step(t, x, W)
+        c_hist.append(c.xi_int.copy())
+        py_hist.append(py.xi_int.copy())
+    # the C applies step k's rate over the next elapsed time, the Python at the end of step k
+    for k in range(len(offsets) - 1):
+        np.testing.assert_allclose(c_hist[k + 1], py_hist[k], rtol=1e-12, atol=1e-15)
+    assert np.linalg.norm(py_hist[1]) > 0
+    np.testing.assert_allclose(py_hist[2], (1 - 0.5 * 0.002) * py_hist[1], rtol=1e-14)
+    np.testing.assert_array_equal(py_hist[4], py_hist[3])  # frozen
+    np.testing.assert_allclose(py_hist[5], (1 - 0.5 * 0.002) * py_hist[4], rtol=1e-14)
+
+
 def test_step_raw_integrates_over_the_elapsed_time(cmpc):
     """step_raw's dt is the elapsed time: equal to a Python MPC whose period is that dt."""
     c = cmpc["mpc"]

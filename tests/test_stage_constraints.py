@@ -22,6 +22,7 @@ from se23gen.codegen_config import (
 )
 from se23gen.controllers import make_controller, stage_constraints
 from se23gen.controllers.base import Status
+from se23gen.controllers.common import error_and_rotation
 from se23gen.controllers.mpc import SE23MPC, _state_rows
 from se23gen.controllers.mpc_config import preview_constraints
 from se23gen.exceptions import ConfigError
@@ -92,6 +93,43 @@ def test_the_rows_predict_the_values_to_first_order():
         err = [np.linalg.norm(_g(a * d, s) - g0 - C[k] @ (a * d)) for a in (1e-2, 1e-3)]
         assert err[0] < 1e-3  # second order at 1 cm / 10 mrad
         assert 50 < err[0] / err[1] < 200, err
+
+
+def test_the_rows_at_a_point_are_first_order_about_it():
+    """points = "rollout": the position rows at an error point p are dp/dxi at p with the
+    offset g(p) - C p (C p + offset = p(p): exact at the point, second order about it);
+    the speed and tilt rows are the reference's; at p = 0 all are the reference's."""
+    rng = np.random.default_rng(4)
+    S = _stages(rng, 6)
+    lim = StageConstraints(fence_lower=(-1, -2, 0.2), fence_upper=(1, 2, 3), speed_max=3.0,
+                           tilt_max_deg=40.0).validated().limits_vector()  # fmt: skip
+    C0, lo0, hi0 = stage_constraints.window_rows(S, lim)
+    Cz, loz, hiz = stage_constraints.window_rows(S, lim, np.zeros((6, 9)))
+    np.testing.assert_array_equal(Cz, C0)
+    np.testing.assert_array_equal(loz, lo0)
+    np.testing.assert_array_equal(hiz, hi0)
+    P = np.concatenate([rng.normal(0, 0.8, (6, 3)), rng.normal(0, 1, (6, 3)),
+                        rng.normal(0, 0.5, (6, 3))], axis=1)  # fmt: skip
+    C, lo, hi = stage_constraints.window_rows(S, lim, P)
+    np.testing.assert_array_equal(C[:, 3:], C0[:, 3:])
+    np.testing.assert_array_equal(lo[:, 3:], lo0[:, 3:])
+    h = 1e-6
+    for k, s in enumerate(S):
+        p = P[k]
+        fd = np.column_stack([(_g(p + h * e, s) - _g(p - h * e, s)) / (2 * h) for e in np.eye(9)])
+        np.testing.assert_allclose(C[k, 0:3], fd[0:3], rtol=0, atol=1e-8)
+        gp = _g(p, s)[0:3]
+        # row i: lo_i <= C_i xi <= hi_i with lo_i = limit - (g_i(p) - C_i p)
+        np.testing.assert_allclose(np.array(lim[0:3]) - lo[k, 0:3], gp - C[k, 0:3] @ p,
+                                   rtol=0, atol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(np.array(lim[3:6]) - hi[k, 0:3], gp - C[k, 0:3] @ p,
+                                   rtol=0, atol=1e-12)  # fmt: skip
+        d = rng.normal(size=9)
+        d /= np.linalg.norm(d)
+        lin = lambda xi: C[k, 0:3] @ xi + gp - C[k, 0:3] @ p  # noqa: E731
+        err = [np.linalg.norm(_g(p + a * d, s)[0:3] - lin(p + a * d)) for a in (1e-2, 1e-3)]
+        assert 50 < err[0] / err[1] < 200, err  # second order about the point
+        assert np.max(np.abs(C[k, 0:3] - C0[k, 0:3])) > 1e-3  # not the reference's
 
 
 def test_the_signs_of_the_rows():
@@ -236,6 +274,8 @@ def _configs():
                          QPSettings(max_iter=1000, state_bounds=vz), cons),
         "lag": (m.replace(rate_lag=True, Q=m.Q + RATE_LAG_Q), qp, cons),
         "hard": (m, qp, StageConstraints(soft=False)),
+        "rollout-points": (m.replace(linearize="rollout"), qp,
+                           StageConstraints(soft=True, l1=1e5, l2=1e2, points="rollout")),
     }  # fmt: skip
 
 
@@ -274,10 +314,12 @@ def _limits(rng, x):
     return lim
 
 
-@pytest.mark.parametrize("key", ["uniform", "grid", "noint-bounds", "lag"])
+@pytest.mark.parametrize("key", ["uniform", "grid", "noint-bounds", "lag", "rollout-points"])
 def test_the_c_rows_are_the_twins(folders, key):
     """After a step, the C's general rows (C, lc, uc of every stage) are the twin's, to
-    round-off, on random references and random limits (the state bounds first)."""
+    round-off, on random references and random limits (the state bounds first);
+    "rollout-points": the position rows at the rollout's points (a first step: the
+    rollout of zero inputs from the measured error)."""
     c, cfg = folders[key]
     py = _twin(cfg)
     rng = np.random.default_rng(20)
@@ -293,7 +335,11 @@ def test_the_c_rows_are_the_twins(folders, key):
         c.reset()
         c.step(t, x, W)
         got = c.last_rows()
-        want = _state_rows(py.state_bounds, N, py.nx, py.constraints, W)
+        points = None
+        if cfg.constraints.points == "rollout":
+            py.reset()
+            points = py.rollout_models(W, error_and_rotation(x, W[0])[0])[3]
+        want = _state_rows(py.state_bounds, N, py.nx, py.constraints, W, points)
         C = np.concatenate([want["C"], want["CN"][None]])
         lc = np.concatenate([want["lc"], want["lcN"][None]])
         uc = np.concatenate([want["uc"], want["ucN"][None]])
@@ -305,7 +351,7 @@ def test_the_c_rows_are_the_twins(folders, key):
         assert np.all(got["C"][1:, -5:, 9:] == 0)  # the rows act on xi only
 
 
-@pytest.mark.parametrize("key", ["uniform", "grid"])
+@pytest.mark.parametrize("key", ["uniform", "grid", "rollout-points"])
 def test_the_c_step_equals_the_twin_with_active_rows(folders, key):
     """The C step and SE23MPC(constraints=...) under limits near the state: the same
     statuses, the inputs to 1e-8 of the bound range; the rows change the answer."""

@@ -40,6 +40,7 @@ from __future__ import annotations
 import time
 from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 
 from se23gen import error, validate
@@ -223,37 +224,94 @@ def _condense(As, Bs, Qm, Rm, Pm, x0, scale=None):
     return H, g, Abar, Bbar
 
 
-def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None, w_ref=None):
-    """(lb, ub) (4 N,) on U = (du_0, ..., du_{N-1}) from the vehicle limits.
+def bounds_function(params: QuadrotorParams, horizon: int, name: str = "se23_bounds",
+                    steps=None):  # fmt: skip
+    """``se23_bounds(window[(N+1)*19], dR[9] row-major) -> (lb[4N], ub[4N])``: the box on
+    U = (du_0, ..., du_{N-1}) from the vehicle limits, one CasADi expression (the generated
+    C's ``PREFIX_bounds`` and :func:`qp_bounds`, the Python MPC's, are its two forms).
 
-    ``window`` holds the stages k = 0..N (the controller's N + 1; ``horizon``
-    overrides N, default ``len(window) - 1``, at least 1).  With f = f_r - du_f
-    and w = dR w_r - du_w::
+    With f = f_r - du_f and w = c - du_w::
 
         du_f,k in [f_r,k - thrust_max, f_r,k - thrust_min]
         du_w,k in [c_k - rate_max, c_k + rate_max],  c_0 = dR w_r,0, c_k = w_r,k (k >= 1)
 
-    Stage 0 is exact (the applied u then respects the limits); later stages take
-    dR ~ I, as on the nominal trajectory.  ``w_ref`` (N, 3) replaces the stages' w_r
-    (the rate commands w_cmd_r of a model with the rate lag).
+    Stage 0 is exact (the applied u then respects the limits); later stages take dR ~ I,
+    as on the nominal trajectory.  With ``steps`` (the N stage lengths of a model with the
+    rate lag, tau = ``params.rate_time_constant``) the rates are the commands
+    w_cmd_r,k = w_r,k + tau (w_r,k+1 - w_r,k) / h_k (:func:`se23gen.error.
+    reference_rate_command`, SE23MPC._rate_references), and a third output ``w0`` (3) is
+    w_cmd_r,0, the rate the applied input is taken about.
+    """
+    limits = _box_limits(params)
+    return _box_function(limits, int(horizon), name, None if steps is None else tuple(steps))
+
+
+def _box_limits(params: QuadrotorParams) -> tuple:
+    """The values of the params the box reads: (thrust_min, thrust_max, rate_max, tau)."""
+    rate_max = tuple(float(x) for x in params.rate_max)
+    return (
+        float(params.thrust_min),
+        float(params.thrust_max),
+        rate_max,
+        float(params.rate_time_constant),
+    )
+
+
+def _box_function(limits: tuple, N: int, name: str, steps: tuple | None) -> ca.Function:
+    """:func:`bounds_function` of the limits (thrust_min, thrust_max, rate_max (3), tau)."""
+    thrust_min, thrust_max, rm, tau = limits
+    W = ca.SX.sym("window", (N + 1) * STAGE_SIZE)
+    dRv = ca.SX.sym("dR", 9)
+    dR = ca.reshape(dRv, 3, 3).T
+
+    def w_ref(k):
+        st, nxt = W[k * STAGE_SIZE : (k + 1) * STAGE_SIZE], W[(k + 1) * STAGE_SIZE :]
+        if steps is None:
+            return st[16:19]
+        w_dot = (nxt[16:19] - st[16:19]) / float(steps[k])
+        return error.reference_rate_command(st[16:19], w_dot, tau)
+
+    lb, ub = [], []
+    for k in range(N):
+        st = W[k * STAGE_SIZE : (k + 1) * STAGE_SIZE]
+        f_r = st[15]
+        c = dR @ w_ref(k) if k == 0 else w_ref(k)
+        lb.append(f_r - thrust_max)
+        ub.append(f_r - thrust_min)
+        for a in range(3):
+            lb.append(c[a] - rm[a])
+            ub.append(c[a] + rm[a])
+    outs, names = [ca.vertcat(*lb), ca.vertcat(*ub)], ["lb", "ub"]
+    if steps is not None:  # the rate the applied input is taken about
+        outs, names = [*outs, w_ref(0)], [*names, "w0"]
+    return ca.Function(name, [W, dRv], outs, ["window", "dR"], names)
+
+
+@lru_cache(maxsize=64)
+def _bounds_of(limits: tuple, N: int, steps: tuple | None) -> ca.Function:
+    return _box_function(limits, N, "se23_bounds", steps)
+
+
+def qp_bounds(window, dR, params: QuadrotorParams, horizon: int | None = None, steps=None):
+    """(lb, ub) (4 N,) of :func:`bounds_function` (its rule; evaluated numerically).
+
+    ``window`` holds the stages k = 0..N (the controller's N + 1; ``horizon``
+    overrides N, default ``len(window) - 1``, at least 1; N stages suffice without
+    ``steps``); ``steps`` (N,) the stage lengths of a model with the rate lag (the
+    rates become its rate commands).
     """
     W = np.asarray(window, dtype=float).reshape(-1, STAGE_SIZE)
     N = max(1, W.shape[0] - 1) if horizon is None else int(horizon)
-    if N < 1 or W.shape[0] < N:
-        raise ConfigError("qp_bounds.window", f"at least {N} stages", W.shape)
-    dR = np.asarray(dR, dtype=float).reshape(3, 3)
-    rm = np.asarray(params.rate_max, dtype=float)
-    f_r = W[:N, 15]
-    w = W[:N, 16:19] if w_ref is None else np.asarray(w_ref, dtype=float).reshape(N, 3)
-    c = w.copy()
-    c[0] = dR @ w[0]
-    lb = np.empty((N, 4))
-    ub = np.empty((N, 4))
-    lb[:, 0] = f_r - params.thrust_max
-    ub[:, 0] = f_r - params.thrust_min
-    lb[:, 1:4] = c - rm
-    ub[:, 1:4] = c + rm
-    return lb.reshape(-1), ub.reshape(-1)
+    need = N if steps is None else N + 1
+    if N < 1 or W.shape[0] < need:
+        raise ConfigError("qp_bounds.window", f"at least {need} stages", W.shape)
+    if W.shape[0] == N:  # stage N is not read without steps
+        W = np.vstack([W, W[-1:]])
+    limits = _box_limits(params)
+    fn = _bounds_of(limits, N, None if steps is None else tuple(float(h) for h in steps))
+    dR = np.asarray(dR, dtype=float).reshape(9)
+    out = fn(W[: N + 1].reshape(-1), dR)
+    return np.asarray(out[0]).reshape(-1), np.asarray(out[1]).reshape(-1)
 
 
 # --------------------------------------------------------------------------------------
@@ -278,27 +336,30 @@ def _state_bounds(rows, config: MPCConfig, solver: str) -> tuple:
     return rows
 
 
-def _constraints(constraints, solver: str):
+def _constraints(constraints, solver: str, linearize: str):
     """The validated :class:`~se23gen.codegen_config.StageConstraints` of an SE23MPC."""
     from se23gen.codegen_config import StageConstraints
 
     cons = StageConstraints.of("SE23MPC.constraints", constraints)
     if cons is not None and solver != "riccati":
         raise ConfigError("SE23MPC.constraints", "None unless solver = 'riccati'", constraints)
+    if cons is not None and cons.points == "rollout" and linearize != "rollout":
+        raise ConfigError(
+            "SE23MPC.constraints.points", "'reference' unless config.linearize = 'rollout'",
+            cons.points, "the rows' points are the rollout's",
+        )  # fmt: skip
     return cons
 
 
-def _state_rows(rows, N: int, nx: int, constraints=None, window=None) -> dict:
+def _state_rows(rows, N: int, nx: int, constraints=None, window=None, points=None) -> dict:
     """The OCP rows of a step (the generated step's, se23_mpc_ocp_constants / _ocp_data),
     imposed at stages 1 .. N (stage 0 is measured; its rows are free): first the state
     bounds (row j of stage k is xi_k[index_j]), then with ``constraints`` (a
     :class:`~se23gen.codegen_config.StageConstraints`) its linearised rows at the
     window's stage k reference (:func:`~se23gen.controllers.stage_constraints.window_rows`)
     on the first 9 components of xi_k (at the reference also with ``linearize =
-    "rollout"``: the position rows linearised at the rollout's points flew the
-    aggressive Monte-Carlo better at l1 = 1e5, 166 exits past 5 cm against 186; the
-    SITL breaches that kept them out were the bridge's tilt limiter's, since fixed, so
-    that variant is untried since)."""
+    "rollout"``, unless ``constraints.points = "rollout"``: then the position rows at
+    the rollout's ``points`` (N + 1, 9) of stages 1 .. N)."""
     nb = len(rows)
     nl = 0 if constraints is None else stage_constraints.NCONS
     nc = nb + nl
@@ -316,7 +377,10 @@ def _state_rows(rows, N: int, nx: int, constraints=None, window=None) -> dict:
         hi[:, j] = np.inf if r.upper is None else r.upper
         soft[j], z[j], Z[j] = r.soft, r.l1, r.l2
     if nl:
-        Ck, lk, hk = stage_constraints.window_rows(window[1 : N + 1], constraints.limits_vector())
+        at = None if constraints.points == "reference" else points[1 : N + 1]
+        Ck, lk, hk = stage_constraints.window_rows(
+            window[1 : N + 1], constraints.limits_vector(), at
+        )
         C[1:, nb:, :9] = Ck
         lo[1:, nb:], hi[1:, nb:] = lk, hk
         soft[nb:], z[nb:], Z[nb:] = constraints.soft, constraints.l1, constraints.l2
@@ -424,7 +488,7 @@ class SE23MPC:
             else validate.integer("SE23MPC.qp_max_iter", qp_max_iter, 1, 100000)
         )  # fmt: skip
         self.state_bounds = _state_bounds(state_bounds, self.config, self.solver)
-        self.constraints = _constraints(constraints, self.solver)
+        self.constraints = _constraints(constraints, self.solver, self.config.linearize)
         self.accepts_constraints = self.constraints is not None and validate.boolean(
             "SE23MPC.accepts_constraints", accepts_constraints
         )
@@ -553,6 +617,17 @@ class SE23MPC:
         xp = xi[6:9]
         return band == 0.0 or float(xp[0] * xp[0] + xp[1] * xp[1] + xp[2] * xp[2]) <= band * band
 
+    def _advance_integral(self, xi: np.ndarray) -> None:
+        """One control period of the integral (as the C applies its rate): inside the band
+        xi_int' = c1 xi_p + xi_v, outside it -integral_leak xi_int (0: it holds)."""
+        c = self.config
+        if self._integrating(xi):
+            rate = c.c1 * xi[6:9] + xi[3:6]
+        else:
+            rate = -c.integral_leak * self.xi_int
+        lim = c.integral_max
+        self.xi_int = np.clip(self.xi_int + self.dt * rate, -lim, lim)
+
     def _rate_references(self, W: np.ndarray) -> np.ndarray:
         """(N, 3) the rates the input errors are taken about: the reference rates w_r,k,
         or with ``rate_lag`` the commands w_cmd_r,k = w_r,k + tau (w_r,k+1 - w_r,k) / h_k
@@ -581,9 +656,9 @@ class SE23MPC:
         xi, dR = error_and_rotation(x, stage)
         w_ref = self._rate_references(W)  # w_r, or the rate commands w_cmd_r with the lag
         try:
-            b = None
+            b = points = None
             if self.config.linearize == "rollout":  # stages 0..N-1 along the rollout
-                As, Bs, b, _ = self.rollout_models(W, xi)
+                As, Bs, b, points = self.rollout_models(W, xi)
                 if self.config.terminal == "dare":  # stage N's model at the reference
                     A_N, B_N = self.models(W, first=self.N)
                     As, Bs = np.concatenate([As, A_N]), np.concatenate([Bs, B_N])
@@ -600,7 +675,8 @@ class SE23MPC:
                 As[: self.N], Bs[: self.N], self.Q, self.R, self.Q if P is None else P, x0,
                 self._cost_scale,
             )  # fmt: skip
-            lb, ub = qp_bounds(W, dR, self.params, horizon=self.N, w_ref=w_ref)
+            lag_steps = self.config.grid if self.config.rate_lag else None
+            lb, ub = qp_bounds(W, dR, self.params, horizon=self.N, steps=lag_steps)
         except (Se23genError, np.linalg.LinAlgError, ValueError):
             u = self._fallback(t, stage, dR)
             self._failed()
@@ -609,7 +685,7 @@ class SE23MPC:
         self.last_qp = {"H": H, "g": g, "lb": lb, "ub": ub, "xi0": x0, "dR": dR, "b": b}
         c = self.config
         if self.solver == "riccati":
-            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub, W, b)
+            res, status = self._solve_stagewise(As, Bs, P, x0, lb, ub, W, b, points)
         else:
             res = solve_box_qp(
                 H, g, lb, ub, tight=c.tight, polish=c.polish, tol=c.tol, max_iter=c.max_iter
@@ -629,18 +705,19 @@ class SE23MPC:
             u = self._fallback(t, stage, dR)
         if status in (Status.OK, Status.MAX_ITER):
             self.failures = 0
-            if c.integral and not self.freeze_integral and self._integrating(xi):
-                lim = c.integral_max
-                self.xi_int = np.clip(self.xi_int + self.dt * (c.c1 * xi[6:9] + xi[3:6]), -lim, lim)
+            if c.integral and not self.freeze_integral:
+                self._advance_integral(xi)
         else:
             self._failed()  # a failed step never advances the integral
         return u, StepInfo(status, time.perf_counter() - t_start, res.iterations)
 
-    def _solve_stagewise(self, As, Bs, P, x0, lb, ub, W, b=None) -> tuple[BoxQPResult, Status]:
+    def _solve_stagewise(
+        self, As, Bs, P, x0, lb, ub, W, b=None, points=None
+    ) -> tuple[BoxQPResult, Status]:
         """The same QP in its stage-wise form (x_{k+1} = A_k x_k + B_k du_k (+ b_k with
-        "rollout"), stage costs 2 Q (k >= 1), 2 R, terminal 2 P: the condensed H, g are
-        its Hessian and gradient), solved by the OCP twin, warm-started from the shifted
-        working set."""
+        "rollout", whose ``points`` the rows may be linearised at), stage costs 2 Q
+        (k >= 1), 2 R, terminal 2 P: the condensed H, g are its Hessian and gradient),
+        solved by the OCP twin, warm-started from the shifted working set."""
         from se23gen import ocp_qp
 
         t0 = time.perf_counter()
@@ -652,7 +729,7 @@ class SE23MPC:
             R=2.0 * self.R if self._cost_scale is None else 2.0 * sc[:, None, None] * self.R,
             P=2.0 * (self.Q if P is None else P),
             lbu=lb.reshape(N, 4), ubu=ub.reshape(N, 4),
-            **_state_rows(self.state_bounds, N, self.nx, self.constraints, W),
+            **_state_rows(self.state_bounds, N, self.nx, self.constraints, W, points),
         )  # fmt: skip
         nc = len(self.state_bounds) + (0 if self.constraints is None else stage_constraints.NCONS)
         ws = None if self._ocp_ws is None else ocp_qp.shift(self._ocp_ws, nc)  # as the C shifts

@@ -64,6 +64,13 @@ class MPCConfig:
             advances only while |xi_p| <= integral_band (m); 0 = always.  Without
             it, a large initial error (Cohen's 1 m / 90 deg Monte-Carlo starts)
             winds the fast integral up and the recovery overshoots.
+        integral_leak: outside the band, the integral decays at this rate instead of
+            holding (xi_int' = -integral_leak xi_int, 1/s), in [0, 1]; 0 (the default)
+            holds it.  A hold keeps what a recovery wound up: the held integral's bias
+            can keep the error outside the band for good (``mpc-preview``, draw 64 of
+            the aggressive Monte-Carlo settled 0.26 m off); the leak lets it go.  Needs
+            ``integral_band > 0``; at most 1/s so that one step of the C's longest
+            accepted elapsed time (1 s) decays it, never flips its sign.
         integral_max: anti-windup clamp: every |xi_int_i| <= integral_max (m),
             in (0, 1e6]; default 2 (the integral of the project's flights stays
             below 0.13).
@@ -108,6 +115,7 @@ class MPCConfig:
     integral: bool = True
     c1: float = PAPER_C1
     integral_band: float = 0.0
+    integral_leak: float = 0.0
     integral_max: float = 2.0
     discretization: str = "euler"
     model_drag: bool = False
@@ -154,6 +162,17 @@ class MPCConfig:
             "integral_band",
             validate.number(f"{cls}.integral_band", self.integral_band, 0.0, unit="m"),
         )
+        s(
+            self,
+            "integral_leak",
+            validate.number(f"{cls}.integral_leak", self.integral_leak, 0.0, 1.0, unit="1/s"),
+        )
+        if self.integral_leak > 0 and self.integral_band == 0:
+            raise ConfigError(
+                f"{cls}.integral_leak",
+                "0 with integral_band = 0 (it acts outside the band only)",
+                self.integral_leak,
+            )
         s(
             self,
             "integral_max",
@@ -208,6 +227,8 @@ class MPCConfig:
             del d["rate_lag"]
         if d["linearize"] == "reference":  # likewise
             del d["linearize"]
+        if d["integral_leak"] == 0:  # likewise
+            del d["integral_leak"]
         return d
 
     def to_json(self) -> str:
@@ -271,6 +292,8 @@ PREVIEW_STEPS = tuple(0.002 * 1.25**k for k in range(22))
 #: The ``mpc-preview`` integral-state constant (``mpc``'s is DEFAULT_MPC_C1 = 1; why 3:
 #: :func:`preview_config`).
 PREVIEW_C1 = 3.0
+#: The ``mpc-preview`` integral's leak outside its band (1/s; why: :func:`preview_config`).
+PREVIEW_INTEGRAL_LEAK = 0.5
 
 
 def preview_config() -> MPCConfig:
@@ -305,10 +328,16 @@ def preview_config() -> MPCConfig:
     previous solution shifted one stage (a time-consistent guess, each stage's average of
     the previous plan over the same time, flew the campaign worse: 449 / 23 / 196 at
     l1 = 1e5).
+    Its integral leaks outside the band (``integral_leak`` = :data:`PREVIEW_INTEGRAL_LEAK`
+    = 0.5/s) instead of holding, by the same campaign (rows at l1 = 1e4): 459 converged,
+    14 diverged, 181 exits against 458 / 14 / 181 holding it.  The draw it turns (64) had
+    wound the integral up in its recovery (xi_int,z = 0.37) and settled 0.26 m off,
+    outside the 0.2 m band, held there by its own integral; with the leak it converges
+    (3.8 mm).  The nominal runs never leave the band.
     """
     return default_config().replace(
         horizon=len(PREVIEW_STEPS), steps=PREVIEW_STEPS, model_drag=True, c1=PREVIEW_C1,
-        linearize="rollout",
+        linearize="rollout", integral_leak=PREVIEW_INTEGRAL_LEAK,
     )  # fmt: skip
 
 

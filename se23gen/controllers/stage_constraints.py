@@ -76,42 +76,63 @@ def constraint_function() -> ca.Function:
 
 
 @cache
-def rows_function(name: str = "se23_stage_constraints") -> ca.Function:
+def rows_function(name: str = "se23_stage_constraints", at_points: bool = False) -> ca.Function:
     """CasADi ``(stage[19], limits[9]) -> (C[5*9] row-major, lo[5], hi[5])``.
 
     C = dg/dxi at xi = 0, lo / hi the limits less g(0) (module docstring); an absent
-    limit (infinite) stays infinite.  Dense outputs (the C reads every entry)."""
+    limit (infinite) stays infinite.  Dense outputs (the C reads every entry).
+
+    ``at_points``: ``(stage[19], limits[9], point[9]) -> (C, lo, hi)`` with the position
+    rows (p_x, p_y, p_z: the geofence and the floor) linearised at the error ``point``
+    (a rollout's, ``StageConstraints.points = "rollout"``) instead of xi = 0:
+    C_p = dp/dxi at the point, bounds lo - p(point) + C_p point (so that C_p xi is
+    p's first-order value at xi); the speed and tilt rows stay at xi = 0 (at 0 for a
+    point of 0, the reference's rows)."""
     xi = ca.SX.sym("xi", 9)
     s = ca.SX.sym("stage", STAGE_SIZE)
     lim = ca.SX.sym("limits", NLIMITS)
     g = constraint_values(xi, s)
+    J = ca.jacobian(g, xi)
     zero = ca.DM.zeros(9)
-    C = ca.substitute(ca.jacobian(g, xi), xi, zero)
+    C = ca.substitute(J, xi, zero)
     g0 = ca.substitute(g, xi, zero)
+    inputs, names = [s, lim], ["stage", "limits"]
+    if at_points:
+        pt = ca.SX.sym("point", 9)
+        Cp = ca.substitute(J[0:3, :], xi, pt)
+        C = ca.vertcat(Cp, C[3:, :])
+        g0 = ca.vertcat(ca.substitute(g[0:3], xi, pt) - Cp @ pt, g0[3:])
+        inputs, names = [s, lim, pt], ["stage", "limits", "point"]
     inf = ca.inf
     cos_min = ca.if_else(lim[8] < 90, ca.cos(lim[8] * (np.pi / 180)), -inf)
     lo = ca.vertcat(lim[0], lim[1], ca.fmax(lim[2], lim[6]), -inf, cos_min)
     hi = ca.vertcat(lim[3], lim[4], lim[5], lim[7], inf)
     return ca.Function(
         name,
-        [s, lim],
+        inputs,
         [ca.densify(ca.reshape(C.T, NCONS * 9, 1)), ca.densify(lo - g0), ca.densify(hi - g0)],
-        ["stage", "limits"],
+        names,
         ["C", "lo", "hi"],
     )
 
 
-def window_rows(stages, limits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def window_rows(stages, limits, points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(C (n, 5, 9), lo (n, 5), hi (n, 5)) of n reference stages (n, 19) at ``limits``
-    (9: :meth:`~se23gen.codegen_config.StageConstraints.limits_vector`), one mapped call."""
+    (9: :meth:`~se23gen.codegen_config.StageConstraints.limits_vector`), one mapped call;
+    with ``points`` (n, 9) the position rows at those errors (``rows_function(at_points=
+    True)``)."""
     S = np.asarray(stages, dtype=float).reshape(-1, STAGE_SIZE)
     n = S.shape[0]
-    fn = _mapped(n)
-    C, lo, hi = fn(S.T, np.asarray(limits, dtype=float).reshape(NLIMITS, 1))
+    lim = np.asarray(limits, dtype=float).reshape(NLIMITS, 1)
+    if points is None:
+        C, lo, hi = _mapped(n, False)(S.T, lim)
+    else:
+        P = np.asarray(points, dtype=float).reshape(n, 9)
+        C, lo, hi = _mapped(n, True)(S.T, lim, P.T)
     C = np.asarray(C).T.reshape(n, NCONS, 9)
     return C, np.asarray(lo).T.reshape(n, NCONS), np.asarray(hi).T.reshape(n, NCONS)
 
 
 @cache
-def _mapped(n: int) -> ca.Function:
-    return rows_function().map(n)
+def _mapped(n: int, at_points: bool) -> ca.Function:
+    return rows_function(at_points=at_points).map(n)
