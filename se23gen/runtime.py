@@ -27,7 +27,10 @@ The controller params passed must equal the ones baked into the config.
 
 Every exported symbol gets its argtypes / restype.  Buffers are preallocated
 and their pointers cached (reading ``ndarray.ctypes`` per call costs
-microseconds); arrays are checked for size and dtype before each call; a C
+microseconds); the controllers' ``step`` calls a second handle of the C step
+without argtypes (:func:`_hot_handle`), with its arguments built once as
+ctypes objects of the C parameter types: the per-argument conversion that
+argtypes cost (1.4 us of a 10 us N = 10 step here) is not paid per call; arrays are checked for size and dtype before each call; a C
 status is never asserted, it becomes the :class:`~se23gen.controllers.base.StepInfo`
 status.  ``step`` never raises on bad data: like the Python controllers, a
 malformed, complex, non-finite or implausible state or window, or a time that
@@ -155,6 +158,17 @@ class GeneratedLibrary:
             ) from exc
         setattr(self, name, fn)
         return fn
+
+
+def _hot_handle(lib: GeneratedLibrary, name: str):
+    """A second handle of the C function ``name`` with its restype and no argtypes, for a
+    controller's ``step``: its callers pass only ctypes objects of the C parameter types
+    (c_void_p, c_double, byref), built once, so nothing is converted or checked per call
+    (the argtypes handle, ``lib.NAME``, stays for every other call)."""
+    fn = lib.cdll[lib.symbol(name)]  # indexing returns a new handle; attributes are cached
+    fn.restype = getattr(lib, name).restype
+    fn.argtypes = None
+    return fn
 
 
 def check_layout(lib: GeneratedLibrary, constraints: bool = False) -> None:
@@ -505,13 +519,20 @@ class CMPC(_CWorkspace):
         self._info = _MPCInfo()
         self._p_info = ctypes.pointer(self._info)
         self._step = self._lib.mpc_step
+        # the hot path's handle and arguments (_hot_handle): state, rates, dt, window, u, info
+        self._hot_step = _hot_handle(self._lib, "mpc_step")
+        self._a_state = ctypes.c_void_p(self._x18.ctypes.data)
+        self._a_rates = ctypes.c_void_p(self._x18.ctypes.data + 15 * 8)
+        self._a_window = ctypes.c_void_p(self._window.ctypes.data)
+        self._a_u = ctypes.c_void_p(self._u.ctypes.data)
+        self._a_info = ctypes.byref(self._info)
         ws = self._lib.mpc_create()
         if not ws:
             raise Se23genError(
                 f"{self._lib.symbol('mpc_create')} failed for {self.name!r} (out of memory)"
             )
         self._ws = ctypes.c_void_p(ws)
-        self._dt_step = self.dt
+        self._a_dt = ctypes.c_double(self.dt)  # the control period per step
         self._frozen = False
         self.saturated = False
 
@@ -567,9 +588,8 @@ class CMPC(_CWorkspace):
         """The controller interface (see the class docstring); never raises on bad data
         (but :class:`ClosedError` after :meth:`close`)."""
         ws = self._open()
-        # the control period per step, as the Python controllers integrate
-        dt = self._dt_step
-        rates = self._p_rates
+        # the control period per step (self._a_dt), as the Python controllers integrate
+        rates = self._a_rates
         try:
             if not validate.is_finite_real(t):
                 raise InputError("t: not a finite number")
@@ -591,7 +611,9 @@ class CMPC(_CWorkspace):
                 raise InputError("window: shape")
         except (AttributeError, TypeError, ValueError):
             return self._fallback(window), StepInfo(Status.INVALID_INPUT, 0.0, 0)
-        status = self._step(ws, self._p_state, rates, dt, self._p_window, self._p_u, self._p_info)
+        status = self._hot_step(
+            ws, self._a_state, rates, self._a_dt, self._a_window, self._a_u, self._a_info
+        )
         info = self._info
         self.saturated = bool(info.saturated)
         return self._u.copy(), StepInfo(
@@ -751,18 +773,25 @@ class CLQR(_CWorkspace):
         self._info = _LQRInfo()
         self._p_info = ctypes.pointer(self._info)
         self._step = self._lib.lqr_step
+        # the hot path's handle and arguments (_hot_handle): state, rates, dt, stage, u, info
+        self._hot_step = _hot_handle(self._lib, "lqr_step")
+        self._a_state = ctypes.c_void_p(self._x18.ctypes.data)
+        self._a_rates = ctypes.c_void_p(self._x18.ctypes.data + 15 * 8)
+        self._a_dt = ctypes.c_double(self.dt)  # the control period per step, as TVLQR's
+        self._a_stage = ctypes.c_void_p(self._stage.ctypes.data)
+        self._a_u = ctypes.c_void_p(self._u.ctypes.data)
+        self._a_info = ctypes.byref(self._info)
         self._frozen = False
         self.saturated = False
 
     def step(self, t, state, window) -> tuple[np.ndarray, StepInfo]:
         """The controller interface; never raises on bad data (ClosedError after close())."""
         ws = self._open()
-        dt = self.dt  # the control period per step, as TVLQR integrates
-        rates = self._p_rates
+        rates = self._a_rates
         try:
             if not validate.is_finite_real(t):
                 raise InputError("t: not a finite number")
-            t = float(t)
+            t = ctypes.c_double(float(t))
             if state.dtype.kind not in "fiu" or window.dtype.kind not in "fiu":
                 raise InputError("state / window: not real numbers")
             if state.shape == (18,):
@@ -781,7 +810,9 @@ class CLQR(_CWorkspace):
                 raise InputError("window: shape")
         except (AttributeError, TypeError, ValueError):
             return fallback_input(window, self.params), StepInfo(Status.INVALID_INPUT, 0.0, 0)
-        status = self._step(ws, t, self._p_state, rates, dt, self._p_stage, self._p_u, self._p_info)
+        status = self._hot_step(
+            ws, t, self._a_state, rates, self._a_dt, self._a_stage, self._a_u, self._a_info
+        )
         info = self._info
         self.saturated = bool(info.saturated)
         return self._u.copy(), StepInfo(

@@ -79,6 +79,8 @@ def is_finite_real(value: Any) -> bool:
     ctypes wrappers) turns a refused value into a status instead of raising;
     :func:`number` is the same rule for a user's input.
     """
+    if type(value) is float:  # the real-time path's case, first: x - x is 0 iff finite
+        return value - value == 0.0
     if not is_number(value):
         return False
     try:
