@@ -30,9 +30,10 @@ and their pointers cached (reading ``ndarray.ctypes`` per call costs
 microseconds); the controllers' ``step`` calls a second handle of the C step
 without argtypes (:func:`_hot_handle`), with its arguments built once as
 ctypes objects of the C parameter types: the per-argument conversion that
-argtypes cost (1.4 us of a 10 us N = 10 step here) is not paid per call; arrays are checked for size and dtype before each call; a C
-status is never asserted, it becomes the :class:`~se23gen.controllers.base.StepInfo`
-status.  ``step`` never raises on bad data: like the Python controllers, a
+argtypes cost (1.4 us of a 10 us N = 10 step here) is not paid per call;
+arrays are checked for size and dtype before each call; a C status is never
+asserted, it becomes the :class:`~se23gen.controllers.base.StepInfo` status.
+``step`` never raises on bad data: like the Python controllers, a
 malformed, complex, non-finite or implausible state or window, or a time that
 is not a finite number, gives ``Status.INVALID_INPUT`` and a safe finite u.
 ``step_raw`` is the direct call (explicit rates and elapsed time) and raises
