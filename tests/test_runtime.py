@@ -178,6 +178,33 @@ def test_the_c_integral_leak_follows_the_python_mpc(tmp_path):
     np.testing.assert_allclose(py_hist[5], (1 - 0.5 * 0.002) * py_hist[4], rtol=1e-14)
 
 
+def test_the_hot_step_equals_the_checked_call_and_leaves_its_argtypes(cmpc):
+    """step's handle without argtypes (runtime._hot_handle) gives what the argtypes call
+    gives (step_raw, the same workspace state: two fresh controllers), with 18 and 15
+    states; the library's own handle keeps its argtypes for every other caller."""
+    ref = reference.circle(params=PARAMS)
+    a = runtime.CMPC("mpc", params=PARAMS, dt=0.002)
+    b = runtime.CMPC("mpc", params=PARAMS, dt=0.002)
+    assert a._hot_step.argtypes is None and a._lib.mpc_step.argtypes is not None
+    rng = np.random.default_rng(11)
+    for k in range(6):
+        t = 0.002 * k
+        W = ref.window(t, a.n_stages, a.window_step)
+        x = _perturbed(rng, W[0], 0.05, 0.05, 0.05)
+        if k % 2:
+            ua, ia = a.step(t, x[:15], W)
+            ub, ib = b.step_raw(x[:15], None, 0.002, W)
+        else:
+            ua, ia = a.step(t, x, W)
+            ub, ib = b.step_raw(x[:15], x[15:], 0.002, W)
+        assert ia.status == ib.status == Status.OK and ia.iterations == ib.iterations
+        np.testing.assert_array_equal(ua, ub)
+    np.testing.assert_array_equal(a.xi_int, b.xi_int)
+    assert np.any(a.xi_int != 0)
+    a.close()
+    b.close()
+
+
 def test_step_raw_integrates_over_the_elapsed_time(cmpc):
     """step_raw's dt is the elapsed time: equal to a Python MPC whose period is that dt."""
     c = cmpc["mpc"]

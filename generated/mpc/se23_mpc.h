@@ -175,7 +175,8 @@ void se23_mpc_set_integral_frozen(se23_mpc_workspace* ws, int frozen);
  * stages, else du = 0; the integral does not advance over a failed step, and
  * SE23_MPC_RESET_AFTER_FAILS of them in a row reset the workspace);
  * SE23_INFEASIBLE (hard state bounds no input meets: handled as SE23_SOLVER_FAILED).
- * The integral state advances only after an SE23_OK / SE23_MAX_ITER step and is
+ * The integral state advances only after an SE23_OK / SE23_MAX_ITER step,
+ * while |xi_p| <= 0.2 m (mpc.integral_band; outside it holds), and is
  * clamped to +-SE23_MPC_INT_MAX.
  * With ws or u NULL nothing is written and SE23_INVALID_INPUT is returned. */
 int se23_mpc_step(se23_mpc_workspace* ws, const se23_real* state, const se23_real* rates,
