@@ -123,6 +123,17 @@ class StateBound:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
 
+def check_row_points(constraints, linearize: str, field: str) -> None:
+    """ConfigError unless the stage rows' ``points`` fit the model's ``linearize``: the
+    rows at the rollout's points (``points = "rollout"``) need ``linearize = "rollout"``
+    (the codegen config's and SE23MPC's rule)."""
+    if constraints is not None and constraints.points == "rollout" and linearize != "rollout":
+        raise ConfigError(
+            f"{field}.points", "'reference' unless mpc.linearize = 'rollout'",
+            constraints.points, "the rows' points are the rollout's",
+        )  # fmt: skip
+
+
 def check_state_bounds(rows, mpc, field: str) -> None:
     """ConfigError unless every :class:`StateBound` of ``rows`` names a component of
     ``mpc``'s error state: the ``int_*`` ones need ``mpc.integral`` (with the rate lag and
@@ -395,15 +406,7 @@ class CodegenConfig:
         object.__setattr__(
             self, "constraints", StageConstraints.of("constraints", self.constraints)
         )
-        if (
-            self.constraints is not None
-            and self.constraints.points == "rollout"
-            and self.mpc.linearize != "rollout"
-        ):
-            raise ConfigError(
-                "constraints.points", "'reference' unless mpc.linearize = 'rollout'",
-                self.constraints.points, "the rows' points are the rollout's",
-            )  # fmt: skip
+        check_row_points(self.constraints, self.mpc.linearize, "constraints")
         if self.constraints is not None and self.qp.solver == "condensed":
             raise ConfigError(
                 "qp.solver", "'riccati' or 'auto' with [constraints]", self.qp.solver,

@@ -391,6 +391,17 @@ class _CWorkspace:
     def _c(self, suffix: str):
         return getattr(self._lib, f"{self._prefix}_{suffix}")
 
+    def _hot_arguments(self, step: str) -> None:
+        """The step's hot-path handle (:func:`_hot_handle` of ``step``) and the arguments
+        both wrappers share, as ctypes objects: the state and rates in ``_x18``, ``_u``,
+        ``_info`` and the control period ``dt`` (set before this is called)."""
+        self._hot_step = _hot_handle(self._lib, step)
+        self._a_state = ctypes.c_void_p(self._x18.ctypes.data)
+        self._a_rates = ctypes.c_void_p(self._x18.ctypes.data + 15 * 8)
+        self._a_dt = ctypes.c_double(self.dt)  # the control period per step
+        self._a_u = ctypes.c_void_p(self._u.ctypes.data)
+        self._a_info = ctypes.byref(self._info)
+
     def _open(self):
         """The workspace, or ClosedError after :meth:`close` (never a freed pointer)."""
         if self._ws is None:
@@ -519,21 +530,15 @@ class CMPC(_CWorkspace):
         self._u, self._p_u = _buffer(4)
         self._info = _MPCInfo()
         self._p_info = ctypes.pointer(self._info)
-        self._step = self._lib.mpc_step
-        # the hot path's handle and arguments (_hot_handle): state, rates, dt, window, u, info
-        self._hot_step = _hot_handle(self._lib, "mpc_step")
-        self._a_state = ctypes.c_void_p(self._x18.ctypes.data)
-        self._a_rates = ctypes.c_void_p(self._x18.ctypes.data + 15 * 8)
+        self._step = self._lib.mpc_step  # step_raw's (argtypes checked)
+        self._hot_arguments("mpc_step")  # step's
         self._a_window = ctypes.c_void_p(self._window.ctypes.data)
-        self._a_u = ctypes.c_void_p(self._u.ctypes.data)
-        self._a_info = ctypes.byref(self._info)
         ws = self._lib.mpc_create()
         if not ws:
             raise Se23genError(
                 f"{self._lib.symbol('mpc_create')} failed for {self.name!r} (out of memory)"
             )
         self._ws = ctypes.c_void_p(ws)
-        self._a_dt = ctypes.c_double(self.dt)  # the control period per step
         self._frozen = False
         self.saturated = False
 
@@ -767,21 +772,12 @@ class CLQR(_CWorkspace):
                 (t0, dt, c1, integral_max),
             )
         self._ws = ctypes.c_void_p(ws)
-        self._x18, self._p_state = _buffer(18)
-        self._p_rates = ctypes.cast(ctypes.c_void_p(self._x18.ctypes.data + 15 * 8), _REAL_P)
-        self._stage, self._p_stage = _buffer(STAGE_SIZE)
-        self._u, self._p_u = _buffer(4)
+        self._x18, _ = _buffer(18)
+        self._stage, _ = _buffer(STAGE_SIZE)
+        self._u, _ = _buffer(4)
         self._info = _LQRInfo()
-        self._p_info = ctypes.pointer(self._info)
-        self._step = self._lib.lqr_step
-        # the hot path's handle and arguments (_hot_handle): state, rates, dt, stage, u, info
-        self._hot_step = _hot_handle(self._lib, "lqr_step")
-        self._a_state = ctypes.c_void_p(self._x18.ctypes.data)
-        self._a_rates = ctypes.c_void_p(self._x18.ctypes.data + 15 * 8)
-        self._a_dt = ctypes.c_double(self.dt)  # the control period per step, as TVLQR's
+        self._hot_arguments("lqr_step")  # dt: the control period per step, as TVLQR's
         self._a_stage = ctypes.c_void_p(self._stage.ctypes.data)
-        self._a_u = ctypes.c_void_p(self._u.ctypes.data)
-        self._a_info = ctypes.byref(self._info)
         self._frozen = False
         self.saturated = False
 

@@ -195,11 +195,28 @@ def test_the_bounds_are_the_limits_less_g0():
         ("soft", 1, r"constraints.soft = 1 is invalid: allowed true or false"),
         ("l1", -1.0, r"constraints.l1 = -1.0 is invalid"),
         ("l2", 0.0, r"constraints.l2 = 0.0 is invalid"),
+        ("points", "stage", r"constraints.points = 'stage' is invalid: allowed 'reference'"),
     ],
 )
 def test_each_bad_field_is_named_with_its_range(field, value, match):
     with pytest.raises(ConfigError, match=match):
         StageConstraints(**{field: value}).validated()
+
+
+def test_rows_at_the_rollouts_points_need_the_rollout():
+    """points = "rollout" is refused, naming the field, by the codegen config and by
+    SE23MPC when the model is linearised at the reference; accepted with the rollout."""
+    base = codegen.load_config(codegen.CONFIG_DIR / "mpc.toml")
+    cons = StageConstraints(points="rollout")
+    with pytest.raises(ConfigError, match=r"constraints.points = 'rollout' .*linearize"):
+        dataclasses.replace(base, name="t-points", constraints=cons)
+    with pytest.raises(ConfigError, match=r"SE23MPC.constraints.points = 'rollout'"):
+        SE23MPC(base.mpc, PARAMS, 0.002, solver="riccati", constraints=cons)
+    rollout = base.mpc.replace(linearize="rollout")
+    cfg = dataclasses.replace(base, name="t-points", mpc=rollout, constraints=cons)
+    assert cfg.constraints.points == "rollout" and cfg.to_dict()["constraints"]["points"]
+    assert "points" not in StageConstraints().validated().to_dict()  # the hashes stay
+    SE23MPC(rollout, PARAMS, 0.002, solver="riccati", constraints=cons)
 
 
 def test_the_box_must_be_ordered_and_unknown_fields_are_named():

@@ -338,16 +338,12 @@ def _state_bounds(rows, config: MPCConfig, solver: str) -> tuple:
 
 def _constraints(constraints, solver: str, linearize: str):
     """The validated :class:`~se23gen.codegen_config.StageConstraints` of an SE23MPC."""
-    from se23gen.codegen_config import StageConstraints
+    from se23gen.codegen_config import StageConstraints, check_row_points
 
     cons = StageConstraints.of("SE23MPC.constraints", constraints)
     if cons is not None and solver != "riccati":
         raise ConfigError("SE23MPC.constraints", "None unless solver = 'riccati'", constraints)
-    if cons is not None and cons.points == "rollout" and linearize != "rollout":
-        raise ConfigError(
-            "SE23MPC.constraints.points", "'reference' unless config.linearize = 'rollout'",
-            cons.points, "the rows' points are the rollout's",
-        )  # fmt: skip
+    check_row_points(cons, linearize, "SE23MPC.constraints")
     return cons
 
 
