@@ -104,6 +104,11 @@ def test_generated_rows_agree_with_the_tight_reference(tiny):
             assert r["wrong"] is False and r["wrong_steps"] == 0, r
     c = next(r for r in doc["results"] if r["name"] == "generated_c")
     assert c["max_abs_u_vs_ctypes"] == 0.0  # the harness replays the very same calls
+    for r in doc["results"]:  # the whole step's rows: 3 replays of the same computation
+        if r["name"] in ("generated_c", "generated_ctypes"):
+            assert r["replays"] == 3 and len(r["replay_medians_us"]) == 3, r
+            assert r["replays_identical"] is True, r
+            assert r["p99_pooled_us"] >= r["median_us"] > 0, r
     # the generated stage-wise OCP solver: the same QPs, right on the run and with bounds
     o = next(r for r in doc["results"] if r["name"] == "ocp_riccati")
     assert o["steps"] == 200 and not o["wrong"] and o["max_err"] <= bench.ERR_TOL, o
@@ -148,6 +153,7 @@ def test_table_prints_every_row(tiny, capsys):
     for r in doc["results"]:
         assert r["name"] in text
     assert "real-time factor" in text
+    assert "generated_c mpc N=10: 3 replays, medians " in text
 
 
 # --------------------------------------------------------------------------------------
@@ -398,6 +404,69 @@ def test_the_paired_steps_are_the_cost_ratio_when_the_machine_slows_between_runs
     assert replays[:4] == [9.0, 18.0, 18.0, 9.0]  # the order alternates
 
 
+class _ScriptedReplays(bench.steps.StepReplays):
+    """StepReplays whose replays are scripted (times, u, iterations), not run."""
+
+    def __init__(self, replays, script):
+        super().__init__(None, None, None, None, "t", replays)
+        self.script = list(script)
+
+    def _replay(self, n):
+        for _ in range(max(0, n)):
+            t, u, it = self.script.pop(0)
+            self.c.append((t, u, it))
+            self.py.append((2 * t, u, it))
+
+
+def _rows_of(_replays):
+    from se23gen.bench.timing import RowData
+
+    return [RowData(name=n, idx=np.arange(6), times_us=np.zeros(6), U=None) for n in
+            ("generated_c", "generated_ctypes")]  # fmt: skip
+
+
+def test_the_step_replays_are_spread_and_a_slow_replay_moves_one_sample_a_step():
+    """Three replays (first, middle, last); the second ran while the VM was 3x slower
+    and the third stalled on step 4: each step's time is its median over the replays,
+    the stall stays in the pooled p99, and the replays are the same computation."""
+    base = np.array([10.0, 11.0, 12.0, 13.0, 14.0, 15.0])
+    stalled = base.copy()
+    stalled[4] = 5000.0
+    u, it = np.ones((6, 4)), np.arange(6)
+    r = _ScriptedReplays(3, [(base, u, it), (3 * base, u, it), (stalled, u, it)])
+    r._replay(1)
+    r.middle()
+    assert len(r.c) == 2
+    r.last()
+    assert len(r.c) == 3 and not r.script
+    c, py = _rows_of(r)
+    r.finish(c, py)
+    # the slow replay moves no step; at the stalled step, where two of the three
+    # samples are off, the median is the slow replay's
+    expect = base.copy()
+    expect[4] = 3 * base[4]
+    assert np.array_equal(c.times_us, expect) and np.array_equal(py.times_us, 2 * expect)
+    assert c.extra["replays"] == 3 and c.extra["replays_identical"] is True
+    assert c.extra["replay_medians_us"] == [12.5, 37.5, 12.5]
+    assert c.extra["p99_pooled_us"] > 1000.0  # the stall is still reported
+    # one replay that differs (another u) is said
+    r2 = _ScriptedReplays(2, [(base, u, it), (base, 2 * u, it)])
+    r2._replay(1)
+    r2.middle()
+    r2.last()
+    c, py = _rows_of(r2)
+    r2.finish(c, py)
+    assert c.extra["replays"] == 2 and c.extra["replays_identical"] is False
+    # one replay: the row is that replay, with nothing replayed later
+    r1 = _ScriptedReplays(1, [(base, u, it)])
+    r1._replay(1)
+    r1.middle()
+    r1.last()
+    c, py = _rows_of(r1)
+    r1.finish(c, py)
+    assert np.array_equal(c.times_us, base) and c.extra["replays"] == 1
+
+
 def test_the_growth_targets_hold_the_rows_and_the_paired_growth():
     from se23gen.bench.table import targets
 
@@ -470,6 +539,11 @@ def test_options_are_validated():
         bench.BenchOptions(configs=("nope",))
     with pytest.raises(Se23genError, match="--paired-rounds"):
         bench.BenchOptions(paired_rounds=-1)
+    for bad in (0, 102, 2.5, True):
+        with pytest.raises(
+            Se23genError, match=r"--step-replays .* allowed an integer in \[1, 101\]"
+        ):
+            bench.BenchOptions(step_replays=bad)
     assert main(["bench", "--horizons", "10,x"]) == 2
 
 

@@ -12,7 +12,9 @@ initial error scaled until input bounds bind on each
 (:data:`ROW_NAMES`):
 
 * the whole step -- ``generated_c`` (a C harness, ``harness.c``),
-  ``generated_ctypes`` (:class:`se23gen.runtime.CMPC`);
+  ``generated_ctypes`` (:class:`se23gen.runtime.CMPC`), each step's time its
+  median over ``--step-replays`` replays spread over the section
+  (:class:`~.steps.StepReplays`);
 * the QP-level rows -- ``generated_qp_only`` (``se23_qp_solve`` alone),
   ``python_reference`` (:class:`se23gen.controllers.mpc.SE23MPC`),
   ``clarabel``, ``osqp``, ``daqp``, ``qpoases``, ``qrqp``, ``qrqp_codegen``

@@ -62,6 +62,9 @@ class BenchOptions:
     #: interleaved block pairs of the paired growth of ocp_riccati (se23gen.bench.paired;
     #: 0 = skip it)
     paired_rounds: int = 100
+    #: replays of the whole step's recording per section (se23gen.bench.steps.StepReplays:
+    #: a row's time of a step is its median over them)
+    step_replays: int = 3
     peer_install_timeout_s: float = 600.0
     peer_run_timeout_s: float = 900.0
     realtime_duration_s: float = 30.0
@@ -112,6 +115,11 @@ class BenchOptions:
             raise Se23genError(
                 f"--paired-rounds = {pr!r} is invalid: allowed 0 (skip) or an integer in "
                 f"[1, 100000]"
+            )
+        sr = self.step_replays
+        if isinstance(sr, bool) or not isinstance(sr, int) or not 1 <= sr <= 101:
+            raise Se23genError(
+                f"--step-replays = {sr!r} is invalid: allowed an integer in [1, 101]"
             )
         if not isinstance(self.workers, int) or self.workers < 1:
             raise Se23genError(f"workers = {self.workers!r} is invalid: allowed an integer >= 1")

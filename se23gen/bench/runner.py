@@ -44,7 +44,7 @@ from se23gen.bench.scoring import (
     skipped_row,
 )
 from se23gen.bench.solvers import QP_ROWS, STATE_ROWS_SKIP, SolverContext
-from se23gen.bench.steps import checked_harness, harness_row, run_harness, time_ctypes
+from se23gen.bench.steps import StepReplays, checked_harness, run_harness
 from se23gen.bench.table import growth, machine, print_table, settings, targets, write_json
 from se23gen.bench.timing import RowData, quiet_stdout, run_qp_solver, spread_order
 
@@ -70,22 +70,30 @@ PAIRED_ROW = "ocp_riccati"
 
 def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
     """([generated_c, generated_ctypes], the library's sizes, the QPs the step built, the
-    C harness).
+    C harness, its :class:`~se23gen.bench.steps.StepReplays`: the caller replays again
+    after the QP rows and after the peers, then merges).
 
     Both rows are compared by du_0, which needs the QPs' rate boxes; their extras
     check that the replays agree (the harness with ctypes, ctypes with the QP replay)."""
     exe, sizes = checked_harness(lib_dir, N, opts.work, tag)
-    log(f"{tag}: generated_c (C harness), generated_ctypes")
-    hr = run_harness(exe, rec, opts.work, tag)
-    c_row = harness_row(hr)
-    ctypes_row = time_ctypes(lib_dir, rec)
+    log(f"{tag}: generated_c (C harness), generated_ctypes (replay 1 of {opts.step_replays})")
+    replays = StepReplays(exe, lib_dir, rec, opts.work, tag, opts.step_replays)
+    hr, c_row, ctypes_row = replays.first()
     qps, u_step = extract_qps(lib_dir, rec)
     du0_step = du0_of_u(u_step, rec, qps)
     c_row.U = du0_of_u(hr["u"], rec, qps)
     c_row.extra["max_abs_u_vs_ctypes"] = float(np.max(np.abs(hr["u"] - ctypes_row.U)))
     ctypes_row.U = du0_of_u(ctypes_row.U, rec, qps)
     ctypes_row.extra["max_abs_u_vs_qp_replay"] = float(np.max(np.abs(du0_step - ctypes_row.U)))
-    return [c_row, ctypes_row], sizes, qps, exe
+    return [c_row, ctypes_row], sizes, qps, exe, replays
+
+
+def _replay_steps(replays, part: str, tag: str) -> None:
+    """The whole step's replays of one part of the section ("middle" or "last")."""
+    before = len(replays.c)
+    getattr(replays, part)()
+    if len(replays.c) > before:
+        log(f"{tag}: generated_c, generated_ctypes (replays {before + 1}..{len(replays.c)})")
 
 
 def _qp_rows(
@@ -227,13 +235,16 @@ def bench_one(
     steps = steps_at(opts.steps, N)
     log(f"{tag}: {origin}; recording {steps} closed-loop steps")
     rec = record_closed_loop(lib_dir, steps, opts.seed)
-    rows, sizes, qps, exe = _step_rows(lib_dir, N, rec, opts, tag)
+    rows, sizes, qps, exe, steps_replays = _step_rows(lib_dir, N, rec, opts, tag)
     auto = _auto_choice(config, cfg, exe, sizes, N, rec, opts, tag)
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag, replays=replays)
+    _replay_steps(steps_replays, "middle", tag)
     if envs:
         rows += peer_rows(cfg, config, rec, qps, opts, envs, tag, (aq, a_idx))
+    _replay_steps(steps_replays, "last", tag)
+    steps_replays.finish(rows[0], rows[1])
     by_name = {r.name: r for r in rows if isinstance(r, RowData)}
     Ustar, ref_info, Ua, a_ref = _references(qps, aq, a_scale, by_name, opts, tag)
     out = _scored_rows(rows, N, config, Ustar, qps, _active_bounds_of(Ua, aq, a_ref))
@@ -311,14 +322,17 @@ def bench_state_rows(
     )
     window = sr.binding_window(flown, steps)
     rec = sr.trimmed(flown, window)
-    rows, sizes, qps, _ = _step_rows(lib_dir, N, rec, opts, tag)
+    rows, sizes, qps, _, steps_replays = _step_rows(lib_dir, N, rec, opts, tag)
     none = active_bound_set(qps, 0)[0]
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     budget = min(opts.row_budget_s, sr.STATE_ROW_BUDGET_S)
     rows += _qp_rows(ctx, qps, none, budget, N, label, tag, state_rows=True, replays=replays)
+    _replay_steps(steps_replays, "middle", tag)
     if envs:
         popts = dataclasses.replace(opts, row_budget_s=budget)
         rows += peer_rows(cfg, label, rec, qps, popts, envs, tag)
+    _replay_steps(steps_replays, "last", tag)
+    steps_replays.finish(rows[0], rows[1])
     seed_row = next((r for r in rows if isinstance(r, RowData) and r.name == "ocp_riccati"), None)
     seeds = None
     if seed_row is not None:

@@ -15,7 +15,13 @@
   :data:`se23gen.bench.solvers.QP_ROWS`.
 
 The first two return u, so their rows are compared by du_0
-(:func:`se23gen.bench.recording.du0_of_u`).
+(:func:`se23gen.bench.recording.du0_of_u`).  Both replay the recording
+``--step-replays`` times, spread over their section of the run
+(:class:`StepReplays`: the first replay before the QP rows, the others after the
+QP rows and after the peers); a row's time of a step is that step's median over
+its replays, so a slow spell of the VM during one replay moves one sample of a
+step, not the row.  The replays are the same computation: their inputs and
+iterations must agree exactly (``replays_identical``).
 """
 
 from __future__ import annotations
@@ -196,3 +202,66 @@ class PythonReference:
         res = self.py.last_result
         U = res.U if res is not None and res.usable else np.full(self.n, np.nan)
         return U, int(self.info.status) == 0, self.info.iterations
+
+
+class StepReplays:
+    """The whole-step rows (``generated_c``, ``generated_ctypes``) of one section, from
+    ``replays`` replays of its recording spread over the section.
+
+    :meth:`first` replays once and returns the two rows; :meth:`middle` (after the QP
+    rows) replays ceil((R - 1) / 2) more, :meth:`last` (after the peers) the rest;
+    :meth:`finish` sets each row's times to the per-step median over every replay and
+    adds, in its extras, ``replays``, ``replay_medians_us`` (each replay's own median,
+    in order), ``p99_pooled_us`` (the 99th percentile of every replay's samples pooled:
+    the stalls the per-step median removes stay in it) and ``replays_identical`` (u and
+    iterations equal to the first replay's, bit for bit)."""
+
+    def __init__(
+        self, exe: Path, lib_dir: Path, rec: Recording, work: Path, tag: str, replays: int
+    ):
+        self.exe, self.lib_dir, self.rec, self.work, self.tag = exe, lib_dir, rec, work, tag
+        self.replays = int(replays)
+        #: per replay: (times_us, u, iterations) of the harness, then of ctypes
+        self.c: list[tuple] = []
+        self.py: list[tuple] = []
+
+    def _replay(self, n: int) -> None:
+        for _ in range(max(0, n)):
+            hr = run_harness(self.exe, self.rec, self.work, self.tag)
+            self.c.append((hr["ns"] * 1e-3, hr["u"], hr["iterations"]))
+            row = time_ctypes(self.lib_dir, self.rec)
+            self.py.append((row.times_us, row.U.copy(), row.iterations))
+            if len(self.c) == 1:
+                self._first = (hr, row)
+
+    def first(self) -> tuple[dict, RowData, RowData]:
+        """(the first harness replay, its generated_c row, the generated_ctypes row)."""
+        self._replay(1)
+        hr, row = self._first
+        return hr, harness_row(hr), row
+
+    def middle(self) -> None:
+        self._replay(-(-(self.replays - 1) // 2))
+
+    def last(self) -> None:
+        self._replay(self.replays - len(self.c))
+
+    def finish(self, c_row: RowData, ctypes_row: RowData) -> None:
+        """Merge every replay into the two rows (their U stays the first replay's)."""
+        for row, reps in ((c_row, self.c), (ctypes_row, self.py)):
+            samples = np.stack([t for t, _, _ in reps])
+            same = all(
+                np.array_equal(u, reps[0][1]) and np.array_equal(it, reps[0][2])
+                for _, u, it in reps
+            )
+            row.times_us = np.median(samples, axis=0)
+            row.extra.update(
+                replays=int(samples.shape[0]),
+                replay_medians_us=[float(np.median(t)) for t in samples],
+                p99_pooled_us=float(np.percentile(samples, 99)),
+                replays_identical=bool(same),
+            )
+            if samples.shape[0] > 1:
+                row.timing += (
+                    f"; each step's median over {samples.shape[0]} replays spread over the section"
+                )

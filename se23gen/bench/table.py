@@ -451,10 +451,25 @@ def _print_auto_choices(runs: list[dict], f) -> None:
             )
 
 
+def _print_step_replays(results: list[dict], f) -> None:
+    """The whole step's replays (se23gen.bench.steps.StepReplays): each one's median."""
+    for r in results:
+        if r.get("replays", 1) > 1:
+            meds = " / ".join(f"{m:.1f}" for m in r["replay_medians_us"])
+            same = "identical" if r.get("replays_identical") else "NOT identical"
+            print(
+                f"{r['name']} {r['config']} N={r['N']}: {r['replays']} replays, medians "
+                f"{meds} us (in order; a step's time is its median over them), p99 of every "
+                f"sample pooled {r['p99_pooled_us']:.1f} us; the replays' u {same}",
+                file=f,
+            )
+
+
 def print_table(doc: dict, file=None) -> None:
     """The readable table of a bench document."""
     f = file or sys.stdout
     _print_results(doc["results"], f)
+    _print_step_replays(doc["results"], f)
     _print_growth(doc.get("growth"), f)
     _print_paired_growth(doc.get("paired_growth"), f)
     _print_auto_choices(doc.get("runs") or [], f)

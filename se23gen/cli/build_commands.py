@@ -25,6 +25,7 @@ BENCH = ConfigDefaults(
         "active_qps": "active_qps",
         "state_steps": "state_steps",
         "paired_rounds": "paired_rounds",
+        "step_replays": "step_replays",
         "peer_install_timeout": "peer_install_timeout_s",
         "realtime_duration": "realtime_duration_s",
         "sim_duration": "sim_duration_s",
@@ -107,6 +108,13 @@ def _add_bench(sub) -> None:
         type=int,
         help="interleaved pairs of blocks timing ocp_riccati's growth between the two "
         "largest horizons (default %(default)s; 0 = skip)",
+    )
+    BENCH.add(
+        sp,
+        "--step-replays",
+        type=int,
+        help="replays of the whole step's recording per N, spread over its section; a "
+        "step's time is its median over them (default %(default)s)",
     )
     BENCH.add(
         sp,
