@@ -661,10 +661,12 @@ class CMPC(_CWorkspace):
 
     # -- introspection (tests, benchmarks) -------------------------------------------
 
-    def last_qp(self) -> dict | None:
-        """H, g, lb, ub, xi0 of the last solved step's QP (None before one)."""
-        H, pH = _buffer(self.nv, self.nv)
-        g, pg = _buffer(self.nv)
+    def last_qp(self, cost: bool = True) -> dict | None:
+        """H, g, lb, ub, xi0 of the last solved step's QP (None before one, and with
+        ``cost`` on a generic model -- a grid or the rate lag --, whose step never
+        condenses: ``cost=False`` gives its lb, ub, xi0 with H, g None)."""
+        H, pH = _buffer(self.nv, self.nv) if cost else (None, None)
+        g, pg = _buffer(self.nv) if cost else (None, None)
         lb, plb = _buffer(self.nv)
         ub, pub = _buffer(self.nv)
         x0, px0 = _buffer(self.nx)

@@ -34,7 +34,7 @@ def tiny(tmp_path_factory):
     argv = [
         "bench", "--json", str(out), "--steps", "200", "--horizons", "10", "--skip-peers",
         "--realtime-duration", "1", "--sim-duration", "0.5", "--work", str(d / "work"),
-        "--state-steps", "200",
+        "--state-steps", "200", "--lag-steps", "200",
     ]  # fmt: skip
     assert main(argv) == 0
     return json.loads(out.read_text()), d / "work"
@@ -49,7 +49,7 @@ def test_tiny_run_has_the_json_schema_with_finite_numbers(tiny):
     doc, _ = tiny
     assert set(doc) >= {"results", "realtime_factor"}
     assert _finite(doc["realtime_factor"]) and doc["realtime_factor"] > 0
-    assert {r["config"] for r in doc["results"]} == {"mpc", "mpc+tube"}
+    assert {r["config"] for r in doc["results"]} == {"mpc", "mpc+tube", "mpc+lag"}
     rows = [r for r in doc["results"] if r["config"] == "mpc"]
     names = [r["name"] for r in rows]
     assert set(names) <= set(bench.ROW_NAMES)
@@ -143,6 +143,30 @@ def test_the_state_row_problem_has_its_rows_right_and_says_what_it_skipped(tiny)
     assert rows["acados"]["skipped"] == "--skip-peers"
     t = {x["target"] for x in doc["targets"]}
     assert "ocp_riccati mpc+tube N=10 max_err <= 1e-6" in t
+
+
+@pytest.mark.slow
+def test_the_rate_lag_problem_is_the_15_state_model_and_its_rows_are_right(tiny):
+    """The rate-lag problem: the generated step of the 15-state model (its QPs condensed
+    in Python from the same stage function, since its step never condenses: the step's
+    answers agree with their reference, so they are its QPs), and the standalone Riccati
+    solver on its generic structure, right on the run and with active bounds."""
+    doc, _ = tiny
+    run_ = next(r for r in doc["runs"] if r["config"] == "mpc+lag")
+    assert run_["rate_lag"]["nx"] == 15 and run_["auto_choice"] is None
+    assert run_["library"].endswith("gen/mpc-lag")
+    rows = {r["name"]: r for r in doc["results"] if r["config"] == "mpc+lag"}
+    for name in ("generated_c", "generated_ctypes", "ocp_riccati", "generated_qp_only", "daqp"):
+        r = rows[name]
+        assert r["steps"] == 200 and not r["wrong"] and r["max_err"] <= bench.ERR_TOL, r
+    assert rows["generated_c"]["replays_identical"] is True
+    o = rows["ocp_riccati"]
+    a = o["active_bounds"]
+    assert not a["wrong"] and a["max_err"] <= bench.ERR_TOL and a["qps"] > 0, a
+    mpc = next(r for r in doc["results"] if r["config"] == "mpc" and r["name"] == "ocp_riccati")
+    # the rate lag's structure: more work a stage than the 12-state Euler one
+    assert o["flops_per_stage"]["factor"] > mpc["flops_per_stage"]["factor"]
+    assert "rate-lag model" in o["note"]
 
 
 @pytest.mark.slow
@@ -484,20 +508,21 @@ def test_the_growth_targets_hold_the_rows_and_the_paired_growth():
 @pytest.mark.slow
 def test_a_two_horizon_run_times_the_paired_growth_of_every_sequence(tmp_path):
     """Two small horizons: the paired growth of ocp_riccati on the run's QPs, the
-    active-bound sequence and the state-row problem's run, each with its target (the
-    numbers are the machine's; what is checked is that they are there and sound)."""
+    active-bound sequence, the state-row problem's run and the rate-lag problem's two,
+    each with its target (the numbers are the machine's; what is checked is that they
+    are there and sound)."""
     out = tmp_path / "bench.json"
     argv = [
         "bench", "--json", str(out), "--steps", "200", "--horizons", "4,8", "--skip-peers",
         "--realtime-duration", "0", "--sim-duration", "0", "--work", str(tmp_path / "work"),
-        "--state-steps", "200", "--active-qps", "100", "--paired-rounds", "6",
+        "--state-steps", "200", "--active-qps", "100", "--paired-rounds", "6", "--lag-steps", "200",
         "--row-budget", "1", "--reference-budget", "5",
     ]  # fmt: skip
     assert main(argv) == 0
     doc = json.loads(out.read_text())
     pairs = doc["paired_growth"]
     assert {k: sorted(v) for k, v in pairs.items()} == {
-        "mpc": ["active", "run"], "mpc+tube": ["run"],
+        "mpc": ["active", "run"], "mpc+tube": ["run"], "mpc+lag": ["active", "run"],
     }  # fmt: skip
     for config, by_sequence in pairs.items():
         for sequence, p in by_sequence.items():
@@ -539,6 +564,8 @@ def test_options_are_validated():
         bench.BenchOptions(configs=("nope",))
     with pytest.raises(Se23genError, match="--paired-rounds"):
         bench.BenchOptions(paired_rounds=-1)
+    with pytest.raises(Se23genError, match="--lag-steps"):
+        bench.BenchOptions(lag_steps=5)
     for bad in (0, 102, 2.5, True):
         with pytest.raises(
             Se23genError, match=r"--step-replays .* allowed an integer in \[1, 101\]"

@@ -47,6 +47,14 @@ the rows; their ``active_bounds`` are their times and scores on the steps with a
 active state row.  The other condensed box-QP rows and TinyMPC are skipped there,
 saying why (``QPRow.make_rows``: the factory of a row on that problem).
 
+**The rate-lag problem** (:mod:`~.rate_lag`, ``--lag-steps``, 0 = skip): at every
+N, the same configuration with the body-rate loop in its model (``[mpc] rate_lag``:
+15 states, its Riccati solver rendered on the structure read off the symbolic
+model), flown and replayed as the configuration's own run is; its rows have
+``config`` = ``mpc+lag``.  Its step never condenses, so its condensed QPs are
+condensed here from the same stage function (:func:`~.recording.condensed_cost`),
+and the peers take its A_k, B_k dense.
+
 Where things live (one job a module):
 
 ==============================  ===========================================================
@@ -69,6 +77,7 @@ module                          holds
                                 registry ``PEER_ROWS``, and the scripts they run
 :mod:`~.state_rows`             the problem with state rows: the tube, its recording
                                 window, the condensed rows, the tight reference with rows
+:mod:`~.rate_lag`               the rate-lag problem's configuration and label
 :mod:`~.paired`                 the paired growth of ``ocp_riccati``: two horizons timed
                                 in alternating blocks (:func:`~.paired.paired_growth`)
 :mod:`~.realtime`               the real-time factor and the ``se23gen sim`` subprocess
@@ -76,7 +85,8 @@ module                          holds
                                 table, the JSON file
 :mod:`~.runner`                 :func:`bench_one` (one (config, N)),
                                 :func:`~.runner.bench_state_rows` (its state-row
-                                problem), :func:`run`, :func:`main`
+                                problem), :func:`~.runner.bench_rate_lag` (its
+                                rate-lag problem), :func:`run`, :func:`main`
 ==============================  ===========================================================
 
 Each module's docstring says what it measures and how (budgets and orders in

@@ -59,6 +59,8 @@ class BenchOptions:
     active_qps: int = 2000
     #: closed-loop steps of the state-row problem (se23gen.bench.state_rows; 0 = skip it)
     state_steps: int = 1000
+    #: closed-loop steps of the rate-lag problem (se23gen.bench.rate_lag; 0 = skip it)
+    lag_steps: int = 2000
     #: interleaved block pairs of the paired growth of ocp_riccati (se23gen.bench.paired;
     #: 0 = skip it)
     paired_rounds: int = 100
@@ -109,6 +111,11 @@ class BenchOptions:
         if isinstance(ss, bool) or not isinstance(ss, int) or (ss != 0 and ss < 10):
             raise Se23genError(
                 f"--state-steps = {ss!r} is invalid: allowed 0 (skip) or an integer >= 10"
+            )
+        ls = self.lag_steps
+        if isinstance(ls, bool) or not isinstance(ls, int) or (ls != 0 and ls < 10):
+            raise Se23genError(
+                f"--lag-steps = {ls!r} is invalid: allowed 0 (skip) or an integer >= 10"
             )
         pr = self.paired_rounds
         if isinstance(pr, bool) or not isinstance(pr, int) or not 0 <= pr <= 100000:

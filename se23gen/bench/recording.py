@@ -118,8 +118,14 @@ class QPSet:
         return int(self.g.shape[1])
 
 
-def extract_qps(lib_dir: Path, rec: Recording) -> tuple[QPSet, np.ndarray]:
-    """(QPs, u) of a ctypes replay of ``rec``: se23_mpc_get_qp after every step."""
+def extract_qps(lib_dir: Path, rec: Recording, cfg=None) -> tuple[QPSet, np.ndarray]:
+    """(QPs, u) of a ctypes replay of ``rec``: se23_mpc_get_qp after every step.
+
+    A generic model's step (a grid or the rate lag) solves its QP stage-wise and never
+    condenses it: its lb, ub, xi0 are the C's and its H, g the condensing of the same
+    stage models (``cfg``, the library's config, is then needed:
+    :func:`condensed_cost`).  Every row's score against the reference of these QPs then
+    also checks that they are the step's QPs."""
     from se23gen.runtime import CMPC
 
     c = CMPC(directory=lib_dir)
@@ -135,10 +141,19 @@ def extract_qps(lib_dir: Path, rec: Recording) -> tuple[QPSet, np.ndarray]:
     ub = np.empty((K, n))
     xi0 = np.empty((K, nx))
     u = np.empty((K, 4))
+    stages = None
     c.reset()
     for i in range(K):
         u[i], info = c.step(rec.t[i], rec.state[i], rec.window[i])
         q = c.last_qp()
+        if q is None and int(info.status) in (0, 1) and cfg is not None:
+            q = c.last_qp(cost=False)  # a generic model: H, g condensed here
+            if q is not None:
+                if stages is None:
+                    from se23gen.bench.peers.stage_data import stage_params
+
+                    stages = stage_params(cfg, rec)[0]
+                q["H"], q["g"] = condensed_cost(cfg, stages[i], q["xi0"])
         if q is None or int(info.status) not in (0, 1):
             raise Se23genError(
                 f"bench: the generated step returned status {int(info.status)} at recorded "
@@ -147,6 +162,25 @@ def extract_qps(lib_dir: Path, rec: Recording) -> tuple[QPSet, np.ndarray]:
         H[i], g[i], lb[i], ub[i], xi0[i] = q["H"], q["g"], q["lb"], q["ub"], q["xi0"]
     c.close()
     return QPSet(H=H, g=g, lb=lb, ub=ub, xi0=xi0, step=np.arange(K)), u
+
+
+def condensed_cost(cfg, p: np.ndarray, xi0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, g) of one step's condensed QP (eq:mpc-matrix-rep) from its dense stage
+    parameters ``p`` (N, nx nx + 4 nx; :func:`se23gen.bench.peers.stage_data.stage_params`)
+    and xi_0: stage costs Q, R weighted by the grid's cost scale, terminal P
+    (:func:`se23gen.controllers.mpc._condense`, the twin's condensing)."""
+    from se23gen.bench.peers.stage_data import assemble_model, terminal_cost
+    from se23gen.controllers.mpc import _condense
+
+    mc, nx = cfg.mpc, cfg.nx
+    AB = [assemble_model(p[k], "dense", {}, nx) for k in range(mc.horizon)]
+    As = np.array([a for a, _ in AB])
+    Bs = np.array([b for _, b in AB])
+    scale = None if mc.uniform else np.asarray(mc.cost_scale, float)
+    Q = np.diag(np.asarray(mc.Q, float))
+    R = np.diag(np.asarray(mc.R, float))
+    H, g, _, _ = _condense(As, Bs, Q, R, terminal_cost(cfg), np.asarray(xi0, float), scale)
+    return H, g
 
 
 def du0_of_u(u: np.ndarray, rec: Recording, qps: QPSet) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 
 from se23gen import __version__
 from se23gen.bench import paired
+from se23gen.bench import rate_lag as rl
 from se23gen.bench import state_rows as sr
 from se23gen.bench.library import generated_dir, library_dir, with_solver
 from se23gen.bench.options import BenchOptions, log, steps_at
@@ -68,7 +69,7 @@ SEED_ROWS = ("ocp_riccati", "generated_qp_only", "daqp")
 PAIRED_ROW = "ocp_riccati"
 
 
-def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
+def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str, cfg=None):
     """([generated_c, generated_ctypes], the library's sizes, the QPs the step built, the
     C harness, its :class:`~se23gen.bench.steps.StepReplays`: the caller replays again
     after the QP rows and after the peers, then merges).
@@ -79,7 +80,7 @@ def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str):
     log(f"{tag}: generated_c (C harness), generated_ctypes (replay 1 of {opts.step_replays})")
     replays = StepReplays(exe, lib_dir, rec, opts.work, tag, opts.step_replays)
     hr, c_row, ctypes_row = replays.first()
-    qps, u_step = extract_qps(lib_dir, rec)
+    qps, u_step = extract_qps(lib_dir, rec, cfg)
     du0_step = du0_of_u(u_step, rec, qps)
     c_row.U = du0_of_u(hr["u"], rec, qps)
     c_row.extra["max_abs_u_vs_ctypes"] = float(np.max(np.abs(hr["u"] - ctypes_row.U)))
@@ -226,30 +227,56 @@ def bench_one(
 ) -> tuple[list[dict], dict]:
     """Every row of one configuration at horizon N; (rows, info).  ``replays`` (a dict)
     receives this horizon's ``ocp_riccati`` replays by sequence (see :func:`_qp_rows`)."""
+    lib_dir, cfg, origin = library_dir(config, N, opts.work)
+    return _bench_problem(config, config, cfg, lib_dir, origin, N, opts.steps, opts, envs, replays)
+
+
+def bench_rate_lag(
+    config: str, N: int, opts: BenchOptions, envs: dict, replays: dict | None = None
+) -> tuple[list[dict], dict]:
+    """The rows of the rate-lag problem of one configuration at horizon N (rows, info):
+    ``config`` with the rate loop in its model (:mod:`~se23gen.bench.rate_lag`), flown
+    and replayed as :func:`bench_one` does, on ``--lag-steps`` steps; its rows'
+    ``config`` is ``CONFIG+lag``."""
+    _, base, _ = library_dir(config, N, opts.work)
+    cfg = rl.lag_config(base)
+    lib_dir, origin = generated_dir(cfg, opts.work)
+    label = rl.problem_label(config)
+    return _bench_problem(config, label, cfg, lib_dir, origin, N, opts.lag_steps, opts, envs,
+                          replays)  # fmt: skip
+
+
+def _bench_problem(
+    config: str, label: str, cfg, lib_dir, origin: str, N: int, steps: int,
+    opts: BenchOptions, envs: dict, replays: dict | None,
+) -> tuple[list[dict], dict]:  # fmt: skip
+    """The rows of ``cfg`` (generated in ``lib_dir``) at horizon N, labelled ``label``:
+    the closed loop on the `paper` circle, the whole step, the QP-level rows on its QPs
+    and the active-bound sequence, the peers, the tight reference; the auto choice when
+    ``label`` is the packaged ``config`` itself."""
     from se23gen import build
 
-    tag = f"{config}-n{N}"
+    tag = f"{label}-n{N}"
     t_start = time.perf_counter()
-    lib_dir, cfg, origin = library_dir(config, N, opts.work)
     build.ensure_built(lib_dir)
-    steps = steps_at(opts.steps, N)
+    steps = steps_at(steps, N)
     log(f"{tag}: {origin}; recording {steps} closed-loop steps")
     rec = record_closed_loop(lib_dir, steps, opts.seed)
-    rows, sizes, qps, exe, steps_replays = _step_rows(lib_dir, N, rec, opts, tag)
-    auto = _auto_choice(config, cfg, exe, sizes, N, rec, opts, tag)
+    rows, sizes, qps, exe, steps_replays = _step_rows(lib_dir, N, rec, opts, tag, cfg)
+    auto = _auto_choice(config, cfg, exe, sizes, N, rec, opts, tag) if label == config else None
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
-    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, config, tag, replays=replays)
+    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, label, tag, replays=replays)
     _replay_steps(steps_replays, "middle", tag)
     if envs:
-        rows += peer_rows(cfg, config, rec, qps, opts, envs, tag, (aq, a_idx))
+        rows += peer_rows(cfg, label, rec, qps, opts, envs, tag, (aq, a_idx))
     _replay_steps(steps_replays, "last", tag)
     steps_replays.finish(rows[0], rows[1])
     by_name = {r.name: r for r in rows if isinstance(r, RowData)}
     Ustar, ref_info, Ua, a_ref = _references(qps, aq, a_scale, by_name, opts, tag)
-    out = _scored_rows(rows, N, config, Ustar, qps, _active_bounds_of(Ua, aq, a_ref))
+    out = _scored_rows(rows, N, label, Ustar, qps, _active_bounds_of(Ua, aq, a_ref))
     info = {
-        "config": config,
+        "config": label,
         "N": N,
         "library": origin,
         "steps_recorded": len(rec),
@@ -258,6 +285,8 @@ def bench_one(
         "auto_choice": auto,
         "wall_s": time.perf_counter() - t_start,
     }
+    if label != config:
+        info["rate_lag"] = {"nx": cfg.nx, "rate_time_constant_s": cfg.params.rate_time_constant}
     return out, info
 
 
@@ -438,6 +467,8 @@ def run(opts: BenchOptions) -> dict:
         problem(bench_one, config, config, opts.horizons)
         tube_horizons = opts.horizons if opts.state_steps else ()
         problem(bench_state_rows, config, sr.problem_label(config), tube_horizons)
+        lag_horizons = opts.horizons if opts.lag_steps else ()
+        problem(bench_rate_lag, config, rl.problem_label(config), lag_horizons)
     doc: dict = {"results": results, "growth": growth(results), "paired_growth": pairs}
     _add_realtime(doc, opts)
     doc["runs"] = runs  # the targets read its auto choices

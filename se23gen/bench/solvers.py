@@ -447,10 +447,25 @@ class OcpRiccatiQP:
 
         cfg = ctx.cfg
         mc = cfg.mpc
-        if mc.discretization != "euler":
-            raise Se23genError("ocp_riccati: only the Euler structure is rendered here")
-        p, consts = ctx.stage_blocks()
-        st = ocp_codegen.euler_structure(cfg.nx, consts)
+        if mc.discretization != "euler" or not mc.uniform or mc.linearize != "reference":
+            raise Se23genError(
+                "ocp_riccati: the standalone row renders Euler stages on a uniform grid, "
+                "linearised at the reference"
+            )
+        # the rate lag's model is not the 9 / 12-state Euler pattern: its structure is
+        # the one the generated step's solver is rendered on (read off the symbolic
+        # model, se23gen.codegen.model_functions), its stages dense (A_k, B_k packed
+        # into their varying entries before each solve, untimed)
+        self.generic = bool(mc.rate_lag)
+        if self.generic:
+            from se23gen import codegen
+
+            st = codegen.model_functions(cfg)[1]["structure"]
+            p = ctx.stage_dense()
+        else:
+            p, consts = ctx.stage_blocks()
+            st = ocp_codegen.euler_structure(cfg.nx, consts)
+        self.st = st
         self.flops = ocp_codegen.flops_per_stage(st)
         self.N = N = mc.horizon
         nc = len(cfg.qp.state_bounds)
@@ -459,9 +474,10 @@ class OcpRiccatiQP:
         self.c = ocp_runtime.COCP(so, st, N, nc, nc, tv_cost=False, method=method)
         if nc:
             self.note += f"; {N * nc + nc} state rows (Schur method, as in the generated step)"
+        if self.generic:
+            self.note += f"; the generic structure of the {cfg.nx}-state rate-lag model"
         self.p = p
-        A = np.array([st.matrices(p[0, k], np.zeros(0))[0] for k in range(N)])
-        B = np.array([st.matrices(p[0, k], np.zeros(0))[1] for k in range(N)])
+        A, B = self._stages(0)
         first = ocp_qp.OCPQP(
             A=A,
             B=B,
@@ -474,7 +490,8 @@ class OcpRiccatiQP:
             **_state_rows(cfg.qp.state_bounds, N, cfg.nx),
         )
         self.c.load(first)  # Q, R, P, the rows, the zero terms once; per step: Av, x0, box
-        self.Av = self.c.qp_field("Av", N * st.nav)
+        self.Av = self.c.qp_field("Av", N * max(st.nav, 1))
+        self.Bv = self.c.qp_field("Bv", N * max(st.nbv, 1))
         self.x0 = self.c.qp_field("x0", cfg.nx)
         self.lbu = self.c.qp_field("lbu", N * 4)
         self.ubu = self.c.qp_field("ubu", N * 4)
@@ -492,9 +509,25 @@ class OcpRiccatiQP:
         self.status = -1
         self.extra = {"flops_per_stage": {k: self.flops[k] for k in ("factor", "pass")}}
 
+    def _stages(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(A (N, nx, nx), B (N, nx, 4)) of a recorded step's stages."""
+        from se23gen.bench.peers.stage_data import assemble_model
+
+        nx, p = self.st.nx, self.p[step]
+        if self.generic:
+            AB = [assemble_model(p[k], "dense", {}, nx) for k in range(self.N)]
+        else:
+            AB = [self.st.matrices(p[k], np.zeros(0)) for k in range(self.N)]
+        return np.array([a for a, _ in AB]), np.array([b for _, b in AB])
+
     def prepare(self, qps: QPSet, i: int):
         step = int(qps.step[i]) if qps.step is not None else i
-        self.Av[:] = self.p[step].reshape(-1)
+        if self.generic:
+            Av, Bv = self.st.pack(*self._stages(step))
+            self.Av[: Av.size] = Av.reshape(-1)
+            self.Bv[: Bv.size] = Bv.reshape(-1)
+        else:
+            self.Av[:] = self.p[step].reshape(-1)
         self.x0[:] = qps.xi0[i]
         self.lbu[:] = qps.lb[i]
         self.ubu[:] = qps.ub[i]
@@ -527,6 +560,20 @@ class SolverContext:
     rec: Recording  # the recorded inputs the QPs were built from
     work: Path  # the bench's cache and scratch directory
     cache: dict = field(default_factory=dict, compare=False)
+
+    def stage_dense(self) -> np.ndarray:
+        """p (K, N, nx nx + 4 nx): every recorded step's A_k, B_k row-major
+        (se23gen.bench.peers.stage_data.stage_params, "dense"; checked against the Python
+        model and computed once per context)."""
+        if "dense" not in self.cache:
+            from se23gen.bench.peers.stage_data import check_model_layout, stage_params
+
+            p, mode, consts = stage_params(self.cfg, self.rec)
+            worst = check_model_layout(self.cfg, self.rec, p, mode, consts)
+            if mode != "dense" or worst > 1e-12:
+                raise Se23genError(f"stage models: mode {mode}, layout check {worst:.2e}")
+            self.cache["dense"] = p
+        return self.cache["dense"]
 
     def stage_blocks(self) -> tuple[np.ndarray, dict]:
         """(p (K, N, 27), constants) of the Euler structure of every recorded step
@@ -567,14 +614,18 @@ STATE_ROWS_SKIP = "state-row problem: the adapter takes the condensed box QP onl
 
 def _generated(ctx: SolverContext, q: QPSet) -> GeneratedQP:
     """The generated condensed box-QP solver on the condensed QPs: the step's own library,
-    or, when the step uses the Riccati solver, the same config generated condensed."""
+    or, when the step uses the Riccati solver, the same config generated condensed (with
+    the rate lag, which the condensed step does not take, the config without it: its
+    box-QP solver takes any QP of 4N variables)."""
     lib_dir, sizes = ctx.lib_dir, ctx.sizes
     if sizes.get("qp_solver") == "riccati":
         from se23gen.bench.library import generated_dir, with_solver
+        from se23gen.bench.rate_lag import without_lag
         from se23gen.bench.steps import checked_harness
 
-        lib_dir, _ = generated_dir(with_solver(ctx.cfg, "condensed"), ctx.work)
-        _, sizes = checked_harness(lib_dir, sizes["N"], ctx.work, f"{ctx.cfg.name}-condensed")
+        cond = with_solver(without_lag(ctx.cfg), "condensed")
+        lib_dir, _ = generated_dir(cond, ctx.work)
+        _, sizes = checked_harness(lib_dir, sizes["N"], ctx.work, cond.name)
     return GeneratedQP(lib_dir, sizes["qp_workspace_bytes"], q.n, sizes["qp_max_iter"])
 
 

@@ -75,21 +75,10 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
             cm, am = c["median_us"], a["median_us"]
             what = f"generated_c N={N} >= 4x faster than acados (median)"
             add(what, am / cm, 4.0, am >= 4.0 * cm)
-        b = get("acados_best", N)
-        for name in ("generated_c", "ocp_riccati"):
-            c = get(name, N)
-            if c and b:
-                cm, bm = c["median_us"], b["median_us"]
-                what = f"{name} N={N} >= 3x faster than acados_best ({b['best_of']}, median)"
-                add(what, bm / cm, 3.0, bm >= 3.0 * cm)
-        qa = ((get("ocp_riccati", N) or {}).get("active_bounds") or {}).get("median_us")
-        ba = ((b or {}).get("active_bounds") or {}).get("median_us")
-        if qa and ba:
-            what = (
-                f"ocp_riccati N={N} with active bounds >= 3x faster than acados_best "
-                f"({b['active_bounds']['best_of']}, median)"
-            )
-            add(what, ba / qa, 3.0, ba >= 3.0 * qa)
+        _acados_best_targets(get, add, N, "mpc")
+    for config in sorted({r["config"] for r in results if str(r.get("config")).endswith("+lag")}):
+        for N in sorted({r["N"] for r in results if r.get("config") == config}):
+            _acados_best_targets(get, add, N, config)
     _state_row_targets(get, add, results)
     _growth_targets(results, doc, add)
     rt = doc.get("realtime") or {}
@@ -105,6 +94,28 @@ def targets(results: list[dict], doc: dict) -> list[dict]:
             what = f"{r['name']} {r['config']} N={r['N']} max_err <= 1e-6"
             add(what, r["max_err"], ERR_TOL, not r["wrong"])
     return out
+
+
+def _acados_best_targets(get, add, N: int, config: str) -> None:
+    """``generated_c`` and ``ocp_riccati`` >= 3x faster than ``acados_best`` at N on the
+    run's QPs, and ``ocp_riccati`` on the active-bound sequence (``config`` named in the
+    target unless it is the ``mpc`` run's)."""
+    at = f"N={N}" if config == "mpc" else f"{config} N={N}"
+    b = get("acados_best", N, config)
+    for name in ("generated_c", "ocp_riccati"):
+        c = get(name, N, config)
+        if c and b:
+            cm, bm = c["median_us"], b["median_us"]
+            what = f"{name} {at} >= 3x faster than acados_best ({b['best_of']}, median)"
+            add(what, bm / cm, 3.0, bm >= 3.0 * cm)
+    qa = ((get("ocp_riccati", N, config) or {}).get("active_bounds") or {}).get("median_us")
+    ba = ((b or {}).get("active_bounds") or {}).get("median_us")
+    if qa and ba:
+        what = (
+            f"ocp_riccati {at} with active bounds >= 3x faster than acados_best "
+            f"({b['active_bounds']['best_of']}, median)"
+        )
+        add(what, ba / qa, 3.0, ba >= 3.0 * qa)
 
 
 #: the Riccati solver's growth t(100) / t(50) may be at most this.
@@ -473,11 +484,17 @@ def print_table(doc: dict, file=None) -> None:
     _print_growth(doc.get("growth"), f)
     _print_paired_growth(doc.get("paired_growth"), f)
     _print_auto_choices(doc.get("runs") or [], f)
-    flops = next((r["flops_per_stage"] for r in doc["results"] if r.get("flops_per_stage")), None)
-    if flops:
+    by_flops: dict = {}  # (factor, pass) -> the configs whose structure costs that
+    for r in doc["results"]:
+        fl = r.get("flops_per_stage")
+        if fl:
+            names = by_flops.setdefault((fl["factor"], fl["pass"]), [])
+            if r["config"] not in names:
+                names.append(r["config"])
+    for (factor, pass_), names in by_flops.items():
         print(
-            f"ocp_riccati flops per stage (ocp_codegen.flops_per_stage, Euler structure): "
-            f"factorisation {flops['factor']}, pass {flops['pass']}",
+            f"ocp_riccati flops per stage (ocp_codegen.flops_per_stage) of {', '.join(names)}: "
+            f"factorisation {factor}, pass {pass_}",
             file=f,
         )
     _print_realtime_and_peers(doc, f)

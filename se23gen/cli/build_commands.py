@@ -24,6 +24,7 @@ BENCH = ConfigDefaults(
         "reference_budget": "reference_budget_s",
         "active_qps": "active_qps",
         "state_steps": "state_steps",
+        "lag_steps": "lag_steps",
         "paired_rounds": "paired_rounds",
         "step_replays": "step_replays",
         "peer_install_timeout": "peer_install_timeout_s",
@@ -101,6 +102,13 @@ def _add_bench(sub) -> None:
         type=int,
         help="closed-loop steps of the problem with active state rows (default %(default)s; "
         "0 = skip it)",
+    )
+    BENCH.add(
+        sp,
+        "--lag-steps",
+        type=int,
+        help="closed-loop steps of the problem with the rate loop in the model (default "
+        "%(default)s; 0 = skip it)",
     )
     BENCH.add(
         sp,

@@ -250,6 +250,7 @@ class TinympcPeer(Peer):
             c1=mc.c1,
             h=mc.step,
             method=mc.discretization,
+            rate_lag=mc.rate_lag,
         )
         return {"A": As[0], "B": Bs[0]}
 

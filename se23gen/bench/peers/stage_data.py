@@ -19,16 +19,38 @@ from se23gen.bench.recording import Recording
 
 
 def stage_params(cfg, rec: Recording) -> tuple[np.ndarray, str, dict]:
-    """(p (K, N, n_p), mode, constants) of the window stages 0..N-1 of every step."""
+    """(p (K, N, n_p), mode, constants) of the window stages 0..N-1 of every step.
+
+    ``euler`` for the proved Euler structure (the three varying blocks); ``dense`` for
+    ZOH and for the generic model (a grid or the rate lag: the stage function of
+    ``se23gen.codegen.model_functions`` gives the varying entries on each stage's step,
+    and its structure puts them in place).  A rollout-linearised model's stages depend
+    on the rollout, not on the window alone: refused."""
     import casadi as ca
 
     from se23gen import codegen
+    from se23gen.exceptions import Se23genError
 
     fns, derived = codegen.model_functions(cfg)
     f_stage = fns[1]
     N = cfg.mpc.horizon
     F = f_stage.map(N)
     K = len(rec)
+    if derived.get("rollout"):
+        raise Se23genError(
+            "stage_params: a rollout-linearised config's stages depend on the rollout"
+        )
+    if derived.get("generic"):
+        st = derived["structure"]
+        h = ca.DM(np.asarray(derived["steps"], float)).T  # (1, N): each stage's step
+        nx = cfg.nx
+        p = np.empty((K, N, nx * nx + 4 * nx))
+        for i in range(K):
+            Av, Bv = (np.asarray(o, float) for o in F(ca.DM(rec.window[i, :N].T), h))
+            for k in range(N):
+                A, B = st.matrices(Av[:, k], Bv[:, k])
+                p[i, k] = np.concatenate([A.reshape(-1), B.reshape(-1)])
+        return p, "dense", {}
     euler = cfg.mpc.discretization == "euler"
     n_p = 27 if euler else cfg.nx * cfg.nx + 4 * cfg.nx
     p = np.empty((K, N, n_p))
