@@ -104,8 +104,9 @@ def test_generated_rows_agree_with_the_tight_reference(tiny):
             assert r["wrong"] is False and r["wrong_steps"] == 0, r
     c = next(r for r in doc["results"] if r["name"] == "generated_c")
     assert c["max_abs_u_vs_ctypes"] == 0.0  # the harness replays the very same calls
-    for r in doc["results"]:  # the whole step's rows: 3 replays of the same computation
-        if r["name"] in ("generated_c", "generated_ctypes"):
+    # the whole step's rows and ocp_riccati, on every problem: 3 timings of one computation
+    for r in doc["results"]:
+        if r["name"] in ("generated_c", "generated_ctypes", "ocp_riccati"):
             assert r["replays"] == 3 and len(r["replay_medians_us"]) == 3, r
             assert r["replays_identical"] is True, r
             assert r["p99_pooled_us"] >= r["median_us"] > 0, r

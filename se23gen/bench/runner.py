@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from functools import partial
 
 import numpy as np
 
@@ -89,12 +90,17 @@ def _step_rows(lib_dir, N: int, rec: Recording, opts: BenchOptions, tag: str, cf
     return [c_row, ctypes_row], sizes, qps, exe, replays
 
 
-def _replay_steps(replays, part: str, tag: str) -> None:
-    """The whole step's replays of one part of the section ("middle" or "last")."""
+def _replay_steps(replays, part: str, tag: str, row_replays=()) -> None:
+    """The whole step's replays of one part of the section ("middle" or "last"), and as
+    many timings again of the QP-level rows of ``row_replays``."""
     before = len(replays.c)
     getattr(replays, part)()
     if len(replays.c) > before:
-        log(f"{tag}: generated_c, generated_ctypes (replays {before + 1}..{len(replays.c)})")
+        names = ", ".join(["generated_c", "generated_ctypes"] + [r.rd.name for r in row_replays])
+        log(f"{tag}: {names} (replays {before + 1}..{len(replays.c)})")
+        for r in row_replays:
+            for _ in range(len(replays.c) - before):
+                r.again()
 
 
 def _qp_rows(
@@ -107,13 +113,16 @@ def _qp_rows(
     tag: str,
     state_rows: bool = False,
     replays: dict | None = None,
+    row_replays: list | None = None,
 ) -> list[RowData | dict]:
     """Every row of QP_ROWS on the run's QPs and on the active-bound sequence, each
     timed with the same budget (warm rows in order, cold ones in spread order);
     ``state_rows``: the state-row problem's (``QPRow.make_rows``; rows without skipped);
     ``replays``: {sequence: Replay} receives fresh ``ocp_riccati`` solvers on light
     copies of the run's QPs ("run") and the active-bound sequence ("active") for the
-    paired growth (:mod:`~se23gen.bench.paired`)."""
+    paired growth (:mod:`~se23gen.bench.paired`); ``row_replays`` receives the
+    ``ocp_riccati`` row's :class:`_RowReplays` (it is timed again later in the section,
+    as the whole step is)."""
 
     def order(solver, K):
         return np.arange(K) if solver.warm else spread_order(K)
@@ -149,8 +158,56 @@ def _qp_rows(
                     if len(q):
                         light = paired.light_qps(q)
                         replays[sequence] = paired.Replay(N, make(ctx, light), light)
+        if row_replays is not None and row.name == PAIRED_ROW:
+            active = partial(row.make, ctx, aq) if rd.active_times_us is not None else None
+            row_replays.append(_RowReplays(rd, partial(make, ctx, qps), qps, active, aq))
         out.append(rd)
     return out
+
+
+class _RowReplays:
+    """A QP-level row timed again later in its section (the ``ocp_riccati`` row, whose
+    targets are the bench's): fresh solvers replay exactly the steps the first timing
+    did, on the run's QPs and on the active-bound sequence; :meth:`finish` sets each
+    step's time to its median over every timing, as
+    :class:`~se23gen.bench.steps.StepReplays` does for the whole step (the extras say
+    ``replays``, ``replay_medians_us``, ``p99_pooled_us``, ``replays_identical``)."""
+
+    def __init__(self, rd: RowData, make_run, qps: QPSet, make_active, aq: QPSet):
+        self.rd, self.make_run, self.qps, self.make_active, self.aq = (
+            rd, make_run, qps, make_active, aq,
+        )  # fmt: skip
+        self.run = [rd.times_us]
+        self.active = [rd.active_times_us] if make_active is not None else []
+        self.same = True
+
+    def again(self) -> None:
+        rd = self.rd
+        with quiet_stdout():
+            r = run_qp_solver(self.make_run(), self.qps, rd.idx, 0.0)
+            self.same &= bool(np.array_equal(r.U, rd.U))
+            self.run.append(r.times_us)
+            if self.make_active is not None:
+                a = run_qp_solver(self.make_active(), self.aq, _active_idx(rd, len(self.aq)), 0.0)
+                self.same &= bool(np.array_equal(a.U, rd.U_active))
+                self.active.append(a.times_us)
+
+    def finish(self) -> None:
+        rd = self.rd
+        samples = np.stack(self.run)
+        rd.times_us = np.median(samples, axis=0)
+        if self.active:
+            rd.active_times_us = np.median(np.stack(self.active), axis=0)
+        rd.extra.update(
+            replays=int(samples.shape[0]),
+            replay_medians_us=[float(np.median(t)) for t in samples],
+            p99_pooled_us=float(np.percentile(samples, 99)),
+            replays_identical=self.same,
+        )
+        if samples.shape[0] > 1:
+            rd.timing += (
+                f"; each step's median over {samples.shape[0]} timings spread over the section"
+            )
 
 
 def _active_idx(rd: RowData, m: int) -> np.ndarray:
@@ -266,12 +323,16 @@ def _bench_problem(
     auto = _auto_choice(config, cfg, exe, sizes, N, rec, opts, tag) if label == config else None
     aq, a_idx, a_scale = active_bound_set(qps, opts.active_qps)
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
-    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, label, tag, replays=replays)
-    _replay_steps(steps_replays, "middle", tag)
+    again: list = []
+    rows += _qp_rows(ctx, qps, aq, opts.row_budget_s, N, label, tag, replays=replays,
+                     row_replays=again)  # fmt: skip
+    _replay_steps(steps_replays, "middle", tag, again)
     if envs:
         rows += peer_rows(cfg, label, rec, qps, opts, envs, tag, (aq, a_idx))
-    _replay_steps(steps_replays, "last", tag)
+    _replay_steps(steps_replays, "last", tag, again)
     steps_replays.finish(rows[0], rows[1])
+    for r in again:
+        r.finish()
     by_name = {r.name: r for r in rows if isinstance(r, RowData)}
     Ustar, ref_info, Ua, a_ref = _references(qps, aq, a_scale, by_name, opts, tag)
     out = _scored_rows(rows, N, label, Ustar, qps, _active_bounds_of(Ua, aq, a_ref))
@@ -355,13 +416,17 @@ def bench_state_rows(
     none = active_bound_set(qps, 0)[0]
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     budget = min(opts.row_budget_s, sr.STATE_ROW_BUDGET_S)
-    rows += _qp_rows(ctx, qps, none, budget, N, label, tag, state_rows=True, replays=replays)
-    _replay_steps(steps_replays, "middle", tag)
+    again: list = []
+    rows += _qp_rows(ctx, qps, none, budget, N, label, tag, state_rows=True, replays=replays,
+                     row_replays=again)  # fmt: skip
+    _replay_steps(steps_replays, "middle", tag, again)
     if envs:
         popts = dataclasses.replace(opts, row_budget_s=budget)
         rows += peer_rows(cfg, label, rec, qps, popts, envs, tag)
-    _replay_steps(steps_replays, "last", tag)
+    _replay_steps(steps_replays, "last", tag, again)
     steps_replays.finish(rows[0], rows[1])
+    for r in again:
+        r.finish()
     seed_row = next((r for r in rows if isinstance(r, RowData) and r.name == "ocp_riccati"), None)
     seeds = None
     if seed_row is not None:
