@@ -173,6 +173,8 @@ def condensed_cost(cfg, p: np.ndarray, xi0: np.ndarray) -> tuple[np.ndarray, np.
     from se23gen.controllers.mpc import _condense
 
     mc, nx = cfg.mpc, cfg.nx
+    if mc.terminal == "dare":  # the stage-N DARE of every step: not what terminal_cost gives
+        raise Se23genError("bench: condensed_cost takes terminal 'dare-hover' or 'none' only")
     AB = [assemble_model(p[k], "dense", {}, nx) for k in range(mc.horizon)]
     As = np.array([a for a, _ in AB])
     Bs = np.array([b for _, b in AB])
