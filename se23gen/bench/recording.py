@@ -169,15 +169,14 @@ def condensed_cost(cfg, p: np.ndarray, xi0: np.ndarray) -> tuple[np.ndarray, np.
     parameters ``p`` (N, nx nx + 4 nx; :func:`se23gen.bench.peers.stage_data.stage_params`)
     and xi_0: stage costs Q, R weighted by the grid's cost scale, terminal P
     (:func:`se23gen.controllers.mpc._condense`, the twin's condensing)."""
-    from se23gen.bench.peers.stage_data import assemble_model, terminal_cost
+    from se23gen.bench.peers.stage_data import terminal_cost
+    from se23gen.bench.state_rows import stage_models
     from se23gen.controllers.mpc import _condense
 
     mc, nx = cfg.mpc, cfg.nx
     if mc.terminal == "dare":  # the stage-N DARE of every step: not what terminal_cost gives
         raise Se23genError("bench: condensed_cost takes terminal 'dare-hover' or 'none' only")
-    AB = [assemble_model(p[k], "dense", {}, nx) for k in range(mc.horizon)]
-    As = np.array([a for a, _ in AB])
-    Bs = np.array([b for _, b in AB])
+    As, Bs = stage_models(p, "dense", {}, nx)
     scale = None if mc.uniform else np.asarray(mc.cost_scale, float)
     Q = np.diag(np.asarray(mc.Q, float))
     R = np.diag(np.asarray(mc.R, float))

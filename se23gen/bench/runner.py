@@ -48,7 +48,13 @@ from se23gen.bench.scoring import (
 from se23gen.bench.solvers import QP_ROWS, STATE_ROWS_SKIP, SolverContext
 from se23gen.bench.steps import StepReplays, checked_harness, run_harness
 from se23gen.bench.table import growth, machine, print_table, settings, targets, write_json
-from se23gen.bench.timing import RowData, quiet_stdout, run_qp_solver, spread_order
+from se23gen.bench.timing import (
+    RowData,
+    merge_timings,
+    quiet_stdout,
+    run_qp_solver,
+    spread_order,
+)
 
 #: The computed row: the fastest right acados configuration at each (config, N).
 ACADOS_BEST = "acados_best"
@@ -194,20 +200,9 @@ class _RowReplays:
 
     def finish(self) -> None:
         rd = self.rd
-        samples = np.stack(self.run)
-        rd.times_us = np.median(samples, axis=0)
         if self.active:
             rd.active_times_us = np.median(np.stack(self.active), axis=0)
-        rd.extra.update(
-            replays=int(samples.shape[0]),
-            replay_medians_us=[float(np.median(t)) for t in samples],
-            p99_pooled_us=float(np.percentile(samples, 99)),
-            replays_identical=self.same,
-        )
-        if samples.shape[0] > 1:
-            rd.timing += (
-                f"; each step's median over {samples.shape[0]} timings spread over the section"
-            )
+        merge_timings(rd, np.stack(self.run), self.same)
 
 
 def _active_idx(rd: RowData, m: int) -> np.ndarray:

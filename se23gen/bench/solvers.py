@@ -511,13 +511,12 @@ class OcpRiccatiQP:
 
     def _stages(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(A (N, nx, nx), B (N, nx, 4)) of a recorded step's stages."""
-        from se23gen.bench.peers.stage_data import assemble_model
+        from se23gen.bench.state_rows import stage_models
 
-        nx, p = self.st.nx, self.p[step]
+        p = self.p[step]
         if self.generic:
-            AB = [assemble_model(p[k], "dense", {}, nx) for k in range(self.N)]
-        else:
-            AB = [self.st.matrices(p[k], np.zeros(0)) for k in range(self.N)]
+            return stage_models(p, "dense", {}, self.st.nx)
+        AB = [self.st.matrices(p[k], np.zeros(0)) for k in range(self.N)]
         return np.array([a for a, _ in AB]), np.array([b for _, b in AB])
 
     def prepare(self, qps: QPSet, i: int):

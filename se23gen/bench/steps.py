@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from se23gen.bench.recording import QPSet, Recording
-from se23gen.bench.timing import RowData, no_gc
+from se23gen.bench.timing import RowData, merge_timings, no_gc
 from se23gen.exceptions import Se23genError
 
 #: The C source of the harness (package data).
@@ -254,14 +254,4 @@ class StepReplays:
                 np.array_equal(u, reps[0][1]) and np.array_equal(it, reps[0][2])
                 for _, u, it in reps
             )
-            row.times_us = np.median(samples, axis=0)
-            row.extra.update(
-                replays=int(samples.shape[0]),
-                replay_medians_us=[float(np.median(t)) for t in samples],
-                p99_pooled_us=float(np.percentile(samples, 99)),
-                replays_identical=bool(same),
-            )
-            if samples.shape[0] > 1:
-                row.timing += (
-                    f"; each step's median over {samples.shape[0]} replays spread over the section"
-                )
+            merge_timings(row, samples, same)

@@ -129,3 +129,19 @@ def run_qp_solver(solver, qps: QPSet, order: np.ndarray, budget_s: float) -> Row
         note=getattr(solver, "note", ""),
         extra=dict(getattr(solver, "extra", {})),
     )
+
+
+def merge_timings(rd: RowData, samples: np.ndarray, identical: bool) -> None:
+    """Set ``rd``'s times to each step's median over ``samples`` (timings, steps) of the
+    same computation, with ``replays``, ``replay_medians_us`` (each timing's own median),
+    ``p99_pooled_us`` (every sample pooled: the stalls the median removes stay in it)
+    and ``replays_identical`` in its extras."""
+    rd.times_us = np.median(samples, axis=0)
+    rd.extra.update(
+        replays=int(samples.shape[0]),
+        replay_medians_us=[float(np.median(t)) for t in samples],
+        p99_pooled_us=float(np.percentile(samples, 99)),
+        replays_identical=bool(identical),
+    )
+    if samples.shape[0] > 1:
+        rd.timing += f"; each step's median over {samples.shape[0]} timings spread over the section"
