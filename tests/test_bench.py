@@ -492,7 +492,8 @@ def test_the_step_replays_are_spread_and_a_slow_replay_moves_one_sample_a_step()
     assert np.array_equal(c.times_us, base) and c.extra["replays"] == 1
 
 
-def test_the_growth_targets_hold_the_rows_and_the_paired_growth():
+def test_the_growth_target_is_the_paired_growth_and_the_rows_growth_is_only_printed():
+    """The rows' growth (timed minutes apart) is no target: only the paired one is."""
     from se23gen.bench.table import targets
 
     res = [_row("ocp_riccati", 50, 50.0), {**_row("ocp_riccati", 100, 120.0),
@@ -500,10 +501,127 @@ def test_the_growth_targets_hold_the_rows_and_the_paired_growth():
     doc = {"paired_growth": {"mpc": {"run": {"from_N": 50, "to_N": 100, "rounds": 100,
                                              "ratio_median": 2.1}}}}  # fmt: skip
     t = {x["target"]: x for x in targets(res, doc)}
-    rows = t["ocp_riccati mpc t(100) / t(50) <= 2.3 (the rows' medians)"]
-    assert rows["value"] == 2.4 and rows["met"] is False
+    assert not [w for w in t if "rows' medians" in w]
     pair = t["ocp_riccati mpc t(100) / t(50) <= 2.3 (paired, run QPs, median of 100 pairs)"]
     assert pair["value"] == 2.1 and pair["met"] is True
+    doc["paired_growth"]["mpc"]["run"]["ratio_median"] = 2.35
+    t = {x["target"]: x for x in targets(res, doc)}
+    assert t["ocp_riccati mpc t(100) / t(50) <= 2.3 (paired, run QPs, median of 100 pairs)"][
+        "met"] is False  # fmt: skip
+
+
+class _ClockedPeer:
+    """A peer whose solves cost ``ns`` on the injected clock, answered as PeerBlocks."""
+
+    def __init__(self, clock, ns, length=300):
+        self.clock, self.ns, self.length = clock, ns, length
+        self.next, self.failures, self.starts = 0, 0, []
+
+    def block(self, n):
+        self.starts.append(self.next)
+        out = np.empty(n)
+        for j in range(n):
+            a = self.clock()
+            self.clock.spend(self.ns)
+            out[j] = (self.clock() - a) * 1e-3
+        self.next = (self.next + n) % self.length
+        return out
+
+
+def test_the_paired_speedup_is_the_cost_ratio_under_drift_and_stalls():
+    """Ours at 10 us a solve, the peer at 45 us, in turn on a machine that turns 4x
+    slower every 1000 solves and stalls 3 ms every 37th: the paired ratio is 4.5
+    exactly; both walk their sequences in order."""
+    from se23gen.bench import paired
+    from se23gen.bench.recording import QPSet
+
+    z = np.zeros((300, 8))
+    clock = _LoadedClock()
+    ours = paired.Replay(10, _FixedCostSolver(clock, 10_000),
+                         QPSet(H=np.empty((300, 0, 0)), g=z, lb=z, ub=z, xi0=np.zeros((300, 12))),
+                         clock=clock)  # fmt: skip
+    peer = _ClockedPeer(clock, 45_000)
+    p = paired.paired_speedup(ours, peer, rounds=40, block=50)
+    assert p["ratio_median"] == pytest.approx(4.5, rel=1e-12)
+    assert p["ratio_p10"] <= 4.5 <= p["ratio_p90"]
+    # the absolute medians carry the drift (half the pairs ran 4x slower), the ratio not
+    assert 10.0 <= p["median_us_ours"] <= 40.0 and 45.0 <= p["median_us_peer"] <= 180.0
+    assert (p["pairs"], p["block"], p["failed_solves_ours"], p["failed_solves_peer"]) == (
+        40, 50, 0, 0)  # fmt: skip
+    assert peer.starts[:7] == [0, 50, 100, 150, 200, 250, 0]  # in order, wrapping
+    assert ours.solver.prepared[:301] == [*range(300), 0]
+
+
+def test_the_paired_step_speedup_replays_the_peer_from_its_start_each_pair():
+    """Our whole step at 12 us, the peer's solves at 40 us, the machine 4x slower on every
+    third call: the ratio is 40 / 12 exactly; the peer starts its sequence over each pair
+    and the order within a pair alternates."""
+    from se23gen.bench import paired
+
+    calls = []
+
+    class Clock:  # the peer's clock: 4x slower on every third call of either side
+        now = 0
+
+        def __call__(self):
+            return self.now
+
+        def spend(self, ns):
+            self.now += ns * (4 if len(calls) % 3 == 2 else 1)
+
+    clock = Clock()
+
+    def run_ours():
+        slow = 4.0 if len(calls) % 3 == 2 else 1.0
+        calls.append("ours")
+        return np.full(200, 12_000.0 * slow)
+
+    peer = _ClockedPeer(clock, 40_000, length=500)
+    inner = peer.block
+
+    def peer_block(n):
+        out = inner(n)
+        calls.append("peer")
+        return out
+
+    peer.block = peer_block
+    p = paired.paired_step_speedup(run_ours, peer, steps=200, pairs=6)
+    assert p["ratio_median"] == pytest.approx(40.0 / 12.0, rel=1e-12)
+    assert (p["pairs"], p["steps"]) == (6, 200)
+    assert peer.starts == [0] * 6  # a whole replay each time, never the wrapped rest
+    assert calls[:4] == ["ours", "peer", "peer", "ours"]
+
+
+def test_the_speedup_targets_take_the_paired_ratio_where_it_was_measured():
+    """Where acados_best was paired with a row the target is the paired ratio (its
+    text says so and gives the rows' ratio beside); elsewhere the rows' medians."""
+    from se23gen.bench.table import targets
+
+    b = {**_row("acados_best", 10, 31.0, active={"median_us": 90.0, "best_of": "acados"}),
+         "best_of": "acados_pcond"}  # fmt: skip
+    b["paired"] = {
+        "generated_c": {"peer": "acados_pcond", "pairs": 10, "ratio_median": 2.8},
+        "ocp_riccati": {"run": {"peer": "acados_pcond", "pairs": 100, "ratio_median": 3.6},
+                        "active": {"peer": "acados", "pairs": 100, "ratio_median": 3.2}},
+    }  # fmt: skip
+    res = [_row("generated_c", 10, 10.0), {**_row("ocp_riccati", 10, 12.0),
+           "active_bounds": {"median_us": 20.0}}, b]  # fmt: skip
+    t = {x["target"]: x for x in targets(res, {})}
+    c = t["generated_c N=10 >= 3x faster than acados_best (acados_pcond; paired, median of 10 "
+          "pairs; the rows' medians give 3.1x)"]  # fmt: skip
+    assert c["value"] == 2.8 and c["met"] is False  # the rows' 3.1x does not decide
+    r = t["ocp_riccati N=10 >= 3x faster than acados_best (acados_pcond; paired, median of 100 "
+          "pairs; the rows' medians give 2.6x)"]  # fmt: skip
+    assert r["value"] == 3.6 and r["met"] is True
+    a = t["ocp_riccati N=10 with active bounds >= 3x faster than acados_best (acados; paired, "
+          "median of 100 pairs; the rows' medians give 4.5x)"]  # fmt: skip
+    assert a["value"] == 3.2 and a["met"] is True
+    del b["paired"]  # not paired (no peers' venv, --paired-rounds 0): the rows' medians
+    t = {x["target"]: x for x in targets(res, {})}
+    c = t["generated_c N=10 >= 3x faster than acados_best (acados_pcond, median)"]
+    assert c["value"] == pytest.approx(3.1) and c["met"] is True
+    a = t["ocp_riccati N=10 with active bounds >= 3x faster than acados_best (acados, median)"]
+    assert a["value"] == pytest.approx(4.5)
 
 
 @pytest.mark.slow
@@ -708,3 +826,72 @@ def test_the_peer_scripts_keep_their_contract_with_the_bench(qps, tmp_path):
     As, Bs = SE23MPC(cfg.mpc, cfg.params, cfg.mpc.step).models(rec.window[0])
     assert np.max(np.abs(np.asarray(ocp["A0"]) - As[0])) <= 1e-12
     assert np.max(np.abs(np.asarray(ocp["B0"]) - Bs[0])) <= 1e-12
+
+
+def _stub_python(tmp_path):
+    """A python that puts the stand-in solvers on its path (run_peer drops PYTHONPATH)."""
+    python = tmp_path / "python"
+    python.write_text(f'#!/bin/sh\nPYTHONPATH={STUBS} exec {sys.executable} "$@"\n')
+    os.chmod(python, 0o755)
+    return str(python)
+
+
+def test_the_acados_peer_serves_blocks_of_the_bench_sequences(qps, tmp_path):
+    """acados_peer.py --serve on the stand-in solver, as the bench's pairing starts it:
+    one build (the kept qp_solver_cond_N where it condenses partially), ``ready``, then
+    blocks of either sequence timed by time_tot, wrapping; a request it cannot read is
+    an error it names, and the server goes on; close ends the process."""
+    from se23gen.bench.peers import PEER_ROWS, PeerBlocks, PeerProblem, peer_inputs, serve_peer
+    from se23gen.bench.recording import active_bound_set
+    from se23gen.exceptions import Se23genError
+
+    cfg, rec, q, _, _ = qps
+    aq, a_idx, _ = active_bound_set(q, 4)
+    problem = PeerProblem(cfg, rec, q, aq, a_idx)
+    pcond = next(p for p in PEER_ROWS if p.name == "acados_pcond")
+    inputs = peer_inputs(pcond, problem, 1.0)
+    with serve_peer(pcond, _stub_python(tmp_path), inputs, tmp_path, "t", 2) as server:
+        t, status = server.block("run", 0, 3)
+        assert t.tolist() == [10.0] * 3 and status.tolist() == [0] * 3  # time_tot 1e-5 s
+        run = PeerBlocks(server, "run", len(q))
+        assert run.block(len(q) + 2).shape == (len(q) + 2,) and run.next == 2  # wrapped
+        active = PeerBlocks(server, "active", len(aq))
+        assert active.block(3).shape == (3,) and active.failures == 0
+        with pytest.raises(Se23genError, match="unknown request 'block nope 0 1'"):
+            server.block("nope", 0, 1)
+        with pytest.raises(Se23genError, match="START >= 0 and COUNT >= 1"):
+            server.block("run", 0, 0)
+        assert server.block("run", 5, 1)[0].tolist() == [10.0]  # still serving
+        proc = server.proc
+    assert proc.poll() == 0  # asked to quit, it did
+    built = list((tmp_path / "peers" / "acados_pcond-t-serve" / "acados").glob("*.json"))
+    assert len(built) == 1  # one solver, not the sweep
+    doc = json.loads(built[0].read_text())
+    assert doc["qp_solver"] == "PARTIAL_CONDENSING_HPIPM" and doc["qp_solver_cond_N"] == 2
+
+
+def test_a_peer_server_that_hangs_or_dies_is_an_error_naming_it(tmp_path):
+    """A server that never says ready is killed at its time limit; one that exits early,
+    before ready or before an answer, is reported with its exit code; none is left."""
+    from se23gen.bench.peers import PeerServer
+    from se23gen.exceptions import Se23genError
+
+    log = tmp_path / "serve.log"
+    hang = [sys.executable, "-c", "import time; time.sleep(600)"]
+    with pytest.raises(Se23genError, match=r"no answer in 0.5 s"):
+        PeerServer(hang, log, tmp_path, ready_timeout_s=0.5)
+    die = [sys.executable, "-c", "import sys; sys.exit(3)"]
+    with pytest.raises(Se23genError, match=r"exited \(3\) early"):
+        PeerServer(die, log, tmp_path)
+    once = [sys.executable, "-c", "print('ready', flush=True)"]
+    server = PeerServer(once, log, tmp_path)
+    with pytest.raises(Se23genError, match=r"(exited \(0\) early|cannot send a request)"):
+        server.block("run", 0, 1)
+    server.close()
+    assert server.proc.poll() == 0
+    mute = [sys.executable, "-c", "import time; print('ready', flush=True); time.sleep(600)"]
+    server = PeerServer(mute, log, tmp_path, answer_timeout_s=0.5)
+    with pytest.raises(Se23genError, match=r"no answer in 0.5 s"):
+        server.block("run", 0, 1)
+    assert server.proc.poll() is not None  # killed, not left running
+    server.close()

@@ -33,7 +33,13 @@ Each row at the largest horizon carries its growth ratio t(N) / t(previous N)
 minutes apart, so for ``ocp_riccati`` the growth is also timed *paired*
 (:mod:`~.paired`, ``--paired-rounds``): the two horizons' solvers replay their
 sequences in alternating blocks, and the growth is the median ratio of paired
-blocks (the document's ``paired_growth``).
+blocks (the document's ``paired_growth``).  The same holds for the ``>= 3x``
+targets, a ratio of the generated rows to ``acados_best`` timed apart: once a
+(config, N) is scored, ``acados_best``'s configuration is rebuilt as a server
+(:mod:`~.peers.server`) and timed in turn with ``ocp_riccati`` (blocks of the same
+QPs, per sequence) and with the whole step (whole replays of the recording against
+the same QPs), and the targets read those paired ratios (the ``acados_best`` row's
+``paired``), the rows' ratio printed beside them.
 
 **The problem with active state rows** (:mod:`~.state_rows`, ``--state-steps``,
 0 = skip): at every N, the same configuration plus a soft position-error tube

@@ -61,8 +61,9 @@ class BenchOptions:
     state_steps: int = 1000
     #: closed-loop steps of the rate-lag problem (se23gen.bench.rate_lag; 0 = skip it)
     lag_steps: int = 2000
-    #: interleaved block pairs of the paired growth of ocp_riccati (se23gen.bench.paired;
-    #: 0 = skip it)
+    #: interleaved block pairs of the paired growth of ocp_riccati and of its paired
+    #: ratio against acados_best (se23gen.bench.paired; 0 = skip them and the whole
+    #: step's paired runs against acados_best)
     paired_rounds: int = 100
     #: replays of the whole step's recording per section (se23gen.bench.steps.StepReplays:
     #: a row's time of a step is its median over them)

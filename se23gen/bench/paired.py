@@ -92,32 +92,95 @@ class Replay:
         return out
 
 
-def paired_growth(a: Replay, b: Replay, rounds: int, block: int = BLOCK) -> dict:
-    """t(b.N) / t(a.N) over ``rounds`` interleaved pairs of ``block`` solves each:
-    the median over pairs of (median of b's block) / (median of a's block), its 10th
-    and 90th percentiles, both horizons' median block medians (us) and counts."""
-    ratios = np.empty(rounds)
+def _interleaved(a, b, rounds: int, block: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each side's block medians (us) over ``rounds`` pairs of ``block`` solves, the
+    order within a pair alternating (``a``, ``b``: anything with ``block(n)``)."""
     med_a = np.empty(rounds)
     med_b = np.empty(rounds)
     with no_gc():
         for r in range(rounds):
-            if r % 2 == 0:  # which horizon goes first alternates
+            if r % 2 == 0:  # which goes first alternates
                 ta, tb = a.block(block), b.block(block)
             else:
                 tb, ta = b.block(block), a.block(block)
             med_a[r], med_b[r] = np.median(ta), np.median(tb)
-            ratios[r] = med_b[r] / med_a[r]
+    return med_a, med_b
+
+
+def paired_growth(a: Replay, b: Replay, rounds: int, block: int = BLOCK) -> dict:
+    """t(b.N) / t(a.N) over ``rounds`` interleaved pairs of ``block`` solves each:
+    the median over pairs of (median of b's block) / (median of a's block), its 10th
+    and 90th percentiles, both horizons' median block medians (us) and counts."""
+    med_a, med_b = _interleaved(a, b, rounds, block)
     return {
         "from_N": a.N,
         "to_N": b.N,
         "rounds": int(rounds),
         "block": int(block),
-        **_ratio_summary(ratios),
+        **_ratio_summary(med_b / med_a),
         "median_us_from": float(np.median(med_a)),
         "median_us_to": float(np.median(med_b)),
         "qps_from": len(a.qps),
         "qps_to": len(b.qps),
         "failed_solves": int(a.failures + b.failures),
+    }
+
+
+def paired_speedup(ours: Replay, peer, rounds: int, block: int = BLOCK) -> dict:
+    """t(peer) / t(ours): a QP-level row against a peer (``peer.block(n)``, e.g.
+    :class:`~se23gen.bench.peers.server.PeerBlocks`) replaying the same QPs, over
+    ``rounds`` interleaved pairs of ``block`` solves; the median ratio of the pairs'
+    block medians, its 10th / 90th percentiles and both sides' median block medians."""
+    med_o, med_p = _interleaved(ours, peer, rounds, block)
+    return {
+        "pairs": int(rounds),
+        "block": int(block),
+        **_ratio_summary(med_p / med_o),
+        "median_us_ours": float(np.median(med_o)),
+        "median_us_peer": float(np.median(med_p)),
+        "failed_solves_ours": int(ours.failures),
+        "failed_solves_peer": int(peer.failures),
+    }
+
+
+class _CallBlocks:
+    """``block(n)``: one call of ``run()`` (its ns per step, in us); ``n`` is the run's."""
+
+    failures = 0
+
+    def __init__(self, run) -> None:
+        self.run = run
+
+    def block(self, _n: int) -> np.ndarray:
+        return np.asarray(self.run(), float) * 1e-3
+
+
+class _FromStart:
+    """``peer.block(n)`` from its sequence's start each time (a whole replay)."""
+
+    def __init__(self, peer) -> None:
+        self.peer = peer
+        self.failures = 0
+
+    def block(self, n: int) -> np.ndarray:
+        self.peer.next = 0
+        return self.peer.block(n)
+
+
+def paired_step_speedup(run_ours, peer, steps: int, pairs: int) -> dict:
+    """t(peer) / t(ours) of the whole step: ``run_ours()`` replays the recording once
+    through the generated step's C harness and returns its ns per step; ``peer``
+    solves the same ``steps`` QPs once per pair (``peer.block(steps)``, from its
+    sequence's start); ``pairs`` interleaved pairs, the ratio of each pair's medians,
+    their median and 10th / 90th percentiles, both sides' median per-run medians."""
+    med_o, med_p = _interleaved(_CallBlocks(run_ours), _FromStart(peer), pairs, steps)
+    return {
+        "pairs": int(pairs),
+        "steps": int(steps),
+        **_ratio_summary(med_p / med_o),
+        "median_us_ours": float(np.median(med_o)),
+        "median_us_peer": float(np.median(med_p)),
+        "failed_solves_peer": int(peer.failures),
     }
 
 

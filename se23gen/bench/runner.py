@@ -28,7 +28,18 @@ from se23gen.bench import rate_lag as rl
 from se23gen.bench import state_rows as sr
 from se23gen.bench.library import generated_dir, library_dir, with_solver
 from se23gen.bench.options import BenchOptions, log, steps_at
-from se23gen.bench.peers import ACADOS_ROWS, PEER_ROWS, PEERS, ensure_peer_env, peer_rows
+from se23gen.bench.peers import (
+    ACADOS_ROWS,
+    PEER_ROWS,
+    PEERS,
+    PeerBlocks,
+    PeerProblem,
+    PeerSkip,
+    ensure_peer_env,
+    peer_inputs,
+    peer_rows,
+    serve_peer,
+)
 from se23gen.bench.realtime import realtime_factor, sim_subprocess
 from se23gen.bench.recording import (
     QPSet,
@@ -55,6 +66,7 @@ from se23gen.bench.timing import (
     run_qp_solver,
     spread_order,
 )
+from se23gen.exceptions import Se23genError
 
 #: The computed row: the fastest right acados configuration at each (config, N).
 ACADOS_BEST = "acados_best"
@@ -331,6 +343,8 @@ def _bench_problem(
     by_name = {r.name: r for r in rows if isinstance(r, RowData)}
     Ustar, ref_info, Ua, a_ref = _references(qps, aq, a_scale, by_name, opts, tag)
     out = _scored_rows(rows, N, label, Ustar, qps, _active_bounds_of(Ua, aq, a_ref))
+    problem = PeerProblem(cfg, rec, qps, aq, a_idx)
+    _pair_with_best(out, problem, opts, envs, tag, _whole_step(exe, rec, opts, tag), replays)
     info = {
         "config": label,
         "N": N,
@@ -407,7 +421,7 @@ def bench_state_rows(
     )
     window = sr.binding_window(flown, steps)
     rec = sr.trimmed(flown, window)
-    rows, sizes, qps, _, steps_replays = _step_rows(lib_dir, N, rec, opts, tag)
+    rows, sizes, qps, exe, steps_replays = _step_rows(lib_dir, N, rec, opts, tag)
     none = active_bound_set(qps, 0)[0]
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes=sizes, rec=rec, work=opts.work)
     budget = min(opts.row_budget_s, sr.STATE_ROW_BUDGET_S)
@@ -434,6 +448,9 @@ def bench_state_rows(
         qps, rows_ocp, stage, seeds, opts.reference_budget_s, opts.workers
     )
     out = _scored_rows(rows, N, label, Ustar, qps, sr.active_rows_entry(Ustar, qps, act))
+    pairing = dataclasses.replace(opts, row_budget_s=budget)
+    _pair_with_best(out, PeerProblem(cfg, rec, qps), pairing, envs, tag,
+                    _whole_step(exe, rec, opts, tag), replays)  # fmt: skip
     info = {
         "config": label,
         "N": N,
@@ -449,6 +466,64 @@ def bench_state_rows(
         "wall_s": time.perf_counter() - t_start,
     }
     return out, info
+
+
+def _whole_step(exe, rec: Recording, opts: BenchOptions, tag: str):
+    """One replay of ``rec`` through the harness ``exe``: ns per step (paired runs)."""
+
+    def once() -> np.ndarray:
+        return run_harness(exe, rec, opts.work, tag)["ns"]
+
+    return once
+
+
+def _pair_with_best(
+    out: list[dict], problem: PeerProblem, opts: BenchOptions, envs: dict, tag: str,
+    whole_step, replays: dict | None,
+) -> None:  # fmt: skip
+    """``acados_best`` timed in turn with the generated code (:mod:`~se23gen.bench.peers.
+    server`): its configuration on the run's QPs (and the one fastest on the
+    active-bound sequence there) rebuilt in ``--serve`` mode, then
+    :func:`~se23gen.bench.paired.paired_speedup` of the ``ocp_riccati`` replays of
+    ``replays`` against it per sequence, and :func:`~se23gen.bench.paired.
+    paired_step_speedup` of the whole step (``whole_step()``) on the run; into the
+    ``acados_best`` row's ``paired`` ({row: entry} / {row: {sequence: entry}}, with
+    ``skipped`` reasons).  Nothing without peers or with ``--paired-rounds 0``."""
+    best = next((r for r in out if r["name"] == ACADOS_BEST and r.get("best_of")), None)
+    py = (envs.get("acados") or (None,))[0]
+    if best is None or py is None or not opts.paired_rounds:
+        return
+    by = {r["name"]: r for r in out}
+    ours = replays or {}
+    wanted = {"run": best["best_of"]}
+    a_best = (best.get("active_bounds") or {}).get("best_of")
+    if a_best and "active" in ours:
+        wanted["active"] = a_best
+    paired_: dict = {}
+    for name in dict.fromkeys(wanted.values()):
+        peer = next(p for p in PEER_ROWS if p.name == name)
+        cond_n = by[name].get("qp_solver_cond_N")
+        sequences = [sq for sq, n in wanted.items() if n == name]
+        log(f"{tag}: {name} served, paired with {PAIRED_ROW} ({', '.join(sequences)})"
+            + (" and generated_c" if "run" in sequences else ""))  # fmt: skip
+        try:
+            inputs = peer_inputs(peer, problem, opts.row_budget_s)
+            with serve_peer(peer, py, inputs, opts.work, tag, cond_n) as server:
+                for sequence in sequences:
+                    mine = ours.get(sequence)
+                    if mine is not None:
+                        blocks = PeerBlocks(server, sequence, len(mine.qps))
+                        e = paired.paired_speedup(mine, blocks, opts.paired_rounds)
+                        paired_.setdefault(PAIRED_ROW, {})[sequence] = {"peer": name, **e}
+                    if sequence == "run":
+                        K = len(problem.qps)
+                        whole = PeerBlocks(server, "run", K)
+                        e = paired.paired_step_speedup(whole_step, whole, K, paired.STEP_PAIRS)
+                        paired_["generated_c"] = {"peer": name, **e}
+        except (Se23genError, PeerSkip) as exc:
+            paired_.setdefault("skipped", {})[name] = str(exc)
+            log(f"{tag}: pairing with {name} skipped: {exc}")
+    best["paired"] = paired_
 
 
 def _paired_horizons(opts: BenchOptions) -> tuple:
@@ -515,12 +590,13 @@ def run(opts: BenchOptions) -> dict:
         :func:`bench_state_rows`), then the paired growth of its two largest."""
         replays: dict = {}
         for N in horizons:
-            keep = {} if N in paired_at else None
+            keep: dict = {}  # this horizon's ocp_riccati replays (paired with acados_best)
             rows, info = bench(config, N, opts, envs, keep)
             results.extend(rows)
             runs.append(info)
-            for sequence, r in (keep or {}).items():
-                replays.setdefault((label, sequence), {})[N] = r
+            for sequence, r in keep.items():
+                if N in paired_at:
+                    replays.setdefault((label, sequence), {})[N] = r
         _pair(replays, opts, pairs)
 
     for config in opts.configs:

@@ -115,7 +115,8 @@ def _add_bench(sub) -> None:
         "--paired-rounds",
         type=int,
         help="interleaved pairs of blocks timing ocp_riccati's growth between the two "
-        "largest horizons (default %(default)s; 0 = skip)",
+        "largest horizons and ocp_riccati against acados_best at every N (default "
+        "%(default)s; 0 = skip both, and the whole step's paired runs against acados_best)",
     )
     BENCH.add(
         sp,

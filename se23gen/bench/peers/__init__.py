@@ -23,7 +23,11 @@ not the project's pinned one).  The se23gen side:
 * :mod:`~se23gen.bench.peers.rows` -- ``PEER_ROWS`` (one :class:`Peer` per row:
   environment, script, inputs, outputs), :func:`run_peer` (an ``.npz`` of the
   recorded problem data in, an ``.npz`` of answers and timings out) and
-  :func:`peer_rows`.
+  :func:`peer_rows`; :func:`serve_peer` starts a peer in ``--serve`` mode;
+* :mod:`~se23gen.bench.peers.server` -- :class:`PeerServer` (that subprocess and its
+  line protocol) and :class:`PeerBlocks` (one of its QP sequences in blocks), with
+  which the bench times ``acados_best`` in turn with the generated code (the paired
+  ratios of :mod:`se23gen.bench.paired`).
 
 An environment that does not install within the time limit, or a peer that
 fails, gives a row with a ``skipped`` reason.  Adding a peer configuration
@@ -43,9 +47,12 @@ from se23gen.bench.peers.rows import (
     PeerSkip,
     TinympcPeer,
     cond_n_candidates,
+    peer_inputs,
     peer_rows,
     run_peer,
+    serve_peer,
 )
+from se23gen.bench.peers.server import PeerBlocks, PeerServer
 from se23gen.bench.peers.stage_data import (
     assemble_model,
     check_model_layout,
@@ -60,17 +67,21 @@ __all__ = [
     "PEER_ROWS",
     "AcadosPeer",
     "Peer",
+    "PeerBlocks",
     "PeerProblem",
+    "PeerServer",
     "PeerSkip",
     "TinympcPeer",
     "assemble_model",
     "check_model_layout",
     "cond_n_candidates",
     "ensure_peer_env",
+    "peer_inputs",
     "peer_rows",
     "python_for",
     "run_limited",
     "run_peer",
+    "serve_peer",
     "stage_params",
     "terminal_cost",
 ]

@@ -9,6 +9,7 @@ whose pinned CasADi it would clash with.
     python acados_peer.py --input IN.npz --output OUT.npz --workdir DIR
                           [--qp-solver FULL_CONDENSING_HPIPM | PARTIAL_CONDENSING_HPIPM
                                        | FULL_CONDENSING_QPOASES]
+                          [--serve --cond-n C]
 
 With a partial-condensing QP solver, ``cond_n`` in IN.npz lists the
 ``qp_solver_cond_N`` values to try: a solver is built for each value (its own
@@ -59,6 +60,15 @@ bench's row is then skipped with that reason).
 ``active_lb``, ``active_ub``, ``active_p`` in the input (a sequence of QPs with
 active input bounds), their answers and times follow as ``U_active`` and
 ``time_us_active`` (the same budget, from a reset iterate).
+
+``--serve`` (the bench's paired ratios, se23gen/bench/peers/server.py): build one
+solver (``--cond-n C``, the ``qp_solver_cond_N`` of a partial-condensing one), write
+``ready`` and answer requests on stdin, one per line, until ``quit`` or the end of
+the input: ``block SEQUENCE START COUNT`` solves COUNT QPs of the sequence (``run``:
+``xi0``, ``p``, ``lb``, ``ub``; ``active``: the ``active_*`` arrays) from START on,
+wrapping at its end, each timed as above, and answers one JSON line
+``{"time_us": [...], "status": [...]}`` (``{"error": ...}`` for a request it cannot
+read).  Nothing else reaches stdout: the build's output goes to stderr.
 """
 
 from __future__ import annotations
@@ -310,6 +320,42 @@ def _solve_active(np, solver, N: int, data) -> dict:
     return {"U_active": r["U"], "time_us_active": r["time_us"]}
 
 
+def _serve(np, solver, N: int, data, requests, answer) -> int:
+    """The ``--serve`` loop: each request line of ``requests`` answered on ``answer``."""
+    sequences = {"run": tuple(np.asarray(data[k], float) for k in ("xi0", "p", "lb", "ub"))}
+    if "active_xi0" in data.files:
+        keys = ("active_xi0", "active_p", "active_lb", "active_ub")
+        sequences["active"] = tuple(np.asarray(data[k], float) for k in keys)
+    answer.write("ready\n")
+    answer.flush()
+    for line in requests:
+        words = line.split()
+        if not words or words[0] == "quit":
+            break
+        try:
+            if words[0] != "block" or len(words) != 4 or words[1] not in sequences:
+                raise ValueError(f"unknown request {line.strip()!r}")
+            xi0, pp, lb, ub = sequences[words[1]]
+            start, count = int(words[2]), int(words[3])
+            if start < 0 or count < 1:
+                raise ValueError(f"START >= 0 and COUNT >= 1, got {start}, {count}")
+        except ValueError as exc:
+            answer.write(json.dumps({"error": str(exc)}) + "\n")
+            answer.flush()
+            continue
+        K = xi0.shape[0]
+        times, status = [], []
+        for j in range(count):
+            i = (start + j) % K
+            _set_problem(solver, N, xi0[i], pp[i], lb[i], ub[i])
+            st = solver.solve()  # timed by acados' own time_tot, as the row is
+            times.append(float(np.asarray(solver.get_stats("time_tot")).reshape(-1)[0]) * 1e6)
+            status.append(int(st))
+        answer.write(json.dumps({"time_us": times, "status": status}) + "\n")
+        answer.flush()
+    return 0
+
+
 def _meta(ca, solver, build_s: float, h: float) -> dict:
     so = solver.solver_options
     meta = {
@@ -342,7 +388,14 @@ def main(argv=None) -> int:
     ap.add_argument("--output", required=True)
     ap.add_argument("--workdir", required=True)
     ap.add_argument("--qp-solver", default="FULL_CONDENSING_HPIPM", choices=QP_SOLVERS)
+    ap.add_argument("--serve", action="store_true", help="answer timing requests on stdin")
+    ap.add_argument("--cond-n", type=int, default=None, help="qp_solver_cond_N (--serve)")
     args = ap.parse_args(argv)
+    answer = None
+    if args.serve:
+        # the protocol owns the real stdout; whatever the build prints goes to stderr
+        answer = os.fdopen(os.dup(1), "w")
+        os.dup2(2, 1)
     args.input, args.output, args.workdir = (
         os.path.abspath(p) for p in (args.input, args.output, args.workdir)
     )
@@ -369,6 +422,13 @@ def main(argv=None) -> int:
         solver = AcadosOcpSolver(ocp, json_file=os.path.join(args.workdir, name), verbose=False)
         return solver, time.perf_counter() - t0
 
+    if args.serve:
+        cond_n = N if args.cond_n is None else args.cond_n
+        if partial and not 1 <= cond_n <= N:
+            print(f"acados_peer: --cond-n {cond_n} is out of range: allowed [1, {N}]")
+            return 2
+        solver, _ = build(cond_n if partial else N)
+        return _serve(np, solver, N, data, sys.stdin, answer)
     run = tuple(np.asarray(data[k], float) for k in ("xi0", "p", "lb", "ub"))
     sweep = None
     if partial:

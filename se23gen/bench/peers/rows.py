@@ -26,6 +26,7 @@ import numpy as np
 
 from se23gen.bench.options import log
 from se23gen.bench.peers.environments import run_limited
+from se23gen.bench.peers.server import PeerServer
 from se23gen.bench.peers.stage_data import check_model_layout, stage_params, terminal_cost
 from se23gen.bench.recording import QPSet, Recording
 from se23gen.bench.scoring import skipped_row
@@ -283,8 +284,7 @@ def run_peer(
         out.unlink()
     log_path.write_text("")
     cmd = [python, PEERS_DIR / peer.script, "--input", inp, "--output", out, *peer.args(d)]
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    rc, tail = run_limited(cmd, timeout_s, log_path, cwd=d, env=env)
+    rc, tail = run_limited(cmd, timeout_s, log_path, cwd=d, env=_peer_env())
     if rc is None:
         return None, f"{name} peer exceeded the {timeout_s:g} s limit"
     if rc != 0 or not out.is_file():
@@ -320,7 +320,7 @@ def peer_rows(
             out.append(skipped_row(peer.name, N, config, info["reason"]))
             continue
         try:
-            inputs = {**problem.common_inputs(opts.row_budget_s), **peer.inputs(problem)}
+            inputs = peer_inputs(peer, problem, opts.row_budget_s)
         except PeerSkip as why:
             out.append(skipped_row(peer.name, N, config, str(why)))
             continue
@@ -331,3 +331,32 @@ def peer_rows(
         else:
             out.append(peer.row(res, info))
     return out
+
+
+def _peer_env() -> dict:
+    """The environment a peer script runs in: ours without PYTHONPATH / PYTHONHOME."""
+    return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+
+
+def peer_inputs(peer: Peer, problem: PeerProblem, budget_s: float) -> dict:
+    """Everything ``peer``'s script is given on ``problem`` (PeerSkip: it cannot run)."""
+    return {**problem.common_inputs(budget_s), **peer.inputs(problem)}
+
+
+def serve_peer(
+    peer: AcadosPeer, python: str, inputs: dict, work: Path, tag: str, cond_n: int | None
+) -> PeerServer:
+    """``peer``'s script in ``--serve`` mode on ``inputs`` (its ``qp_solver_cond_N``
+    ``cond_n`` where it condenses partially), built and ready to answer; its files in
+    ``WORK/peers/NAME-TAG-serve`` (Se23genError when it fails or times out)."""
+    d = Path(work) / "peers" / f"{peer.name}-{tag}-serve"
+    d.mkdir(parents=True, exist_ok=True)
+    inp = d / "in.npz"
+    np.savez(inp, **inputs)
+    cmd = [python, PEERS_DIR / peer.script, "--input", inp, "--output", d / "unused.npz",
+           *peer.args(d), "--serve"]  # fmt: skip
+    if cond_n is not None and peer.partial:
+        cmd += ["--cond-n", int(cond_n)]
+    log_path = d / "serve.log"
+    log_path.write_text("")
+    return PeerServer(cmd, log_path, d, _peer_env())
