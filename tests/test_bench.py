@@ -283,6 +283,58 @@ def test_a_peer_that_cannot_install_is_a_skipped_row(qps, tmp_path, monkeypatch)
     assert rows == [bench.skipped_row(n, 10, "mpc", info["reason"]) for n in names]
 
 
+def test_two_benches_take_turns_at_one_peer_environment(tmp_path, monkeypatch):
+    """ensure_peer_env holds the environment's lock while it checks or installs: a second
+    call (another bench on the same .bench/) waits for the first instead of deleting
+    the venv under it, and then goes on; another environment does not wait."""
+    import threading
+
+    from se23gen.bench.peers import environments
+
+    inside: dict = {"acados": 0, "tinympc": 0}
+    most = dict(inside)
+    entered = {k: threading.Event() for k in ("first", "second", "other")}
+    release = threading.Event()
+    guard = threading.Lock()
+
+    def fake(name, work, timeout_s):
+        with guard:
+            inside[name] += 1
+            most[name] = max(most[name], inside[name])
+        who = "other" if name == "tinympc" else ("second" if entered["first"].is_set() else "first")
+        entered[who].set()
+        if who == "first":
+            release.wait(30)
+        with guard:
+            inside[name] -= 1
+        return f"py-{name}", {"reused": who == "second"}
+
+    monkeypatch.setattr(environments, "_ensure_unlocked", fake)
+    results = {}
+
+    def call(key, name):
+        results[key] = environments.ensure_peer_env(name, tmp_path, 5.0)
+
+    t1 = threading.Thread(target=call, args=("first", "acados"))
+    t1.start()
+    assert entered["first"].wait(30)
+    t2 = threading.Thread(target=call, args=("second", "acados"))
+    t2.start()
+    t3 = threading.Thread(target=call, args=("other", "tinympc"))
+    t3.start()
+    assert entered["other"].wait(30)  # another environment's lock: no wait
+    t3.join(30)
+    # the second waits on the lock while the first holds it (a broken lock lets it in
+    # at once; a stall of the VM could only make this pass late, never fail)
+    assert not entered["second"].wait(0.3)
+    release.set()
+    t1.join(30)
+    t2.join(30)
+    assert entered["second"].is_set() and most == {"acados": 1, "tinympc": 1}
+    assert results["second"] == ("py-acados", {"reused": True})
+    assert (tmp_path / "venv-acados.lock").is_file()
+
+
 def test_the_active_bound_sequence_is_consecutive_and_binds_on_every_qp(qps):
     from se23gen.bench.recording import active_bound_set
 

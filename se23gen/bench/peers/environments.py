@@ -6,6 +6,9 @@ environment whose stamp (``.se23gen-bench.json``) and import check hold, and
 otherwise creates it afresh; an environment that cannot be had (no such
 interpreter, pip fails or exceeds the limit, the package does not import)
 gives None and a reason, which becomes the ``skipped`` field of its rows.
+Two benches on one ``.bench/`` take turns: each holds an exclusive lock on
+``venv-NAME.lock`` while it checks or installs that environment (the second then
+reuses what the first installed, instead of deleting it under the first).
 :func:`run_limited` runs a command in its own session and kills that process
 group at the time limit (pip, and the peer scripts).
 """
@@ -124,7 +127,31 @@ def _versions(py: Path, package: str) -> tuple[str, str]:
 
 
 def ensure_peer_env(name: str, work: Path, timeout_s: float) -> tuple[str | None, dict]:
-    """(python of the peer's venv, info) -- None and a reason when it cannot be had."""
+    """(python of the peer's venv, info) -- None and a reason when it cannot be had;
+    under the environment's lock (``WORK/venv-NAME.lock``)."""
+    Path(work).mkdir(parents=True, exist_ok=True)
+    with _env_lock(Path(work) / f"venv-{name}.lock"):
+        return _ensure_unlocked(name, work, timeout_s)
+
+
+@contextlib.contextmanager
+def _env_lock(path: Path):
+    """An exclusive advisory lock on ``path`` (fcntl.flock; held until the block ends,
+    released by the kernel if the process dies). Where fcntl is missing, no lock."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: one bench at a time is the user's to keep
+        yield
+        return
+    with open(path, "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _ensure_unlocked(name: str, work: Path, timeout_s: float) -> tuple[str | None, dict]:
     spec = PEERS[name]
     venv = Path(work) / f"venv-{name}"
     py = venv / "bin" / "python"
@@ -140,7 +167,6 @@ def ensure_peer_env(name: str, work: Path, timeout_s: float) -> tuple[str | None
         v = ".".join(map(str, spec["python"]))
         info["reason"] = f"no Python {v} interpreter found ({spec['why_python']})"
         return None, info
-    Path(work).mkdir(parents=True, exist_ok=True)
     if venv.exists():
         shutil.rmtree(venv)
     log.write_text("")
