@@ -126,6 +126,15 @@ def paired_growth(a: Replay, b: Replay, rounds: int, block: int = BLOCK) -> dict
     }
 
 
+def _speedup_summary(med_o: np.ndarray, med_p: np.ndarray) -> dict:
+    """t(peer) / t(ours) of the pairs' block medians, and both sides' medians (us)."""
+    return {
+        **_ratio_summary(med_p / med_o),
+        "median_us_ours": float(np.median(med_o)),
+        "median_us_peer": float(np.median(med_p)),
+    }
+
+
 def paired_speedup(ours: Replay, peer, rounds: int, block: int = BLOCK) -> dict:
     """t(peer) / t(ours): a QP-level row against a peer (``peer.block(n)``, e.g.
     :class:`~se23gen.bench.peers.server.PeerBlocks`) replaying the same QPs, over
@@ -135,9 +144,7 @@ def paired_speedup(ours: Replay, peer, rounds: int, block: int = BLOCK) -> dict:
     return {
         "pairs": int(rounds),
         "block": int(block),
-        **_ratio_summary(med_p / med_o),
-        "median_us_ours": float(np.median(med_o)),
-        "median_us_peer": float(np.median(med_p)),
+        **_speedup_summary(med_o, med_p),
         "failed_solves_ours": int(ours.failures),
         "failed_solves_peer": int(peer.failures),
     }
@@ -145,8 +152,6 @@ def paired_speedup(ours: Replay, peer, rounds: int, block: int = BLOCK) -> dict:
 
 class _CallBlocks:
     """``block(n)``: one call of ``run()`` (its ns per step, in us); ``n`` is the run's."""
-
-    failures = 0
 
     def __init__(self, run) -> None:
         self.run = run
@@ -160,7 +165,6 @@ class _FromStart:
 
     def __init__(self, peer) -> None:
         self.peer = peer
-        self.failures = 0
 
     def block(self, n: int) -> np.ndarray:
         self.peer.next = 0
@@ -177,9 +181,7 @@ def paired_step_speedup(run_ours, peer, steps: int, pairs: int) -> dict:
     return {
         "pairs": int(pairs),
         "steps": int(steps),
-        **_ratio_summary(med_p / med_o),
-        "median_us_ours": float(np.median(med_o)),
-        "median_us_peer": float(np.median(med_p)),
+        **_speedup_summary(med_o, med_p),
         "failed_solves_peer": int(peer.failures),
     }
 
