@@ -8,7 +8,7 @@ committed under ``generated/``, and :mod:`se23gen.runtime` calls
   against its sha256 (a mismatch means hand-edited or half-regenerated
   sources: :class:`GeneratedCodeError` telling the user to run ``make codegen``);
 * :func:`build` compiles the manifest's sources with the manifest's recipe
-  (``gcc -O2 -fPIC -shared -std=c99``, no ``-march=native`` or
+  (``gcc -O3 -fPIC -shared -std=c99``, no ``-march=native`` or
   ``-ffast-math``; ``CC`` overrides the compiler) into a temporary file and
   renames it into place (safe when several processes build at once), then
   writes ``build/build.json``: the sha256 of the manifest it was built from,
@@ -74,8 +74,16 @@ def sources(solver: str = "condensed") -> tuple[str, ...]:
     return tuple(qp if f == "se23_qp.c" else f for f in SOURCES)
 
 
-#: Flags of the host shared library (portable: no -march=native, no -ffast-math).
-CFLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
+#: The optimisation level of every build of generated C (the host library, the bench's
+#: harness and standalone OCP solver, the compiled peers): -O3, portable (no
+#: -march=native, no -ffast-math, so the results are the -O0 build's bit for bit).  Why
+#: not -O2: gcc 12's -O2 vectorises only loops whose trip count is a multiple of the
+#: vector width, so the Riccati kernels of an odd state count (15 with the rate lag) ran
+#: scalar: -O3 took its N = 10 solve from 10.9 to 9.0 us, the 12-state one's from 7.1 to
+#: 6.3 us (one process, round-robin; the README's benchmark section).
+OPT_LEVEL = "-O3"
+#: Flags of the host shared library.
+CFLAGS = (OPT_LEVEL, "-fPIC", "-shared", "-std=c99")
 LIBS = ("-lm",)
 
 

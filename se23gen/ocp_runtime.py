@@ -4,7 +4,7 @@ The C of :mod:`se23gen.ocp_codegen` (``{prefix}_ocp.{h,c}``) is rendered into a
 directory with a small translation unit beside it (``helper.c``) that exports
 sizeof and offsetof of every struct field the ctypes side touches, so nothing
 here mirrors the C structs by hand; :func:`compile_so` builds both into a
-shared library (gcc -O2 -std=c99 -Wall -Wextra -Werror -pedantic -fPIC
+shared library (gcc -O3 -std=c99 -Wall -Wextra -Werror -pedantic -fPIC
 -shared) and :class:`COCP` is one solver and one workspace loaded from it.
 
 Used by ``se23gen bench`` (the ``ocp_riccati`` row: :mod:`se23gen.bench.solvers`)
@@ -65,8 +65,11 @@ def render(out_dir: Path, st: ocg.Structure, N: int, nc: int = 0, ncN: int = 0, 
 
 
 def compiler_cmd(cc: str, real: str, src_dir: Path, extra=()) -> list[str]:
-    """The compile command's head: ``cc -O2`` the warning flags, the scalar type, -I."""
-    return [cc, "-O2", *WARN_FLAGS, f"-DSE23_REAL={real}", f"-I{src_dir}", *extra]
+    """The compile command's head: ``cc`` at se23gen.build.OPT_LEVEL, the warning flags,
+    the scalar type, -I."""
+    from se23gen.build import OPT_LEVEL
+
+    return [cc, OPT_LEVEL, *WARN_FLAGS, f"-DSE23_REAL={real}", f"-I{src_dir}", *extra]
 
 
 def compile_so(src_dir: Path, real="double", cc="gcc", prefix="se23", extra=()) -> Path:

@@ -9,6 +9,11 @@
 #             (no clock: solve times read 0; else se23_timer_posix.c, POSIX).
 cmake_minimum_required(VERSION 3.10)
 project(mpc_preview_se23 LANGUAGES C)
+# built alone, optimise as se23gen builds it (Release: -O3 with gcc and clang; portable)
+if(CMAKE_SOURCE_DIR STREQUAL CMAKE_CURRENT_SOURCE_DIR AND NOT CMAKE_BUILD_TYPE
+   AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Debug, Release, RelWithDebInfo or MinSizeRel" FORCE)
+endif()
 
 set(SE23_REAL "double" CACHE STRING "se23_real: double or float")
 option(SE23_STATIC_WORKSPACE "one static workspace per controller, no malloc" OFF)

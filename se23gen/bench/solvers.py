@@ -15,7 +15,7 @@ interface):
 * ``qpoases`` and ``qrqp`` through CasADi's ``conic`` interface (arguments
   converted to DM outside the timed call);
 * ``qrqp_codegen`` -- the same qrqp conic generated to C by CasADi, compiled
-  ``-O2`` and called through ctypes;
+  ``-O3`` (se23gen.build.OPT_LEVEL) and called through ctypes;
 * ``ocp_riccati`` -- the generated stage-wise OCP QP solver
   (:mod:`se23gen.ocp_codegen`, Riccati based, rendered for the configuration's
   proved Euler structure into ``.bench/gen/ocp-NAME/``, loaded by
@@ -322,7 +322,7 @@ class ConicQP:
 
 def _qrqp_library(fname: str, n: int, d: Path) -> Path:
     """lib{fname}.so in ``d``: CasADi's qrqp conic on the n-variable box QP, generated to C
-    and compiled ``gcc -O2`` (again only when the source, CasADi or the flags changed)."""
+    and compiled at the project's level, ``gcc`` se23gen.build.OPT_LEVEL (again only when the source, CasADi or the flags changed)."""
     import casadi as ca
 
     from se23gen import build
@@ -334,9 +334,9 @@ def _qrqp_library(fname: str, n: int, d: Path) -> Path:
     cg.generate(str(d) + os.sep)
     lib = d / f"lib{fname}.so"
     stamp = d / "build.json"
-    key = {"casadi": ca.__version__, "source_sha256": build.sha256_file(src), "cc": "gcc -O2"}
+    key = {"casadi": ca.__version__, "source_sha256": build.sha256_file(src), "cc": f"gcc {build.OPT_LEVEL}"}
     if not (lib.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):
-        cmd = ["gcc", "-O2", "-fPIC", "-shared", "-o", str(lib), str(src), "-lm"]
+        cmd = ["gcc", build.OPT_LEVEL, "-fPIC", "-shared", "-o", str(lib), str(src), "-lm"]
         p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode != 0:
             raise Se23genError(f"qrqp_codegen: {' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
@@ -345,7 +345,7 @@ def _qrqp_library(fname: str, n: int, d: Path) -> Path:
 
 
 class QrqpCodegenQP:
-    """CasADi's qrqp conic generated to C, compiled -O2, called through ctypes."""
+    """CasADi's qrqp conic generated to C, compiled as ours (-O3), called through ctypes."""
 
     name = "qrqp_codegen"
     warm = False
@@ -418,6 +418,7 @@ def _ocp_library(cfg, st, work: Path, nc: int = 0, method: str = "eliminate") ->
     ocp_runtime.render(probe, st, N, nc, nc, tv_cost=False, method=method)
     key = {n: build.sha256_file(probe / n) for n in sorted(os.listdir(probe))}
     key["cc"] = build.compiler()
+    key["opt"] = build.OPT_LEVEL
     stamp = d / "build.json"
     so = probe / f"libse23ocp_{build.compiler()}_double.so"
     if not (so.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):

@@ -53,7 +53,7 @@ def build_harness(lib_dir: Path, work: Path, tag: str) -> Path:
     pfx = build.prefix_of(build.read_manifest(lib_dir))
     cmd = [
         build.compiler(),
-        "-O2",
+        build.OPT_LEVEL,
         "-std=c99",
         "-Wall",
         "-Wextra",
