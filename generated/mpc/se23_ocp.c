@@ -82,14 +82,23 @@ static se23_real mpc_ocp_sqrt(se23_real v)
 
 static int mpc_ocp_finite(se23_real v) { return isfinite(v) ? 1 : 0; }
 
+/* 1 when a[0..n-1] are all finite: x * 0 is 0 for a finite x, NaN for an infinite or NaN
+ * one, and a NaN survives any sum.  Four sums, so that the additions do not each wait for
+ * the one before (the problem's check reads every value of it at every solve). */
 static int mpc_ocp_all_finite(const se23_real* a, int n)
 {
-    se23_real s = 0;
+    se23_real s0 = 0, s1 = 0, s2 = 0, s3 = 0;
     int i;
-    for (i = 0; i < n; ++i) {
-        s += a[i] * 0;
+    for (i = 0; i + 3 < n; i += 4) {
+        s0 += a[i] * 0;
+        s1 += a[i + 1] * 0;
+        s2 += a[i + 2] * 0;
+        s3 += a[i + 3] * 0;
     }
-    return s == 0;
+    for (; i < n; ++i) {
+        s0 += a[i] * 0;
+    }
+    return (s0 + s1) + (s2 + s3) == 0;
 }
 
 /* ------------------------------------------------------------------------------------ */
@@ -136,6 +145,102 @@ static void mpc_ocp_At_mat(const se23_real* restrict a, const se23_real* restric
     }
     for (c = 0; c < NX; ++c) {
         Y[11 * NX + c] = X[11 * NX + c];
+    }
+}
+
+/* The upper triangle (c >= r) of Y (NX, NX) = A' X: with X = (A'P)' = P A, Y = A'PA, which
+ * is symmetric, so the cost-to-go update computes half of it (mirrored by sym_lower). */
+static void mpc_ocp_At_mat_upper(const se23_real* restrict a, const se23_real* restrict X, se23_real* restrict Y)
+{
+    int c;
+    (void)a;
+    for (c = 0; c < NX; ++c) {
+        Y[0 * NX + c] = X[0 * NX + c] + a[0] * X[3 * NX + c] + a[3] * X[4 * NX + c] + a[6] * X[5 * NX + c];
+    }
+    for (c = 1; c < NX; ++c) {
+        Y[1 * NX + c] = X[1 * NX + c] + a[1] * X[3 * NX + c] + a[4] * X[4 * NX + c] + a[7] * X[5 * NX + c];
+    }
+    for (c = 2; c < NX; ++c) {
+        Y[2 * NX + c] = X[2 * NX + c] + a[2] * X[3 * NX + c] + a[5] * X[4 * NX + c] + a[8] * X[5 * NX + c];
+    }
+    for (c = 3; c < NX; ++c) {
+        Y[3 * NX + c] = a[9] * X[3 * NX + c] + a[12] * X[4 * NX + c] + a[15] * X[5 * NX + c] + ((se23_real)0.002) * X[6 * NX + c] + ((se23_real)0.002) * X[9 * NX + c];
+    }
+    for (c = 4; c < NX; ++c) {
+        Y[4 * NX + c] = a[10] * X[3 * NX + c] + a[13] * X[4 * NX + c] + a[16] * X[5 * NX + c] + ((se23_real)0.002) * X[7 * NX + c] + ((se23_real)0.002) * X[10 * NX + c];
+    }
+    for (c = 5; c < NX; ++c) {
+        Y[5 * NX + c] = a[11] * X[3 * NX + c] + a[14] * X[4 * NX + c] + a[17] * X[5 * NX + c] + ((se23_real)0.002) * X[8 * NX + c] + ((se23_real)0.002) * X[11 * NX + c];
+    }
+    for (c = 6; c < NX; ++c) {
+        Y[6 * NX + c] = a[18] * X[6 * NX + c] + a[21] * X[7 * NX + c] + a[24] * X[8 * NX + c] + ((se23_real)0.002) * X[9 * NX + c];
+    }
+    for (c = 7; c < NX; ++c) {
+        Y[7 * NX + c] = a[19] * X[6 * NX + c] + a[22] * X[7 * NX + c] + a[25] * X[8 * NX + c] + ((se23_real)0.002) * X[10 * NX + c];
+    }
+    for (c = 8; c < NX; ++c) {
+        Y[8 * NX + c] = a[20] * X[6 * NX + c] + a[23] * X[7 * NX + c] + a[26] * X[8 * NX + c] + ((se23_real)0.002) * X[11 * NX + c];
+    }
+    for (c = 9; c < NX; ++c) {
+        Y[9 * NX + c] = X[9 * NX + c];
+    }
+    for (c = 10; c < NX; ++c) {
+        Y[10 * NX + c] = X[10 * NX + c];
+    }
+    for (c = 11; c < NX; ++c) {
+        Y[11 * NX + c] = X[11 * NX + c];
+    }
+}
+
+/* The upper triangle (j >= i) of P (NX, NX) -= Kt' Kt for Kt (nf, NX): all NU rows at once
+ * when every input is free (unrolled over them), else one row at a time. */
+static void mpc_ocp_rank(se23_real* restrict P, const se23_real* restrict Kt, int nf)
+{
+    int i, j, l;
+    if (nf == NU) {
+        for (i = 0; i < NX; ++i) {
+            se23_real* restrict Pi = P + i * NX;
+            const se23_real k0 = Kt[0 * NX + i];
+            const se23_real k1 = Kt[1 * NX + i];
+            const se23_real k2 = Kt[2 * NX + i];
+            const se23_real k3 = Kt[3 * NX + i];
+            for (j = i; j < NX; ++j) {
+                Pi[j] -= k0 * Kt[0 * NX + j] + k1 * Kt[1 * NX + j] + k2 * Kt[2 * NX + j] + k3 * Kt[3 * NX + j];
+            }
+        }
+        return;
+    }
+    for (l = 0; l < nf; ++l) {
+        const se23_real* restrict kv = Kt + l * NX;
+        for (i = 0; i < NX; ++i) {
+            const se23_real ki = kv[i];
+            se23_real* restrict Pi = P + i * NX;
+            for (j = i; j < NX; ++j) {
+                Pi[j] -= ki * kv[j];
+            }
+        }
+    }
+}
+
+/* P (NX, NX) += the upper triangle of S (NX, NX), S symmetric (Q~, full). */
+static void mpc_ocp_add_upper(se23_real* restrict P, const se23_real* restrict S)
+{
+    int i, j;
+    for (i = 0; i < NX; ++i) {
+        for (j = i; j < NX; ++j) {
+            P[i * NX + j] += S[i * NX + j];
+        }
+    }
+}
+
+/* The lower triangle of P (NX, NX) from its upper one: P exactly symmetric. */
+static void mpc_ocp_sym_lower(se23_real* P)
+{
+    int i, j;
+    for (i = 1; i < NX; ++i) {
+        for (j = 0; j < i; ++j) {
+            P[i * NX + j] = P[j * NX + i];
+        }
     }
 }
 
@@ -384,37 +489,6 @@ static void mpc_ocp_penalty(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp, int k, 
     }
 }
 
-/* P (NX, NX) -= Kt' Kt for Kt (nf, NX): all NU rows at once when every input is free
- * (unrolled over them, the row loop vectorises), else one row at a time.  kli klj =
- * klj kli, so a symmetric P stays exactly symmetric. */
-static void mpc_ocp_rank(se23_real* restrict P, const se23_real* restrict Kt, int nf)
-{
-    int i, j, l;
-    if (nf == NU) {
-        for (i = 0; i < NX; ++i) {
-            se23_real* restrict Pi = P + i * NX;
-            const se23_real k0 = Kt[0 * NX + i];
-            const se23_real k1 = Kt[1 * NX + i];
-            const se23_real k2 = Kt[2 * NX + i];
-            const se23_real k3 = Kt[3 * NX + i];
-            for (j = 0; j < NX; ++j) {
-                Pi[j] -= k0 * Kt[0 * NX + j] + k1 * Kt[1 * NX + j] + k2 * Kt[2 * NX + j] + k3 * Kt[3 * NX + j];
-            }
-        }
-        return;
-    }
-    for (l = 0; l < nf; ++l) {
-        const se23_real* restrict kv = Kt + l * NX;
-        for (i = 0; i < NX; ++i) {
-            const se23_real ki = kv[i];
-            se23_real* restrict Pi = P + i * NX;
-            for (j = 0; j < NX; ++j) {
-                Pi[j] -= ki * kv[j];
-            }
-        }
-    }
-}
-
 /* Stages kdirty..0 (all and the terminal cost when kdirty = N).  0 on success, 1 when a
  * pivot fails. */
 static int mpc_ocp_factor(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp)
@@ -593,19 +667,17 @@ static int mpc_ocp_factor(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp)
             }
             Pb[i] = s;
         }
-        /* P_k = Q~ + A'PA - Kt'Kt (stage 0 needs none) */
+        /* P_k = Q~ + A'PA - Kt'Kt (stage 0 needs none), on its upper triangle (every term is
+         * symmetric), then mirrored: exactly symmetric */
         if (k >= 1) {
             se23_real* Pk = ws->P + (k - 1) * NX * NX;
-            /* A'PA = A' T' with T = A'P: transpose T, one more A' product (contiguous
-             * rows); only its lower triangle is used (mirrored below) */
+            /* A'PA = A' T' with T = A'P: transpose T, then A' on contiguous rows */
             for (i = 0; i < NX; ++i) {
                 for (j = 0; j < NX; ++j) {
                     ws->TB2[j * NX + i] = ws->T[i * NX + j];
                 }
             }
-            mpc_ocp_At_mat(a, ws->TB2, Pk);
-            /* + Q~ (full, from its lower triangle), - Kt'Kt on full rows (fixed trip
-             * counts: vectorisable); P_k is symmetric to round-off */
+            mpc_ocp_At_mat_upper(a, ws->TB2, Pk);
             if (TVC || !ws->qf_ok) {
                 for (i = 0; i < NX; ++i) {
                     for (j = 0; j <= i; ++j) {
@@ -615,21 +687,16 @@ static int mpc_ocp_factor(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp)
                 }
                 ws->qf_ok = 1;
             }
-            for (i = 0; i < NX * NX; ++i) {
-                Pk[i] += ws->Qf[i];
-            }
+            mpc_ocp_add_upper(Pk, ws->Qf);
             if (npen) {
                 for (i = 0; i < NX; ++i) {
-                    for (j = 0; j <= i; ++j) {
-                        const se23_real v = ws->Qt[i * NX + j];
-                        Pk[i * NX + j] += v;
-                        if (j < i) {
-                            Pk[j * NX + i] += v;
-                        }
+                    for (j = i; j < NX; ++j) {
+                        Pk[i * NX + j] += ws->Qt[j * NX + i]; /* Qt: its lower triangle */
                     }
                 }
             }
             mpc_ocp_rank(Pk, Kt, nf);
+            mpc_ocp_sym_lower(Pk);
         }
         ws->bn[k] = mpc_ocp_sqrt(mpc_ocp_B_sq(bv));
         /* the fixed inputs' constant terms */
