@@ -3,6 +3,7 @@
     .venv/bin/python tests/ocp_callgrind.py [--N 10 20 50 100] [--steps 60] [--json FILE]
                                             [--method eliminate|schur] [--runs NAME ...]
                                             [--no-condensed] [--profile]
+    .venv/bin/python tests/ocp_callgrind.py --bench-qps [--lag] [--N 10] [--steps 300] [--profile]
 
 Not a test (no ``test_`` prefix): the measurement behind the numbers quoted for
 se23gen.ocp_qp.  For each horizon N it
@@ -28,6 +29,12 @@ se23gen.ocp_qp.  For each horizon N it
 prints callgrind_annotate's exclusive counts per function over the warm steps
 (``--toggle-collect=ocp_rest``).
 
+``--bench-qps [--lag]`` counts instead the bench's own QPs: ``se23gen bench``'s recorded
+closed loop of ``mpc`` at each N (``--lag``: its rate-lag problem, 15 states,
+se23gen.bench.rate_lag), in the stage-wise form its ``ocp_riccati`` row solves
+(:class:`se23gen.bench.solvers.OcpRiccatiQP`), through that row's rendered sources
+(``.bench/gen/ocp-NAME/render``): the instruction count behind the row's time.
+
 Callgrind counts are deterministic; wall-clock on this shared VM is not.
 """
 
@@ -37,6 +44,7 @@ import argparse
 import json
 import re
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -46,6 +54,7 @@ import ocp_c_harness as ch  # (the script's directory is on sys.path)
 from se23gen import codegen, lie, reference
 from se23gen import ocp_codegen as ocg
 from se23gen import ocp_qp as oq
+from se23gen.build import OPT_LEVEL
 from se23gen.controllers.lqr import error_and_rotation
 from se23gen.controllers.mpc import SE23MPC, default_config, qp_bounds
 from se23gen.model import QuadrotorParams, control_model_function
@@ -199,6 +208,20 @@ def fly(N: int, scen: dict, steps: int, c: ch.COCP, nc: int):
     return out
 
 
+def build_driver(exe: Path, driver: Path, srcs, incs, defines) -> None:
+    """``exe`` from the solver sources ``srcs`` at the project's level (se23gen.build.OPT_LEVEL)
+    and the driver at -O2 (its noinline markers keep each counted function apart)."""
+    flags = ["-std=c99", "-DSE23_NO_TIMER", *defines, *[f"-I{d}" for d in incs]]
+    objs = []
+    for i, (src, level) in enumerate([(driver, "-O2")] + [(s, OPT_LEVEL) for s in srcs]):
+        obj = exe.parent / f"{exe.name}.{i}.o"
+        subprocess.run(["gcc", level, *flags, "-c", str(src), "-o", str(obj)], check=True,
+                       capture_output=True, text=True)  # fmt: skip
+        objs.append(str(obj))
+    subprocess.run(["gcc", *objs, "-o", str(exe), "-lm"], check=True, capture_output=True,
+                   text=True)  # fmt: skip
+
+
 def dump(path: Path, c: ch.COCP, probs) -> None:
     with open(path, "wb") as fh:
         fh.write(np.int32(len(probs)).tobytes())
@@ -211,7 +234,7 @@ def callgrind(exe: Path, data: Path, mode: str, funcs) -> dict:
     out = exe.parent / f"cg.{data.stem}.{mode}.out"
     subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", str(exe),
                     str(data), mode], check=True, capture_output=True)  # fmt: skip
-    ann = subprocess.run(["callgrind_annotate", "--inclusive=yes", str(out)], check=True,
+    ann = subprocess.run(["callgrind_annotate", "--inclusive=yes", "--threshold=100", str(out)], check=True,
                          capture_output=True, text=True).stdout  # fmt: skip
     res = {}
     for fn in funcs:
@@ -261,15 +284,13 @@ def measure(N: int, steps: int, work: Path, method: str = "eliminate", runs=None
         exe = src / f"driver_{name}"
         cond = condensed and not scen["rows"]
         (src / "driver.c").write_text(DRIVER)
-        cmd = ["gcc", "-O2", "-std=c99", "-DSE23_NO_TIMER", f"-DWITH_CONDENSED={int(cond)}",
-               f"-I{src}", str(src / "driver.c"), str(src / "se23_ocp.c")]  # fmt: skip
+        srcs = [src / "se23_ocp.c"]
+        incs = [src]
         if cond:
-            cmd += [f"-I{gen}"] + [str(gen / f) for f in ("se23_mpc.c", "se23_qp.c",
-                                                          "se23_model.c")]  # fmt: skip
-            cmd[cmd.index(f"-I{src}")] = f"-I{src}"
-        cmd += ["-o", str(exe), "-lm"]
+            incs.append(gen)
+            srcs += [gen / f for f in ("se23_mpc.c", "se23_qp.c", "se23_model.c")]
         # the OCP's se23_types.h and the MPC's are the same template: use the MPC's when both
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
+        build_driver(exe, src / "driver.c", srcs, incs, [f"-DWITH_CONDENSED={int(cond)}"])
         st_ = [s for _, s, _ in probs]
         its = [i for _, _, i in probs]
         run = {
@@ -294,6 +315,52 @@ def measure(N: int, steps: int, work: Path, method: str = "eliminate", runs=None
     return res
 
 
+def measure_bench(N: int, steps: int, work: Path, lag: bool, prof: bool = False) -> dict:
+    """Instructions a solve of the bench's ``ocp_riccati`` row on the bench's own QPs
+    (see the module's docstring, ``--bench-qps``)."""
+    from se23gen import build
+    from se23gen.bench import paired
+    from se23gen.bench import rate_lag as rl
+    from se23gen.bench.library import generated_dir, library_dir
+    from se23gen.bench.options import DEFAULT_WORK
+    from se23gen.bench.recording import extract_qps, record_closed_loop
+    from se23gen.bench.solvers import OcpRiccatiQP, SolverContext
+
+    bench_work = Path(DEFAULT_WORK)
+    lib_dir, cfg, _ = library_dir("mpc", N, bench_work)
+    if lag:
+        cfg = rl.lag_config(cfg)
+        lib_dir = generated_dir(cfg, bench_work)[0]
+    build.ensure_built(lib_dir)
+    rec = record_closed_loop(lib_dir, steps)
+    qps, _ = extract_qps(lib_dir, rec, cfg)
+    light = paired.light_qps(qps)
+    ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes={}, rec=rec, work=bench_work)
+    row = OcpRiccatiQP(ctx, light)
+    src = Path(row.c.lib._name).parent
+    name = f"bench-{cfg.name}"
+    data = work / f"{name}.bin"
+    with open(data, "wb") as fh:
+        fh.write(np.int32(len(light)).tobytes())
+        for i in range(len(light)):
+            row.prepare(light, i)
+            fh.write(bytes(row.c.qp_buf))
+    (work / "driver.c").write_text(DRIVER)
+    exe = work / f"driver_{name}"
+    build_driver(exe, work / "driver.c", [src / "se23_ocp.c"], [src], ["-DWITH_CONDENSED=0"])
+    ir = callgrind(exe, data, "ocp", ["ocp_first", "ocp_rest"])
+    run = {"config": cfg.name, "nx": cfg.nx, "N": N, "qps": len(light), "sources": str(src),
+           "flops": row.flops, "ocp_Ir_first": ir["ocp_first"],
+           "ocp_Ir_per_step": ir["ocp_rest"] / max(len(light) - 1, 1)}  # fmt: skip
+    if prof:
+        print(profile(exe, data), flush=True)
+    print(f"bench QPs of {cfg.name} (nx = {cfg.nx}) N={N}: {len(light)} solves, "
+          f"{run['ocp_Ir_per_step']:,.0f} instructions a warm solve (first, cold: "
+          f"{run['ocp_Ir_first']:,}); flops a stage: factorisation {row.flops['factor']}, "
+          f"pass {row.flops['pass']}", flush=True)  # fmt: skip
+    return run
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--N", type=int, nargs="+", default=[10, 20, 50, 100])
@@ -307,9 +374,19 @@ def main(argv=None) -> int:
     ap.add_argument("--no-condensed", action="store_true", help="skip the condensed path")
     ap.add_argument("--profile", action="store_true",
                     help="print callgrind_annotate's exclusive counts per function of each run")  # fmt: skip
+    ap.add_argument("--bench-qps", action="store_true",
+                    help="the bench's own QPs through its ocp_riccati row's sources")  # fmt: skip
+    ap.add_argument("--lag", action="store_true",
+                    help="with --bench-qps: the rate-lag problem (mpc+lag)")  # fmt: skip
     args = ap.parse_args(argv)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ocp-cg-"))
     work.mkdir(parents=True, exist_ok=True)
+    if args.bench_qps:
+        steps = args.steps if "--steps" in (argv or sys.argv) else (2000 if args.lag else 300)
+        out = [measure_bench(N, steps, work, args.lag, args.profile) for N in args.N]
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=1))
+        return 0
     results = [
         measure(N, args.steps, work, args.method, args.runs, not args.no_condensed, args.profile)
         for N in args.N

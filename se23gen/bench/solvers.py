@@ -322,7 +322,8 @@ class ConicQP:
 
 def _qrqp_library(fname: str, n: int, d: Path) -> Path:
     """lib{fname}.so in ``d``: CasADi's qrqp conic on the n-variable box QP, generated to C
-    and compiled at the project's level, ``gcc`` se23gen.build.OPT_LEVEL (again only when the source, CasADi or the flags changed)."""
+    and compiled at the project's level, ``gcc`` se23gen.build.OPT_LEVEL (again only when
+    the source, CasADi or the flags changed)."""
     import casadi as ca
 
     from se23gen import build
@@ -334,7 +335,11 @@ def _qrqp_library(fname: str, n: int, d: Path) -> Path:
     cg.generate(str(d) + os.sep)
     lib = d / f"lib{fname}.so"
     stamp = d / "build.json"
-    key = {"casadi": ca.__version__, "source_sha256": build.sha256_file(src), "cc": f"gcc {build.OPT_LEVEL}"}
+    key = {
+        "casadi": ca.__version__,
+        "source_sha256": build.sha256_file(src),
+        "cc": f"gcc {build.OPT_LEVEL}",
+    }
     if not (lib.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == key):
         cmd = ["gcc", build.OPT_LEVEL, "-fPIC", "-shared", "-o", str(lib), str(src), "-lm"]
         p = subprocess.run(cmd, capture_output=True, text=True)
