@@ -12,8 +12,9 @@ the Riccati solver rendered on the structure read off the symbolic model
 (``se23gen.codegen.model_functions``, "generic"); the peers take its A_k, B_k dense
 (:func:`se23gen.bench.peers.stage_data.stage_params`).  It is flown and replayed as the
 ``mpc`` run is (the `paper` circle, the active-bound sequence), on ``--lag-steps``
-closed-loop steps; ``ocp_riccati``, the standalone solver of the Euler structure, is a
-skipped row here (the generated step's own solver is timed in ``generated_c``).
+closed-loop steps; ``ocp_riccati`` is the standalone solver rendered on that same generic
+structure (:class:`se23gen.bench.solvers.OcpRiccatiQP`, its stages packed from the dense
+A_k, B_k outside the timed call).
 """
 
 from __future__ import annotations
