@@ -76,11 +76,12 @@ def sources(solver: str = "condensed") -> tuple[str, ...]:
 
 #: The optimisation level of every build of generated C (the host library, the bench's
 #: harness and standalone OCP solver, the compiled peers): -O3, portable (no
-#: -march=native, no -ffast-math, so the results are the -O0 build's bit for bit).  Why
-#: not -O2: gcc 12's -O2 vectorises only loops whose trip count is a multiple of the
-#: vector width, so the Riccati kernels of an odd state count (15 with the rate lag) ran
-#: scalar: -O3 took its N = 10 solve from 10.9 to 9.0 us, the 12-state one's from 7.1 to
-#: 6.3 us (one process, round-robin; the README's benchmark section).
+#: -march=native, no -ffast-math: the inputs of 2000 rate-lag QPs were bit-identical to
+#: the -O2 build's).  Why not -O2: gcc 12's -O2 vectorises only loops whose trip count is
+#: a multiple of the vector width, so the Riccati kernels of an odd state count (15 with
+#: the rate lag) ran scalar.  ``python tests/ocp_instances.py [--lag] --opt O2 O3`` times
+#: both levels round-robin: -O3 / -O2 = 0.95 (rate lag) and 0.93 (12 states) on the
+#: present code, 0.83 and 0.89 on the code before its cost-to-go update went triangular.
 OPT_LEVEL = "-O3"
 #: Flags of the host shared library.
 CFLAGS = (OPT_LEVEL, "-fPIC", "-shared", "-std=c99")

@@ -10,18 +10,24 @@ on every instance alike, so a difference between their medians belongs to the
 instance (where its memory landed) and one between the 10th percentiles to its code.
 Prints each instance's median and 10th percentile of its block medians and where its
 workspace, QP struct and output lie modulo 64 and 4096 bytes.
+
+``--opt O2 O3`` builds the same rendered solver at each optimisation level (a copy of
+the row's sources per level, ``--instances`` instances each) and times them all in the
+same round-robin, so a ratio between levels is one of the same moments: the measurement
+behind se23gen.build.OPT_LEVEL.
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
+import shutil
 from pathlib import Path
 
 import numpy as np
 
-from se23gen import build
-from se23gen.bench import paired
+from se23gen import build, ocp_runtime
+from se23gen.bench import paired, solvers
 from se23gen.bench import rate_lag as rl
 from se23gen.bench.library import generated_dir, library_dir
 from se23gen.bench.options import DEFAULT_WORK
@@ -37,7 +43,11 @@ def main() -> None:
     ap.add_argument("--instances", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--lag", action="store_true", help="the rate-lag problem (mpc+lag)")
+    ap.add_argument("--opt", nargs="+", default=None,
+                    help="optimisation levels to compare, without the dash (O2 O3)")  # fmt: skip
     a = ap.parse_args()
+    if a.opt:
+        a.opt = [f"-{lv.lstrip('-')}" for lv in a.opt]
     work = Path(DEFAULT_WORK)
     lib_dir, cfg, _ = library_dir("mpc", a.N, work)
     if a.lag:
@@ -49,11 +59,14 @@ def main() -> None:
     ctx = SolverContext(cfg=cfg, lib_dir=lib_dir, sizes={}, rec=rec, work=work)
     light = paired.light_qps(qps)
     rng = np.random.default_rng(0)
-    spacers, replays = [], []
-    for _ in range(a.instances):
-        spacers.append(bytearray(int(rng.integers(1, 5000))))  # move the heap's next block
-        replays.append(paired.Replay(a.N, OcpRiccatiQP(ctx, light), light))
-    meds = np.zeros((a.instances, a.rounds))
+    spacers, replays, levels = [], [], []
+    for level in a.opt or [None]:
+        for _ in range(a.instances):
+            spacers.append(bytearray(int(rng.integers(1, 5000))))  # move the heap's next block
+            with _built_at(level):
+                replays.append(paired.Replay(a.N, OcpRiccatiQP(ctx, light), light))
+            levels.append(level or build.OPT_LEVEL)
+    meds = np.zeros((len(replays), a.rounds))
     with no_gc():
         for r in range(a.rounds):
             for m, rp in enumerate(replays):
@@ -66,10 +79,47 @@ def main() -> None:
         ws, qp = ctypes.addressof(c.ws_buf), ctypes.addressof(c.qp_buf)
         u = rp.solver.u.ctypes.data
         print(
-            f"instance {m}: median {np.median(meds[m]):6.2f} us, 10th percentile "
+            f"instance {m} ({levels[m]}): median {np.median(meds[m]):6.2f} us, 10th percentile "
             f"{np.percentile(meds[m], 10):6.2f} us; workspace % 64 = {ws % 64:2d}, % 4096 = "
             f"{ws % 4096:4d}; QP % 4096 = {qp % 4096:4d}; u % 4096 = {u % 4096:4d}"
         )
+
+    if a.opt:
+        per_level = {lv: np.median(meds[[m for m, x in enumerate(levels) if x == lv]], axis=0)
+                     for lv in a.opt}  # fmt: skip
+        for level in a.opt[1:]:
+            ratio = per_level[level] / per_level[a.opt[0]]
+            print(f"{level} / {a.opt[0]}: {np.median(ratio):.3f} (median over the rounds of the "
+                  f"ratio of the levels' instance medians)")  # fmt: skip
+
+
+class _built_at:
+    """While open, the bench's OCP row builds a copy of its sources at ``level`` (None:
+    as it does)."""
+
+    def __init__(self, level):
+        self.level = level
+
+    def __enter__(self):
+        self.orig = solvers._ocp_library
+        if self.level is None:
+            return self
+        orig, level = self.orig, self.level
+
+        def at_level(cfg, st, work, nc=0, method="eliminate"):
+            src = orig(cfg, st, work, nc, method).parent
+            d = src.parent / f"opt{level}"
+            if d.exists():
+                shutil.rmtree(d)
+            shutil.copytree(src, d, ignore=shutil.ignore_patterns("*.so"))
+            return ocp_runtime.compile_so(d, cc=build.compiler(), extra=(level,))
+
+        solvers._ocp_library = at_level
+        return self
+
+    def __exit__(self, *exc):
+        solvers._ocp_library = self.orig
+        return False
 
 
 if __name__ == "__main__":
