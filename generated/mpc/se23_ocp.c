@@ -222,14 +222,46 @@ static void mpc_ocp_rank(se23_real* restrict P, const se23_real* restrict Kt, in
     }
 }
 
-/* P (NX, NX) += the upper triangle of S (NX, NX), S symmetric (Q~, full). */
-static void mpc_ocp_add_upper(se23_real* restrict P, const se23_real* restrict S)
+/* P (NX, NX) += S on its upper triangle, S symmetric: S's upper triangle (S full), or with
+ * lower its lower one read transposed. */
+static void mpc_ocp_add_upper(se23_real* restrict P, const se23_real* restrict S, int lower)
 {
     int i, j;
     for (i = 0; i < NX; ++i) {
         for (j = i; j < NX; ++j) {
-            P[i * NX + j] += S[i * NX + j];
+            P[i * NX + j] += lower ? S[j * NX + i] : S[i * NX + j];
         }
+    }
+}
+
+/* The upper triangle of P_k (NX, NX) = Q~ + A'PA, the cost-to-go before its correction
+ * (- Kt'Kt, or the elimination's), which the caller adds on the same triangle before it
+ * mirrors P_k (sym_lower).  ws->T = A'P_{k+1}; Qk: the stage's Q (its lower triangle,
+ * copied to both of ws->Qf once when the cost is time-invariant); npen: + the penalty's
+ * Qt (its lower triangle). */
+static void mpc_ocp_cost_upper(mpc_ocp_workspace* ws, const se23_real* restrict a,
+                                   const se23_real* restrict Qk, int npen, se23_real* restrict Pk)
+{
+    int i, j;
+    /* A'PA = A' T' with T = A'P: transpose T, then A' on contiguous rows */
+    for (i = 0; i < NX; ++i) {
+        for (j = 0; j < NX; ++j) {
+            ws->TB2[j * NX + i] = ws->T[i * NX + j];
+        }
+    }
+    mpc_ocp_At_mat_upper(a, ws->TB2, Pk);
+    if (TVC || !ws->qf_ok) {
+        for (i = 0; i < NX; ++i) {
+            for (j = 0; j <= i; ++j) {
+                ws->Qf[i * NX + j] = Qk[i * NX + j];
+                ws->Qf[j * NX + i] = Qk[i * NX + j];
+            }
+        }
+        ws->qf_ok = 1;
+    }
+    mpc_ocp_add_upper(Pk, ws->Qf, 0);
+    if (npen) {
+        mpc_ocp_add_upper(Pk, ws->Qt, 1);
     }
 }
 
@@ -671,30 +703,7 @@ static int mpc_ocp_factor(mpc_ocp_workspace* ws, const mpc_ocp_qp* qp)
          * symmetric), then mirrored: exactly symmetric */
         if (k >= 1) {
             se23_real* Pk = ws->P + (k - 1) * NX * NX;
-            /* A'PA = A' T' with T = A'P: transpose T, then A' on contiguous rows */
-            for (i = 0; i < NX; ++i) {
-                for (j = 0; j < NX; ++j) {
-                    ws->TB2[j * NX + i] = ws->T[i * NX + j];
-                }
-            }
-            mpc_ocp_At_mat_upper(a, ws->TB2, Pk);
-            if (TVC || !ws->qf_ok) {
-                for (i = 0; i < NX; ++i) {
-                    for (j = 0; j <= i; ++j) {
-                        ws->Qf[i * NX + j] = Qk[i * NX + j];
-                        ws->Qf[j * NX + i] = Qk[i * NX + j];
-                    }
-                }
-                ws->qf_ok = 1;
-            }
-            mpc_ocp_add_upper(Pk, ws->Qf);
-            if (npen) {
-                for (i = 0; i < NX; ++i) {
-                    for (j = i; j < NX; ++j) {
-                        Pk[i * NX + j] += ws->Qt[j * NX + i]; /* Qt: its lower triangle */
-                    }
-                }
-            }
+            mpc_ocp_cost_upper(ws, a, Qk, npen, Pk);
             mpc_ocp_rank(Pk, Kt, nf);
             mpc_ocp_sym_lower(Pk);
         }
