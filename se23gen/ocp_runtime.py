@@ -22,6 +22,7 @@ import numpy as np
 
 from se23gen import ocp_codegen as ocg
 from se23gen import ocp_qp as oq
+from se23gen.build import OPT_LEVEL
 
 __all__ = ["COCP", "QP_FIELDS", "WARN_FLAGS", "WS_FIELDS", "compile_so", "compiler_cmd", "render"]
 
@@ -67,8 +68,6 @@ def render(out_dir: Path, st: ocg.Structure, N: int, nc: int = 0, ncN: int = 0, 
 def compiler_cmd(cc: str, real: str, src_dir: Path, extra=()) -> list[str]:
     """The compile command's head: ``cc`` at se23gen.build.OPT_LEVEL, the warning flags,
     the scalar type, -I."""
-    from se23gen.build import OPT_LEVEL
-
     return [cc, OPT_LEVEL, *WARN_FLAGS, f"-DSE23_REAL={real}", f"-I{src_dir}", *extra]
 
 

@@ -44,7 +44,6 @@ import argparse
 import json
 import re
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -364,7 +363,8 @@ def measure_bench(N: int, steps: int, work: Path, lag: bool, prof: bool = False)
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--N", type=int, nargs="+", default=[10, 20, 50, 100])
-    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=None,
+                    help="closed-loop steps (default 60; --bench-qps: the bench's 300, 2000 with --lag)")  # fmt: skip
     ap.add_argument("--json", default=None)
     ap.add_argument("--keep", default=None, help="work directory (default: a tmp dir)")
     ap.add_argument("--method", default="eliminate", choices=["eliminate", "schur"],
@@ -382,13 +382,15 @@ def main(argv=None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ocp-cg-"))
     work.mkdir(parents=True, exist_ok=True)
     if args.bench_qps:
-        steps = args.steps if "--steps" in (argv or sys.argv) else (2000 if args.lag else 300)
+        steps = args.steps or (2000 if args.lag else 300)
         out = [measure_bench(N, steps, work, args.lag, args.profile) for N in args.N]
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=1))
         return 0
     results = [
-        measure(N, args.steps, work, args.method, args.runs, not args.no_condensed, args.profile)
+        measure(
+            N, args.steps or 60, work, args.method, args.runs, not args.no_condensed, args.profile
+        )
         for N in args.N
     ]
     print()

@@ -20,6 +20,7 @@ behind se23gen.build.OPT_LEVEL.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import shutil
 from pathlib import Path
@@ -93,33 +94,26 @@ def main() -> None:
                   f"ratio of the levels' instance medians)")  # fmt: skip
 
 
-class _built_at:
+@contextlib.contextmanager
+def _built_at(level):
     """While open, the bench's OCP row builds a copy of its sources at ``level`` (None:
     as it does)."""
+    orig = solvers._ocp_library
 
-    def __init__(self, level):
-        self.level = level
+    def at_level(cfg, st, work, nc=0, method="eliminate"):
+        src = orig(cfg, st, work, nc, method).parent
+        d = src.parent / f"opt{level}"
+        if d.exists():
+            shutil.rmtree(d)
+        shutil.copytree(src, d, ignore=shutil.ignore_patterns("*.so"))
+        return ocp_runtime.compile_so(d, cc=build.compiler(), extra=(level,))
 
-    def __enter__(self):
-        self.orig = solvers._ocp_library
-        if self.level is None:
-            return self
-        orig, level = self.orig, self.level
-
-        def at_level(cfg, st, work, nc=0, method="eliminate"):
-            src = orig(cfg, st, work, nc, method).parent
-            d = src.parent / f"opt{level}"
-            if d.exists():
-                shutil.rmtree(d)
-            shutil.copytree(src, d, ignore=shutil.ignore_patterns("*.so"))
-            return ocp_runtime.compile_so(d, cc=build.compiler(), extra=(level,))
-
+    if level is not None:
         solvers._ocp_library = at_level
-        return self
-
-    def __exit__(self, *exc):
-        solvers._ocp_library = self.orig
-        return False
+    try:
+        yield
+    finally:
+        solvers._ocp_library = orig
 
 
 if __name__ == "__main__":
